@@ -1,0 +1,75 @@
+"""The ``rtdc-analysis`` command line: thin wrappers over the library.
+
+Each sub-command lives in its own module ``rtdc_analysis/cli/<name>.py`` that
+defines ``HELP`` (one line), ``DESCRIPTION`` (the text of ``--help``),
+``add_arguments(parser)`` and ``run(args) -> int``. Heavy imports belong inside
+``run`` so that ``rtdc-analysis --help`` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: sub-command name -> module under rtdc_analysis.cli (order = order in --help)
+SUBCOMMANDS = {
+    "measure": "measure",
+}
+
+_DESCRIPTION = """\
+rtdc-analysis: turn deformability-cytometry recordings and simulations into cell mechanics.
+
+Typical steps:
+  measure    shape features (area, deformation, inertia ratio, Fourier shapes, volume)
+             of every cell contour in an .rtdc file or a table of contours
+
+Run 'rtdc-analysis <command> --help' for what a command needs and writes.
+"""
+
+
+class CLIError(Exception):
+    """A user-facing error: printed without a traceback, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="rtdc-analysis",
+        description=_DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    from rtdc_analysis import __version__
+
+    parser.add_argument("--version", action="version", version=f"rtdc-analysis {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="<command>")
+    for name, modname in SUBCOMMANDS.items():
+        mod = importlib.import_module(f"rtdc_analysis.cli.{modname}")
+        p = sub.add_parser(
+            name,
+            help=mod.HELP,
+            description=getattr(mod, "DESCRIPTION", mod.HELP),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except CLIError as exc:
+        print(f"rtdc-analysis {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        # library errors are written for users: show them without a traceback
+        print(f"rtdc-analysis {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

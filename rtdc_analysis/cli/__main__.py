@@ -1,0 +1,5 @@
+import sys
+
+from rtdc_analysis.cli import main
+
+sys.exit(main())

@@ -1,0 +1,32 @@
+"""The bundled scikit-fem simulator (seed §3.2–3.3).
+
+SI units inside (m, s, Pa, m³/s); the public entry points take µm, µl/s, Pa and
+say so in their argument names. Importing this package is light; scikit-fem and
+gmsh are imported by the sub-modules that need them.
+
+Sub-modules (one concept each):
+    flow       developed duct/pipe flow, equivalent radius, chip flow, ROI inflow
+    fluid      power-law Navier–Stokes forms (3.1–3.4)
+    solid      neo-Hookean Kelvin–Voigt forms (3.5–3.9)
+    fsi        fluid–cell coupling, ALE mesh motion
+    scenes     stationary / inflow / outflow drivers behind :func:`simulate`
+    solvers    linear-solver layer (SuperLU, pypardiso, pyamg) and Newton loop
+    result     SimulationResult: measures, contours, surface stresses, HDF5
+"""
+from __future__ import annotations
+
+__all__ = ["simulate"]
+
+
+def simulate(scene, radius_um, emodulus_pa, viscosity_pa_s=None, geometry="axisymmetric", **kwargs):
+    """Run a simulation scene; see :func:`rtdc_analysis.sim.scenes.simulate`."""
+    from rtdc_analysis.sim.scenes import simulate as _simulate
+
+    return _simulate(
+        scene,
+        radius_um=radius_um,
+        emodulus_pa=emodulus_pa,
+        viscosity_pa_s=viscosity_pa_s,
+        geometry=geometry,
+        **kwargs,
+    )
