@@ -1,0 +1,340 @@
+"""Meshes of a spherical cell on the axis of a cylindrical channel (seed §3.2.4).
+
+The axisymmetric meridian plane (x along the flow, r ≥ 0 radial) holds a
+half-disk cell of radius ``a`` centred at the origin inside the rectangle
+``[-L_up, L_down] × [0, R]``, R the equivalent channel radius (1.094 × the
+square width in diameter, seed §3.4). gmsh meshes both regions at once, so the
+fluid and the cell share every node on the interface Γ_c (boundary-fitted, as
+the seed's ALE approach requires); the element size grows with the distance
+from the cell (graded) and is refined towards the channel wall where the gap
+between cell and wall carries the highest shear rates.
+
+The gmsh triangles are returned as two quadratic scikit-fem meshes
+(:class:`skfem.MeshTri2`): the fluid and the cell, with the midside nodes on
+Γ_c snapped onto the exact circle, so the undeformed cell is round to the
+accuracy of the quadratic geometry (a straight-sided mesh would give the
+undeformed cell a spurious deformation of order (h/a)²). The two meshes share
+the P2 nodes on Γ_c; :class:`CellChannelMesh` keeps the index maps.
+
+SI units inside (metres); the builder takes µm.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["CellChannelMesh", "build_cell_channel_mesh", "mesh_sizes_for_level"]
+
+#: boundary tags of the fluid mesh
+FLUID_BOUNDARIES = ("inlet", "outlet", "wall", "axis", "interface")
+#: boundary tags of the cell mesh
+CELL_BOUNDARIES = ("axis", "interface")
+
+
+@dataclass
+class CellChannelMesh:
+    """A fluid mesh and a cell mesh in the meridian plane, sharing Γ_c.
+
+    Attributes
+    ----------
+    fluid, cell
+        :class:`skfem.MeshTri2` in metres with named boundaries
+        (fluid: inlet, outlet, wall, axis, interface; cell: axis, interface).
+    fluid_interface_nodes, cell_interface_nodes
+        P2 node indices (columns of ``mesh.doflocs``) of the same interface
+        points in both meshes, ordered along Γ_c from the rear (x = −a) to
+        the front (x = +a) of the cell.
+    cell_centre_node
+        Cell-mesh node at the cell centre (0, 0); its axial displacement is
+        held at zero so the cell does not drift in the co-moving frame.
+    radius_m, channel_radius_m, upstream_m, downstream_m
+        Geometry in metres.
+    sizes_m
+        Element sizes used (``interface``, ``cell``, ``wall``, ``far``).
+    """
+
+    fluid: object
+    cell: object
+    fluid_interface_nodes: np.ndarray
+    cell_interface_nodes: np.ndarray
+    cell_centre_node: int
+    radius_m: float
+    channel_radius_m: float
+    upstream_m: float
+    downstream_m: float
+    sizes_m: dict = field(default_factory=dict)
+
+    @property
+    def n_elements(self) -> int:
+        return int(self.fluid.t.shape[1] + self.cell.t.shape[1])
+
+
+def mesh_sizes_for_level(level: int, radius_um: float, channel_radius_um: float) -> dict:
+    """Element sizes [µm] for a mesh level (each level halves every size).
+
+    Level 0 puts 12 elements on the half circumference of the cell; level
+    ``k`` puts 12·2^k. The fluid far from the cell is ~6× coarser than Γ_c
+    and the wall ~2.5× coarser, so the gap between cell and wall is resolved
+    by a few elements at every level.
+    """
+    if level < 0:
+        raise ValueError(f"mesh level must be ≥ 0, got {level}")
+    n_arc = 12 * 2**level
+    h_interface = np.pi * radius_um / n_arc
+    gap = max(channel_radius_um - radius_um, 0.05 * channel_radius_um)
+    return {
+        "interface": h_interface,
+        "cell": 2.0 * h_interface,
+        "wall": min(2.5 * h_interface, gap / 2.0),
+        "far": min(6.0 * h_interface, channel_radius_um / 3.0),
+    }
+
+
+def build_cell_channel_mesh(
+    radius_um: float,
+    channel_radius_um: float,
+    *,
+    level: int = 1,
+    upstream_um: float | None = None,
+    downstream_um: float | None = None,
+    sizes_um: dict | None = None,
+) -> CellChannelMesh:
+    """Mesh a spherical cell of radius ``radius_um`` centred on the axis.
+
+    Parameters
+    ----------
+    radius_um
+        Undeformed cell radius a [µm].
+    channel_radius_um
+        Equivalent channel radius R [µm] (10.94 µm for a 20 µm square channel).
+    level
+        Mesh level (see :func:`mesh_sizes_for_level`); ignored where
+        ``sizes_um`` gives explicit sizes.
+    upstream_um, downstream_um
+        Channel length before and after the cell centre [µm]; default 4·R
+        each. The cell's disturbance of the pipe flow decays like
+        exp(−x/(0.2 R)), so 4·R leaves < 1e-6 of it at the ends.
+    sizes_um
+        Optional element sizes [µm] overriding the level (keys ``interface``,
+        ``cell``, ``wall``, ``far``).
+    """
+    if not (radius_um > 0 and channel_radius_um > 0):
+        raise ValueError(f"radii must be positive, got cell {radius_um} µm, channel {channel_radius_um} µm")
+    if radius_um >= channel_radius_um:
+        raise ValueError(
+            f"cell radius {radius_um} µm does not fit into the channel of radius {channel_radius_um} µm"
+        )
+    up = 4.0 * channel_radius_um if upstream_um is None else float(upstream_um)
+    down = 4.0 * channel_radius_um if downstream_um is None else float(downstream_um)
+    if up <= radius_um or down <= radius_um:
+        raise ValueError("the channel must extend beyond the cell up- and downstream")
+    sizes = dict(mesh_sizes_for_level(level, radius_um, channel_radius_um))
+    if sizes_um:
+        sizes.update(sizes_um)
+
+    p, tri, tri_tag, edges = _gmsh_triangles(radius_um, channel_radius_um, up, down, sizes)
+    scale = 1e-6
+    fluid, fluid_nodes = _submesh(p * scale, tri[:, tri_tag == 1], edges, FLUID_BOUNDARIES)
+    cell, cell_nodes = _submesh(p * scale, tri[:, tri_tag == 2], edges, CELL_BOUNDARIES)
+    a = radius_um * scale
+    fluid = _snap_interface(fluid, a)
+    cell = _snap_interface(cell, a)
+
+    f_if = _boundary_p2_nodes(fluid, "interface")
+    c_if = _boundary_p2_nodes(cell, "interface")
+    f_order = np.argsort(-_polar_angle(fluid.doflocs[:, f_if]))
+    c_order = np.argsort(-_polar_angle(cell.doflocs[:, c_if]))
+    f_if, c_if = f_if[f_order], c_if[c_order]
+    if f_if.size != c_if.size or not np.allclose(
+        fluid.doflocs[:, f_if], cell.doflocs[:, c_if], atol=1e-9 * a
+    ):
+        raise RuntimeError("fluid and cell meshes do not share the interface nodes")
+    centre = np.flatnonzero(np.all(np.abs(cell.doflocs) < 1e-9 * a, axis=0))
+    if centre.size != 1:
+        raise RuntimeError("the cell mesh has no node at its centre")
+    return CellChannelMesh(
+        fluid=fluid,
+        cell=cell,
+        fluid_interface_nodes=f_if,
+        cell_interface_nodes=c_if,
+        cell_centre_node=int(centre[0]),
+        radius_m=a,
+        channel_radius_m=channel_radius_um * scale,
+        upstream_m=up * scale,
+        downstream_m=down * scale,
+        sizes_m={k: v * scale for k, v in sizes.items()},
+    )
+
+
+def _polar_angle(xy: np.ndarray) -> np.ndarray:
+    return np.arctan2(xy[1], xy[0])
+
+
+def _gmsh_triangles(a, R, up, down, sizes):
+    """Run gmsh; return vertices (2, N) [µm], triangles (3, M), region tags, tagged edges."""
+    import gmsh
+
+    initialised_here = not gmsh.isInitialized()
+    if initialised_here:
+        # not interruptible: gmsh must not install signal handlers in worker processes
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("cell_in_channel")
+        geo = gmsh.model.geo
+        pt = {
+            "in0": geo.addPoint(-up, 0, 0),
+            "rear": geo.addPoint(-a, 0, 0),
+            "centre": geo.addPoint(0, 0, 0),
+            "front": geo.addPoint(a, 0, 0),
+            "out0": geo.addPoint(down, 0, 0),
+            "out1": geo.addPoint(down, R, 0),
+            "in1": geo.addPoint(-up, R, 0),
+            "top": geo.addPoint(0, a, 0),
+        }
+        ln = {
+            "axis_up": geo.addLine(pt["in0"], pt["rear"]),
+            "axis_cell_rear": geo.addLine(pt["rear"], pt["centre"]),
+            "axis_cell_front": geo.addLine(pt["centre"], pt["front"]),
+            "axis_down": geo.addLine(pt["front"], pt["out0"]),
+            "outlet": geo.addLine(pt["out0"], pt["out1"]),
+            "wall": geo.addLine(pt["out1"], pt["in1"]),
+            "inlet": geo.addLine(pt["in1"], pt["in0"]),
+            "arc_front": geo.addCircleArc(pt["front"], pt["centre"], pt["top"]),
+            "arc_rear": geo.addCircleArc(pt["top"], pt["centre"], pt["rear"]),
+        }
+        fluid_loop = geo.addCurveLoop(
+            [ln["axis_up"], -ln["arc_rear"], -ln["arc_front"], ln["axis_down"], ln["outlet"], ln["wall"], ln["inlet"]]
+        )
+        cell_loop = geo.addCurveLoop(
+            [ln["axis_cell_rear"], ln["axis_cell_front"], ln["arc_front"], ln["arc_rear"]]
+        )
+        fluid_surf = geo.addPlaneSurface([fluid_loop])
+        cell_surf = geo.addPlaneSurface([cell_loop])
+        geo.synchronize()
+        gmsh.model.addPhysicalGroup(2, [fluid_surf], 1)
+        gmsh.model.addPhysicalGroup(2, [cell_surf], 2)
+        groups = {
+            "inlet": [ln["inlet"]],
+            "outlet": [ln["outlet"]],
+            "wall": [ln["wall"]],
+            "axis": [ln["axis_up"], ln["axis_down"], ln["axis_cell_rear"], ln["axis_cell_front"]],
+            "interface": [ln["arc_front"], ln["arc_rear"]],
+        }
+        for i, (name, curves) in enumerate(groups.items()):
+            gmsh.model.addPhysicalGroup(1, curves, 10 + i, name)
+
+        field = gmsh.model.mesh.field
+        d_if = field.add("Distance")
+        field.setNumbers(d_if, "CurvesList", groups["interface"])
+        field.setNumber(d_if, "Sampling", 400)
+        th_if = field.add("Threshold")
+        field.setNumber(th_if, "InField", d_if)
+        field.setNumber(th_if, "SizeMin", sizes["interface"])
+        field.setNumber(th_if, "SizeMax", sizes["far"])
+        field.setNumber(th_if, "DistMin", 0.0)
+        field.setNumber(th_if, "DistMax", 2.5 * R)
+        # inside the cell the stresses are smooth: coarser away from Γ_c
+        inside = field.add("Threshold")
+        field.setNumber(inside, "InField", d_if)
+        field.setNumber(inside, "SizeMin", sizes["interface"])
+        field.setNumber(inside, "SizeMax", sizes["cell"])
+        field.setNumber(inside, "DistMin", 0.0)
+        field.setNumber(inside, "DistMax", 0.5 * a)
+        cell_only = field.add("Restrict")
+        field.setNumber(cell_only, "InField", inside)
+        field.setNumbers(cell_only, "SurfacesList", [cell_surf])
+        fluid_only = field.add("Restrict")
+        field.setNumber(fluid_only, "InField", th_if)
+        field.setNumbers(fluid_only, "SurfacesList", [fluid_surf])
+        d_wall = field.add("Distance")
+        field.setNumbers(d_wall, "CurvesList", groups["wall"])
+        field.setNumber(d_wall, "Sampling", 400)
+        th_wall = field.add("Threshold")
+        field.setNumber(th_wall, "InField", d_wall)
+        field.setNumber(th_wall, "SizeMin", sizes["wall"])
+        field.setNumber(th_wall, "SizeMax", sizes["far"])
+        field.setNumber(th_wall, "DistMin", 0.0)
+        field.setNumber(th_wall, "DistMax", 0.5 * R)
+        # the wall refinement matters only where the cell is near (±3R)
+        d_x = field.add("MathEval")
+        field.setString(d_x, "F", f"{sizes['far']} * Max(0, Fabs(x) - {a + R}) / {R}")
+        wall_near_cell = field.add("Max")
+        field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
+        total = field.add("Min")
+        field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near_cell])
+        field.setAsBackgroundMesh(total)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: well-shaped triangles
+        gmsh.model.mesh.generate(2)
+        gmsh.model.mesh.optimize("Laplace2D")
+
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(tags.size)
+        p = coords.reshape(-1, 3)[:, :2].T.copy()
+        tris, tri_tags = [], []
+        for region in (1, 2):
+            etypes, _, enodes = gmsh.model.mesh.getElements(2, fluid_surf if region == 1 else cell_surf)
+            conn = index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T
+            tris.append(conn)
+            tri_tags.append(np.full(conn.shape[1], region))
+        edges = {}
+        for name, curves in groups.items():
+            segs = []
+            for c in curves:
+                _, _, enodes = gmsh.model.mesh.getElements(1, c)
+                segs.append(index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 2).T)
+            edges[name] = np.hstack(segs)
+        gmsh.model.remove()
+    finally:
+        if initialised_here:
+            gmsh.finalize()
+    return p, np.hstack(tris), np.concatenate(tri_tags), edges
+
+
+def _submesh(p, tri, edges, names):
+    """MeshTri2 of the given triangles (compact node numbering) with named boundaries."""
+    from skfem import MeshTri1, MeshTri2
+
+    used = np.unique(tri)
+    local = -np.ones(p.shape[1], dtype=np.int64)
+    local[used] = np.arange(used.size)
+    t = np.ascontiguousarray(local[tri])
+    # counter-clockwise orientation for positive Jacobians
+    x, y = p[:, used][0], p[:, used][1]
+    area2 = (x[t[1]] - x[t[0]]) * (y[t[2]] - y[t[0]]) - (x[t[2]] - x[t[0]]) * (y[t[1]] - y[t[0]])
+    flip = area2 < 0
+    t[1, flip], t[2, flip] = t[2, flip].copy(), t[1, flip].copy()
+    m1 = MeshTri1(np.ascontiguousarray(p[:, used]), t)
+    facet_key = {tuple(sorted(f)): i for i, f in enumerate(m1.facets.T.tolist())}
+    boundaries = {}
+    for name in names:
+        segs = local[edges[name]]
+        segs = segs[:, np.all(segs >= 0, axis=0)]
+        ids = [facet_key.get(tuple(sorted(s))) for s in segs.T.tolist()]
+        ids = np.array([i for i in ids if i is not None], dtype=np.int64)
+        boundaries[name] = ids
+    m2 = MeshTri2.from_mesh(m1)
+    m2 = m2.with_boundaries(boundaries)
+    return m2, used
+
+
+def _snap_interface(mesh, a):
+    """Move the midside nodes of Γ_c onto the circle of radius ``a``."""
+    from dataclasses import replace
+
+    nodes = mesh.dofs.get_facet_dofs(mesh.boundaries["interface"]).flatten()
+    doflocs = mesh.doflocs.copy()
+    doflocs[:, nodes] *= a / np.linalg.norm(doflocs[:, nodes], axis=0)
+    return replace(mesh, doflocs=doflocs)
+
+
+def _boundary_p2_nodes(mesh, name):
+    facets = mesh.boundaries[name]
+    vert = np.unique(mesh.facets[:, facets])
+    mid = np.unique(mesh.dofs.facet_dofs[:, facets])
+    return np.concatenate([vert, mid]).astype(np.int64)

@@ -1,0 +1,277 @@
+"""The cell: an incompressible neo-Hookean Kelvin–Voigt solid (seed §3.2.2, (3.5)–(3.9)).
+
+Total-Lagrangian forms on the undeformed cell (reference coordinates X), SI
+units (m, Pa). The unknowns are the displacement w (P2, vector) and a solid
+pressure p (P1): the mixed u–p (Taylor–Hood) form
+
+    L(w, p) = ∫ [ W_iso(F) + p (J − 1) − p² / (2κ) ] dV,
+    W_iso   = ½ μ (Ī₁ − 3),   Ī₁ = J^(−2/3) tr C,   C = FᵀF,   F = I + ∇w   (3.8), (3.9)
+
+is stationary in p at p = κ (J − 1), i.e. it is the seed's energy (3.9) with
+W_vol = ½κ(J − 1)² for finite κ (the paper's κ = 2.15 GPa), and it enforces
+J = 1 exactly for κ = ∞ (``bulk_modulus_pa=None``). The mixed form does not
+lock for κ/μ ~ 10⁶, which the pure-displacement form with κ = 2.15 GPa would
+(P2 displacements, axisymmetric hoop constraint). μ = E / (2(1 + ν)) = E/3.
+
+Second Piola–Kirchhoff stress and the Kelvin–Voigt total stress (3.7)::
+
+    S_iso = μ J^(−2/3) (I − ⅓ tr C · C⁻¹),   S_vol = p J C⁻¹,
+    S_tot = S_iso + S_vol + τ Ṡ_iso,         τ = η_c / E,
+    σ_c   = F S_tot   (first Piola–Kirchhoff, (3.6))
+
+with Ṡ_iso ≈ (S_iso(F) − S_iso(F_prev)) / Δt (backward Euler) in a transient
+step; in a stationary state Ṡ_iso = 0 and the cell viscosity drops out (§3.4).
+
+Geometries (all tensors are 3×3, so Ī₁ and J are the 3D invariants):
+``"axisymmetric"`` — meridian plane (X, R), displacement (w_x, w_r), hoop
+stretch F_θθ = 1 + w_r/R, volume weight 2πR (the same weight as
+:mod:`rtdc_analysis.sim.fluid`, so nodal forces of both match);
+``"plane"`` — 2D plane strain, F_zz = 1; ``"cartesian"`` — 3D.
+
+The state-dependent tensors are evaluated once per assembly
+(:meth:`NeoHookeanKelvinVoigt.coefficients`) and handed to the forms, which
+only contract them with the basis functions (cheap per-basis-function calls).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+__all__ = [
+    "NeoHookeanKelvinVoigt",
+    "full_gradient",
+    "GEOMETRIES",
+]
+
+GEOMETRIES = ("axisymmetric", "plane", "cartesian")
+
+
+def _mm(a, b):
+    return np.einsum("ik...,kj...->ij...", a, b)
+
+
+def _tr(a):
+    return np.einsum("ii...->...", a)
+
+
+def _ddot(a, b):
+    return np.einsum("ij...,ij...->...", a, b)
+
+
+def _t(a):
+    return np.swapaxes(a, 0, 1)
+
+
+def _inv3(a):
+    moved = np.moveaxis(a, (0, 1), (-2, -1))
+    return np.moveaxis(np.linalg.inv(moved), (-2, -1), (0, 1))
+
+
+def _det3(a):
+    return np.linalg.det(np.moveaxis(a, (0, 1), (-2, -1)))
+
+
+def _eye(shape):
+    out = np.zeros((3, 3) + tuple(shape))
+    for i in range(3):
+        out[i, i] = 1.0
+    return out
+
+
+def full_gradient(value, grad, x, geometry: str):
+    """3×3 gradient of a displacement-like field at quadrature points.
+
+    ``value`` (d, ...), ``grad`` (d, d, ...) with ``grad[i, j] = ∂w_i/∂X_j``,
+    ``x`` the coordinates (d, ...). Axisymmetric: component 2 is the hoop
+    direction, ∂w_θ/∂θ-part = w_r / R (R = x[1] > 0 at quadrature points).
+    """
+    grad = np.asarray(grad)
+    d = grad.shape[0]
+    if geometry == "cartesian" and d == 3:
+        return grad
+    if d != 2:
+        raise ValueError(f"{geometry} geometry needs a 2D mesh, got dimension {d}")
+    out = np.zeros((3, 3) + grad.shape[2:])
+    out[:2, :2] = grad
+    if geometry == "axisymmetric":
+        out[2, 2] = np.asarray(value)[1] / np.asarray(x)[1]
+    elif geometry != "plane":
+        raise ValueError(f"geometry must be one of {GEOMETRIES}, got {geometry!r}")
+    return out
+
+
+def _weight(x, geometry):
+    return 2.0 * np.pi * x[1] if geometry == "axisymmetric" else 1.0
+
+
+@dataclass(frozen=True)
+class NeoHookeanKelvinVoigt:
+    """Incompressible neo-Hookean Kelvin–Voigt material, (3.5)–(3.9).
+
+    Parameters
+    ----------
+    emodulus_pa
+        Young's modulus E [Pa]; shear modulus μ = E/3 (ν = 0.5).
+    bulk_modulus_pa
+        κ [Pa] (seed: 2.15e9), or ``None`` for exact incompressibility J = 1.
+    viscosity_pa_s
+        Cell viscosity η_c [Pa s]; τ = η_c / E enters only through Ṡ_iso in
+        transient steps.
+    geometry
+        ``"axisymmetric"`` (default), ``"plane"`` or ``"cartesian"``.
+    """
+
+    emodulus_pa: float
+    bulk_modulus_pa: Optional[float] = None
+    viscosity_pa_s: float = 0.0
+    geometry: str = "axisymmetric"
+
+    def __post_init__(self):
+        if not (np.isfinite(self.emodulus_pa) and self.emodulus_pa > 0):
+            raise ValueError(f"Young's modulus must be a positive number of Pa, got {self.emodulus_pa!r}")
+        if self.bulk_modulus_pa is not None and not (self.bulk_modulus_pa > 0):
+            raise ValueError(f"bulk modulus must be positive (or None for incompressible), got {self.bulk_modulus_pa!r}")
+        if not (np.isfinite(self.viscosity_pa_s) and self.viscosity_pa_s >= 0):
+            raise ValueError(f"cell viscosity must be ≥ 0 Pa s, got {self.viscosity_pa_s!r}")
+        if self.geometry not in GEOMETRIES:
+            raise ValueError(f"geometry must be one of {GEOMETRIES}, got {self.geometry!r}")
+
+    @property
+    def shear_modulus_pa(self) -> float:
+        """μ = E / (2(1 + ν)) with ν = 0.5 [Pa]."""
+        return self.emodulus_pa / 3.0
+
+    @property
+    def relaxation_time_s(self) -> float:
+        """τ = η_c / E [s] of (3.7)."""
+        return self.viscosity_pa_s / self.emodulus_pa
+
+    @property
+    def inverse_bulk_modulus(self) -> float:
+        return 0.0 if self.bulk_modulus_pa is None else 1.0 / self.bulk_modulus_pa
+
+    # -- pointwise constitutive law ---------------------------------------------------
+    def isochoric_stress(self, F):
+        """S_iso = μ J^(−2/3)(I − ⅓ tr C C⁻¹) [Pa] for F of shape (3, 3, ...)."""
+        C = _mm(_t(F), F)
+        Cinv = _inv3(C)
+        J = _det3(F)
+        return self.shear_modulus_pa * J ** (-2.0 / 3.0) * (_eye(J.shape) - _tr(C) / 3.0 * Cinv)
+
+    def kinematics(self, basis, x_state):
+        """(F, p, coordinates) at the quadrature points of the composite basis."""
+        w, p = basis.interpolate(x_state)
+        X = basis.global_coordinates().value
+        F = full_gradient(np.asarray(w), w.grad, X, self.geometry) + _eye(np.asarray(p).shape)
+        return F, np.asarray(p), X
+
+    def coefficients(self, basis, x_state, *, stress_iso_previous=None, dt_s=None) -> dict:
+        """State tensors for :attr:`jacobian` / :attr:`residual` at the DOF vector ``x_state``.
+
+        ``stress_iso_previous`` (3, 3, nelems, nqp) and ``dt_s`` switch on the
+        Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
+        """
+        F, p, X = self.kinematics(basis, x_state)
+        J = _det3(F)
+        if np.any(~np.isfinite(J)) or np.any(J <= 0.0):
+            raise InvertedElementError(
+                f"inverted or degenerate cell element: det F ranges over [{np.nanmin(J):.3g}, {np.nanmax(J):.3g}]"
+            )
+        C = _mm(_t(F), F)
+        Cinv = _inv3(C)
+        I1 = _tr(C)
+        a = J ** (-2.0 / 3.0)
+        mu = self.shear_modulus_pa
+        S_iso = mu * a * (_eye(J.shape) - I1 / 3.0 * Cinv)
+        kv = 1.0
+        S_tot = S_iso + p * J * Cinv
+        if (stress_iso_previous is None) != (dt_s is None):
+            raise ValueError("the Kelvin–Voigt term needs both stress_iso_previous and dt_s")
+        if dt_s is not None:
+            if not dt_s > 0:
+                raise ValueError(f"dt_s must be positive, got {dt_s!r}")
+            rate_factor = self.relaxation_time_s / dt_s
+            S_tot = S_tot + rate_factor * (S_iso - np.asarray(stress_iso_previous))
+            kv = 1.0 + rate_factor
+        return {
+            "F": F,
+            "S": S_tot,
+            "Cinv": Cinv,
+            "J": J,
+            "a": a,
+            "I1": I1,
+            "p": p,
+            "kv": kv,
+            "mu": mu,
+            "inv_kappa": self.inverse_bulk_modulus,
+        }
+
+    # -- forms ------------------------------------------------------------------------
+    @property
+    def jacobian(self):
+        """Bilinear form (dw, dp; v, q) of the Newton tangent."""
+        geometry = self.geometry
+        from skfem import BilinearForm
+
+        @BilinearForm
+        def jacobian(dw, dp, v, q, w):
+            X = w.x
+            F, S, Cinv = w["F"].value, w["S"].value, w["Cinv"].value
+            J, a, I1 = w["J"].value, w["a"].value, w["I1"].value
+            p, mu = w["p"].value, w["mu"]
+            Gdu = full_gradient(np.asarray(dw), dw.grad, X, geometry)
+            Gv = full_gradient(np.asarray(v), v.grad, X, geometry)
+            dC = _mm(_t(Gdu), F) + _mm(_t(F), Gdu)
+            dEv = 0.5 * (_mm(_t(Gv), F) + _mm(_t(F), Gv))
+            Cinv_dC = _ddot(Cinv, dC)
+            CdCC = _mm(_mm(Cinv, dC), Cinv)
+            dS_iso = mu * a * (
+                -Cinv_dC / 3.0 * (_eye(J.shape) - I1 / 3.0 * Cinv) - _tr(dC) / 3.0 * Cinv + I1 / 3.0 * CdCC
+            )
+            dS_vol = p * J * (0.5 * Cinv_dC * Cinv - CdCC)
+            out = _ddot(S, _mm(_t(Gdu), Gv)) + _ddot(w["kv"] * dS_iso + dS_vol, dEv)
+            out = out + dp * J * _ddot(Cinv, dEv) + q * J * 0.5 * Cinv_dC - w["inv_kappa"] * dp * q
+            return out * _weight(X, geometry)
+
+        return jacobian
+
+    @property
+    def residual(self):
+        """Linear form (v, q) of the internal virtual work and the volume constraint."""
+        geometry = self.geometry
+        from skfem import LinearForm
+
+        @LinearForm
+        def residual(v, q, w):
+            X = w.x
+            F, S = w["F"].value, w["S"].value
+            Gv = full_gradient(np.asarray(v), v.grad, X, geometry)
+            dEv = 0.5 * (_mm(_t(Gv), F) + _mm(_t(F), Gv))
+            out = _ddot(S, dEv) + q * (w["J"].value - 1.0 - w["inv_kappa"] * w["p"].value)
+            return out * _weight(X, geometry)
+
+        return residual
+
+    def assemble(self, basis, x_state, **kwargs):
+        """(tangent CSR matrix, internal-force/constraint residual) at ``x_state``."""
+        import skfem
+
+        w = self.coefficients(basis, x_state, **kwargs)
+        return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
+
+    def assemble_residual(self, basis, x_state, **kwargs):
+        import skfem
+
+        return skfem.asm(self.residual, basis, **self.coefficients(basis, x_state, **kwargs))
+
+    def deformed_volume_m3(self, basis, x_state) -> float:
+        """Cell volume ∫ J dV₀ [m³] (2πR weight in the axisymmetric case)."""
+        F, _, X = self.kinematics(basis, x_state)
+        J = _det3(F)
+        return float(np.sum(J * _weight(X, self.geometry) * basis.dx))
+
+
+class InvertedElementError(ArithmeticError):
+    """A cell element turned inside out (det F ≤ 0): the load step was too large."""
