@@ -1,0 +1,486 @@
+"""Read and write ``.rtdc`` files (HDF5, the format of Shape-In, dclab and dcnum).
+
+Layout (dclab's format):
+
+* root attributes ``"section:key"`` hold the metadata (``imaging:pixel size``
+  [µm], ``imaging:frame rate`` [Hz], ``setup:channel width`` [µm],
+  ``setup:flow rate`` [µl/s], ``setup:medium``, …);
+* ``events/<feature>``: one value per event (1-D), ``events/image``,
+  ``events/image_bg``, ``events/mask`` as (N, H, W) uint8 stacks and
+  ``events/contour/<i>`` as one (J, 2) dataset per event;
+* ``logs/<name>`` byte-string lines, ``tables/<name>`` structured arrays.
+
+Features that dclab does not define (``deform_even``, ``volume_rot``,
+``track_id`` …) would make ``dclab.rtdc_dataset.check.check_dataset`` report
+"unknown feature" violations if written to ``events/``; they are stored under
+``rtdc_analysis/events/<feature>`` instead, where dclab ignores them and
+:func:`read_rtdc` finds them. Nothing is dropped.
+
+Reading is lazy (h5py): scalar features are loaded on first access, image
+stacks are streamed in chunks, so files with millions of events need not fit
+in memory. Compressed datasets (dclab writes Zstd, filter 32015) need
+``hdf5plugin``, imported here.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import pathlib
+from typing import Iterator, Mapping
+
+import h5py
+import hdf5plugin  # noqa: F401  (registers the Zstd and other HDF5 filters)
+import numpy as np
+import pandas as pd
+
+__all__ = [
+    "RTDCFile",
+    "RTDCFormatError",
+    "read_rtdc",
+    "write_rtdc",
+    "make_meta",
+    "DCLAB_SCALAR_FEATURES",
+    "REQUIRED_META",
+    "EXTRA_GROUP",
+]
+
+#: dclab's scalar feature names that this package writes or reads; other
+#: names go to :data:`EXTRA_GROUP` so that dclab's checker accepts the file
+DCLAB_SCALAR_FEATURES = frozenset(
+    """area_cvx area_msd area_ratio area_um area_um_raw aspect bg_med bg_off
+    bright_avg bright_bc_avg bright_bc_sd bright_perc_10 bright_perc_90 bright_sd
+    circ deform deform_raw eccentr_prnc emodulus flow_rate frame index
+    index_online inert_ratio_cvx inert_ratio_prnc inert_ratio_raw ml_class
+    nevents per_ratio per_um_raw pos_x pos_y pressure size_x size_y temp
+    temp_amb tilt time volume userdef0 userdef1 userdef2 userdef3 userdef4
+    userdef5 userdef6 userdef7 userdef8 userdef9""".split())
+IMAGE_FEATURES = ("image", "image_bg", "mask")
+EXTRA_GROUP = "rtdc_analysis/events"
+
+#: metadata keys dclab's checker requires (a missing one is a violation)
+REQUIRED_META = (
+    "experiment:date", "experiment:event count", "experiment:run index",
+    "experiment:sample", "experiment:time",
+    "imaging:flash device", "imaging:flash duration", "imaging:frame rate",
+    "imaging:pixel size", "imaging:roi position x", "imaging:roi position y",
+    "imaging:roi size x", "imaging:roi size y",
+    "setup:channel width", "setup:chip region", "setup:flow rate", "setup:medium",
+)
+
+
+class RTDCFormatError(ValueError):
+    """A file is not a readable .rtdc file; the message names file and cause."""
+
+
+def _decode(v):
+    if isinstance(v, bytes):
+        return v.decode("utf-8", errors="replace")
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _unavailable_filters(ds: h5py.Dataset) -> list[int]:
+    try:
+        plist = ds.id.get_create_plist()
+        ids = [plist.get_filter(i)[0] for i in range(plist.get_nfilters())]
+    except Exception:  # pragma: no cover - exotic dataset types
+        return []
+    return [f for f in ids if not h5py.h5z.filter_avail(f)]
+
+
+class RTDCFile:
+    """A lazily read ``.rtdc`` file. Use as a context manager or call ``close``.
+
+    Attributes
+    ----------
+    path : pathlib.Path
+    meta : dict
+        ``"section:key"`` → value (bytes decoded).
+    features : list of str
+        Scalar (1-D) features, including those under :data:`EXTRA_GROUP`.
+    """
+
+    def __init__(self, path):
+        self.path = pathlib.Path(path)
+        if not self.path.exists():
+            raise FileNotFoundError(f"{self.path}: no such file")
+        try:
+            self._h5 = h5py.File(self.path, "r")
+        except OSError as exc:
+            raise RTDCFormatError(
+                f"{self.path}: cannot be opened as HDF5 (.rtdc) — truncated or not an "
+                f"HDF5 file ({exc})") from exc
+        try:
+            if "events" not in self._h5 or not isinstance(self._h5["events"], h5py.Group):
+                raise RTDCFormatError(f"{self.path}: has no 'events' group; not an .rtdc file")
+            self.meta = {k: _decode(v) for k, v in self._h5.attrs.items()}
+            self._events = self._h5["events"]
+            self._extra = self._h5[EXTRA_GROUP] if EXTRA_GROUP in self._h5 else None
+            self.features = self._scalar_features()
+            self._check_filters()
+            self._n = self._count_events()
+        except Exception:
+            self._h5.close()
+            raise
+
+    # -- structure -----------------------------------------------------
+    def _scalar_features(self) -> list[str]:
+        names = []
+        for group in (self._events, self._extra):
+            if group is None:
+                continue
+            for key, obj in group.items():
+                if isinstance(obj, h5py.Dataset) and obj.ndim == 1 and key not in names:
+                    names.append(key)
+        return sorted(names)
+
+    def _check_filters(self):
+        missing = {}
+        for group in (self._events, self._extra):
+            if group is None:
+                continue
+            for key, obj in group.items():
+                if isinstance(obj, h5py.Dataset):
+                    bad = _unavailable_filters(obj)
+                    if bad:
+                        missing[key] = bad
+        if missing:
+            desc = ", ".join(f"{k} (filter id {', '.join(map(str, v))})" for k, v in missing.items())
+            raise RTDCFormatError(
+                f"{self.path}: datasets use HDF5 compression filters that are not "
+                f"available: {desc}. Install hdf5plugin or a plugin for those filters.")
+
+    def _count_events(self) -> int:
+        lengths = {}
+        for name in self.features:
+            lengths[name] = len(self._dataset(name))
+        for name in IMAGE_FEATURES:
+            if name in self._events and name != "image_bg":
+                lengths[name] = self._events[name].shape[0]
+        if "contour" in self._events:
+            lengths["contour"] = len(self._events["contour"])
+        declared = self.meta.get("experiment:event count")
+        if not lengths:
+            return int(declared or 0)
+        n = max(lengths.values())
+        short = {k: v for k, v in lengths.items() if v < n}
+        if short:
+            desc = ", ".join(f"{k} ({v} of {n})" for k, v in sorted(short.items()))
+            raise RTDCFormatError(
+                f"{self.path}: features have inconsistent event counts — truncated file? {desc}")
+        return n
+
+    def _dataset(self, name: str) -> h5py.Dataset:
+        if name in self._events and isinstance(self._events[name], h5py.Dataset):
+            return self._events[name]
+        if self._extra is not None and name in self._extra:
+            return self._extra[name]
+        raise KeyError(f"{self.path}: no feature '{name}' (available: {', '.join(self.features)})")
+
+    # -- metadata --------------------------------------------------------
+    def _meta_number(self, key: str, what: str, required: bool) -> float | None:
+        value = self.meta.get(key)
+        if value is None or (isinstance(value, float) and not np.isfinite(value)) or value == 0:
+            if required:
+                raise RTDCFormatError(f"{self.path}: metadata '{key}' ({what}) is missing")
+            return None
+        return float(value)
+
+    @property
+    def pixel_size_um(self) -> float:
+        """Pixel size [µm/px] (``imaging:pixel size``); an error if missing."""
+        return self._meta_number("imaging:pixel size", "pixel size in µm", required=True)
+
+    @property
+    def frame_rate_hz(self) -> float | None:
+        """Frame rate [Hz] (``imaging:frame rate``), or None if not recorded."""
+        return self._meta_number("imaging:frame rate", "frame rate in Hz", required=False)
+
+    @property
+    def channel_width_um(self) -> float | None:
+        return self._meta_number("setup:channel width", "channel width in µm", required=False)
+
+    @property
+    def flow_rate_ul_s(self) -> float | None:
+        return self._meta_number("setup:flow rate", "flow rate in µl/s", required=False)
+
+    # -- data --------------------------------------------------------------
+    def __len__(self) -> int:
+        return self._n
+
+    def __contains__(self, name: str) -> bool:
+        return name in self.features or name in self._events
+
+    def __getitem__(self, name: str):
+        """A scalar feature as a numpy array; an image stack as a lazy h5py dataset."""
+        if name in IMAGE_FEATURES:
+            if name not in self._events:
+                raise KeyError(f"{self.path}: no '{name}' stack in this file")
+            return self._events[name]
+        ds = self._dataset(name)
+        try:
+            return ds[:]
+        except OSError as exc:
+            raise RTDCFormatError(f"{self.path}: cannot read feature '{name}' ({exc})") from exc
+
+    def iter_chunks(self, name: str, chunk_size: int = 1000) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start_index, array)`` chunks of a feature or image stack."""
+        if chunk_size < 1:
+            raise ValueError("chunk_size must be >= 1")
+        ds = self[name] if name in IMAGE_FEATURES else self._dataset(name)
+        for start in range(0, ds.shape[0], chunk_size):
+            try:
+                yield start, ds[start:start + chunk_size]
+            except OSError as exc:
+                raise RTDCFormatError(
+                    f"{self.path}: cannot read '{name}' events {start}–{start + chunk_size} "
+                    f"({exc})") from exc
+
+    @property
+    def has_contours(self) -> bool:
+        return "contour" in self._events and len(self._events["contour"]) > 0
+
+    def contour(self, index: int) -> np.ndarray:
+        """Stored contour of event ``index`` (0-based) as an (J, 2) int64 array."""
+        if not self.has_contours:
+            raise KeyError(f"{self.path}: no stored contours")
+        grp = self._events["contour"]
+        key = str(index)
+        if key not in grp:
+            raise KeyError(f"{self.path}: no stored contour for event {index}")
+        return np.asarray(grp[key][:], dtype=np.int64)
+
+    def contours(self, start: int = 0, stop: int | None = None):
+        """Stored contours of events [start, stop) packed as (points, offsets)."""
+        stop = len(self) if stop is None else min(stop, len(self))
+        arrs = [self.contour(i) for i in range(start, stop)]
+        lengths = np.array([len(a) for a in arrs], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        points = np.concatenate(arrs) if arrs else np.zeros((0, 2), dtype=np.int64)
+        return points, offsets
+
+    @property
+    def logs(self) -> dict[str, list[str]]:
+        out = {}
+        if "logs" in self._h5:
+            for key, ds in self._h5["logs"].items():
+                out[key] = [_decode(line) for line in ds[:]]
+        return out
+
+    @property
+    def tables(self) -> dict[str, np.ndarray]:
+        out = {}
+        if "tables" in self._h5:
+            for key, ds in self._h5["tables"].items():
+                out[key] = ds[:]
+        return out
+
+    def to_dataframe(self, features: list[str] | None = None) -> pd.DataFrame:
+        """Scalar features as a DataFrame (all by default)."""
+        names = self.features if features is None else list(features)
+        return pd.DataFrame({name: self[name] for name in names})
+
+    # -- context -----------------------------------------------------------
+    def close(self):
+        self._h5.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self):
+        return f"RTDCFile({str(self.path)!r}, events={self._n}, features={len(self.features)})"
+
+
+def read_rtdc(path) -> RTDCFile:
+    """Open an ``.rtdc`` file lazily; see :class:`RTDCFile`."""
+    return RTDCFile(path)
+
+
+def make_meta(
+    *,
+    pixel_size_um: float,
+    frame_rate_hz: float,
+    channel_width_um: float,
+    flow_rate_ul_s: float,
+    medium: str,
+    roi_shape: tuple[int, int],
+    sample: str = "rtdc-analysis",
+    chip_region: str = "channel",
+    flash_device: str = "LED",
+    flash_duration_us: float = 2.0,
+    run_index: int = 1,
+    temperature_c: float | None = None,
+    timestamp: _dt.datetime | None = None,
+    extra: Mapping[str, object] | None = None,
+) -> dict:
+    """Metadata with every key dclab requires, from the physical set-up.
+
+    ``roi_shape`` is the image (height, width) in px. The event count is set
+    by :func:`write_rtdc`.
+    """
+    ts = timestamp or _dt.datetime.now()
+    meta = {
+        "experiment:date": ts.strftime("%Y-%m-%d"),
+        "experiment:time": ts.strftime("%H:%M:%S"),
+        "experiment:run index": int(run_index),
+        "experiment:sample": str(sample),
+        "imaging:pixel size": float(pixel_size_um),
+        "imaging:frame rate": float(frame_rate_hz),
+        "imaging:flash device": str(flash_device),
+        "imaging:flash duration": float(flash_duration_us),
+        "imaging:roi position x": 0,
+        "imaging:roi position y": 0,
+        "imaging:roi size x": int(roi_shape[1]),
+        "imaging:roi size y": int(roi_shape[0]),
+        "setup:channel width": float(channel_width_um),
+        "setup:chip region": str(chip_region),
+        "setup:flow rate": float(flow_rate_ul_s),
+        "setup:medium": str(medium),
+    }
+    if temperature_c is not None:
+        meta["setup:temperature"] = float(temperature_c)
+    from rtdc_analysis import __version__
+
+    meta["setup:software version"] = f"rtdc-analysis {__version__}"
+    if extra:
+        meta.update(extra)
+    return meta
+
+
+def _write_image_stack(group: h5py.Group, name: str, data, compression):
+    arr = np.asarray(data)
+    if name == "mask":
+        arr = np.where(arr != 0, 255, 0).astype(np.uint8)
+    else:
+        if arr.dtype != np.uint8:
+            if arr.min(initial=0) < 0 or arr.max(initial=0) > 255:
+                raise ValueError(f"'{name}' values must lie in 0–255 to be stored as uint8")
+            arr = arr.astype(np.uint8)
+    if arr.ndim != 3:
+        raise ValueError(f"'{name}' must be an (N, H, W) stack, got shape {arr.shape}")
+    ds = group.create_dataset(name, data=arr, chunks=(min(len(arr), 100) or 1,) + arr.shape[1:],
+                              **compression)
+    ds.attrs.create("CLASS", np.bytes_("IMAGE"))
+    ds.attrs.create("IMAGE_VERSION", np.bytes_("1.2"))
+    ds.attrs.create("IMAGE_SUBCLASS", np.bytes_("IMAGE_GRAYSCALE"))
+    return arr.shape
+
+
+def write_rtdc(
+    path,
+    features,
+    meta: Mapping[str, object],
+    *,
+    images=None,
+    image_bg=None,
+    masks=None,
+    contours=None,
+    logs: Mapping[str, list[str]] | None = None,
+    tables: Mapping[str, np.ndarray] | None = None,
+    compression: str = "zstd",
+    overwrite: bool = False,
+) -> pathlib.Path:
+    """Write an ``.rtdc`` file that dclab opens and its checker accepts.
+
+    Parameters
+    ----------
+    features
+        dict or DataFrame of 1-D arrays, one value per event. Names dclab
+        defines go to ``events/``; others to :data:`EXTRA_GROUP`. Non-numeric
+        columns (such as ``error``) are stored as a log instead of a feature.
+    meta
+        ``"section:key"`` metadata; every key of :data:`REQUIRED_META` must be
+        present (see :func:`make_meta`). ``experiment:event count`` is set here.
+    images, image_bg, masks
+        (N, H, W) stacks (uint8; masks boolean or 0/255).
+    contours
+        A list of (J, 2) arrays or packed ``(points, offsets)``.
+    compression
+        ``"zstd"`` (as dclab writes), ``"gzip"`` or ``"none"``.
+
+    The file is written to a temporary name and renamed when complete, so an
+    interrupted write never leaves a truncated file behind.
+    """
+    path = pathlib.Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path}: exists (pass overwrite=True to replace it)")
+    table = pd.DataFrame(features) if not isinstance(features, pd.DataFrame) else features
+    n = len(table)
+    missing = [k for k in REQUIRED_META if k not in meta and k != "experiment:event count"]
+    if missing:
+        raise ValueError(f"{path}: metadata keys required by the .rtdc format are missing: "
+                         f"{', '.join(missing)} (rtdc_analysis.io.make_meta fills them)")
+    comp = {"zstd": dict(**hdf5plugin.Zstd(clevel=5)),
+            "gzip": {"compression": "gzip", "compression_opts": 5},
+            "none": {}}.get(compression)
+    if comp is None:
+        raise ValueError(f"compression must be 'zstd', 'gzip' or 'none', got {compression!r}")
+    logs = {k: list(v) for k, v in (logs or {}).items()}
+    numeric, text = {}, {}
+    for col in table.columns:
+        values = table[col].to_numpy()
+        if values.dtype == object or values.dtype.kind in "USO":
+            text[col] = values
+        else:
+            numeric[col] = values
+    for col, values in text.items():
+        logs.setdefault(f"rtdc_analysis-{col}", [f"{i}\t{v}" for i, v in enumerate(values) if v])
+    if "index" not in numeric:
+        numeric["index"] = np.arange(1, n + 1)
+
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with h5py.File(tmp, "w") as h5:
+            for key, value in meta.items():
+                h5.attrs[key] = value.encode("utf-8") if isinstance(value, str) else value
+            h5.attrs["experiment:event count"] = n
+            ev = h5.create_group("events")
+            for name, values in numeric.items():
+                arr = np.asarray(values)
+                if arr.ndim != 1 or len(arr) != n:
+                    raise ValueError(f"feature '{name}' must have one value per event ({n})")
+                if name == "frame":
+                    arr = arr.astype(np.uint64)
+                elif name in DCLAB_SCALAR_FEATURES:
+                    arr = arr.astype(np.float64)
+                target = ev if name in DCLAB_SCALAR_FEATURES else h5.require_group(EXTRA_GROUP)
+                target.create_dataset(name, data=arr, **comp)
+            for name, stack in (("image", images), ("image_bg", image_bg), ("mask", masks)):
+                if stack is None:
+                    continue
+                shape = _write_image_stack(ev, name, stack, comp)
+                if name != "image_bg" and shape[0] != n:
+                    raise ValueError(f"'{name}' has {shape[0]} images for {n} events")
+                if (meta.get("imaging:roi size x"), meta.get("imaging:roi size y")) != \
+                        (shape[2], shape[1]):
+                    raise ValueError(
+                        f"'{name}' images are {shape[1]}×{shape[2]} px but the metadata says "
+                        f"roi size y × x = {meta.get('imaging:roi size y')}×"
+                        f"{meta.get('imaging:roi size x')}")
+            if contours is not None:
+                if isinstance(contours, tuple) and len(contours) == 2:
+                    pts, offs = contours
+                    contours = [pts[offs[i]:offs[i + 1]] for i in range(len(offs) - 1)]
+                if len(contours) != n:
+                    raise ValueError(f"{len(contours)} contours for {n} events")
+                cg = ev.create_group("contour")
+                for i, c in enumerate(contours):
+                    cg.create_dataset(str(i), data=np.asarray(c, dtype=np.uint16 if np.all(
+                        np.asarray(c) >= 0) and np.max(c, initial=0) < 65536 else np.int64), **comp)
+            if logs:
+                lg = h5.create_group("logs")
+                for name, lines in logs.items():
+                    data = np.array([line.encode("utf-8") for line in lines] or [b""], dtype="S")
+                    lg.create_dataset(name, data=data)
+            if tables:
+                tg = h5.create_group("tables")
+                for name, arr in tables.items():
+                    tg.create_dataset(name, data=arr)
+        tmp.replace(path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
