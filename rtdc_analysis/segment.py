@@ -1,0 +1,708 @@
+"""Camera frames → cell events: threshold, clean the masks, trace contours, measure.
+
+The default pipeline is dcnum's ``thresh`` segmenter, step by step:
+
+1. background correction (:mod:`rtdc_analysis.background`):
+   ``image_corr = image − image_bg − bg_off``;
+2. threshold: a pixel belongs to a cell where ``image_corr < threshold``
+   (−6 grey levels: cells are darker than the channel);
+3. drop objects touching the image border (cells cut by the ROI edge);
+4. fill holes (bright cell interiors);
+5. morphology: dcnum's "closing disk 2" is an *opening* of the mask (erosion,
+   then dilation, with a disk of radius 2 px) that removes noise pixels and
+   thin spurs; Shape-In closes with a 5 × 5 ellipse instead (preset
+   ``"shapein"``);
+6. objects with more than ``min_size_px`` (10) pixels are events; several
+   per frame are normal;
+7. the pixel-centre contour of each event (as dclab/dcnum) and its measures
+   from :func:`rtdc_analysis.contour.measure`.
+
+Speed comes from treating a whole chunk of frames as **one tall image**: the
+frames are stacked with a blank separator row, so each OpenCV call (flood
+fill, erosion, dilation, connected components, contour tracing) runs once per
+chunk, not once per frame or per cell, and gives exactly the per-frame result.
+
+Robustness: unreadable frames (reader flag), dark or saturated frames (flash
+failures), frames in which more than half of the pixels pass the threshold
+(corrupt content, illumination jumps), repeated frames and empty frames never
+stop a run; each kind is counted in :attr:`SegmentResult.report` and skipped.
+Debris below ``min_area_um`` (2 µm²) is dropped and counted. Cells cut by the
+border are removed and the frames where that happened are counted.
+
+Units: grey levels for thresholds, px for kernel sizes and pixel counts, µm
+and µm² for the measures, seconds for ``time``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time as _time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+__all__ = [
+    "SegmentParams",
+    "PRESETS",
+    "SegmentResult",
+    "segment_frames",
+    "segment_stack",
+    "disk_kernel",
+    "ellipse_kernel",
+]
+
+
+@dataclass(frozen=True)
+class SegmentParams:
+    """Parameters of the threshold segmentation (recorded in the output metadata).
+
+    threshold
+        Grey levels: pixels with ``image − background − bg_off < threshold``
+        are cell pixels (dcnum and Shape-In: −6).
+    clear_border
+        Drop objects touching the image border (cut cells).
+    fill_holes
+        Fill background regions enclosed by a cell.
+    morphology, kernel_radius_px, kernel_shape
+        ``"open"`` (erode, then dilate: dcnum's ``closing_disk``), ``"close"``
+        (dilate, then erode: Shape-In) or ``"none"``; structuring element of
+        radius ``kernel_radius_px`` [px], ``"disk"`` (skimage's disk, dcnum)
+        or ``"ellipse"`` (OpenCV's ellipse, Shape-In).
+    min_size_px
+        Objects need more than this many pixels (dcnum: 10).
+    min_area_um
+        Events with ``area_um`` [µm²] below this are debris: dropped and
+        counted (2 µm²; 0 keeps everything, as dcnum).
+    max_foreground_fraction
+        A frame in which more than this fraction of pixels passes the
+        threshold is not a cell image (corrupt data, illumination jump): it
+        is skipped and counted.
+    dark_fraction, saturated_fraction
+        Flash failures: a frame whose mean is below ``dark_fraction`` × the
+        background mean is dark; one with more than ``saturated_fraction`` of
+        its pixels at 255 is saturated. Both are skipped and counted.
+    skip_duplicates
+        Skip a frame that repeats the previous one (same camera frame number
+        and identical pixels: .rtdc files store one image per event, so two
+        cells in one frame give two identical images).
+    """
+
+    threshold: float = -6.0
+    clear_border: bool = True
+    fill_holes: bool = True
+    morphology: str = "open"
+    kernel_radius_px: int = 2
+    kernel_shape: str = "disk"
+    min_size_px: int = 10
+    min_area_um: float = 2.0
+    max_foreground_fraction: float = 0.5
+    dark_fraction: float = 0.3
+    saturated_fraction: float = 0.2
+    skip_duplicates: bool = True
+
+    def __post_init__(self):
+        if not np.isfinite(self.threshold) or self.threshold >= 0:
+            raise ValueError(f"threshold must be negative (cells are darker than the "
+                             f"background), got {self.threshold}")
+        if self.morphology not in ("open", "close", "none"):
+            raise ValueError(f"morphology must be 'open', 'close' or 'none', got "
+                             f"{self.morphology!r}")
+        if self.kernel_shape not in ("disk", "ellipse"):
+            raise ValueError(f"kernel_shape must be 'disk' or 'ellipse', got {self.kernel_shape!r}")
+        if self.kernel_radius_px < 0 or self.min_size_px < 0 or self.min_area_um < 0:
+            raise ValueError("kernel_radius_px, min_size_px and min_area_um must be >= 0")
+        if not 0 < self.max_foreground_fraction <= 1:
+            raise ValueError("max_foreground_fraction must lie in (0, 1]")
+
+    def describe(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> "SegmentParams":
+        return dataclasses.replace(self, **changes)
+
+
+#: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate,
+#: ``"dcnum"`` = exactly dcnum (no debris gate), ``"shapein"`` = Shape-In's online
+#: segmentation (closing with a 5 × 5 ellipse)
+PRESETS = {
+    "default": SegmentParams(),
+    "dcnum": SegmentParams(min_area_um=0.0),
+    "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0),
+}
+
+
+def disk_kernel(radius_px: int) -> np.ndarray:
+    """Structuring element of the pixels with x² + y² ≤ r² (skimage's ``disk``)."""
+    r = int(radius_px)
+    y, x = np.mgrid[-r:r + 1, -r:r + 1]
+    return (x * x + y * y <= r * r).astype(np.uint8)
+
+
+def ellipse_kernel(radius_px: int) -> np.ndarray:
+    """OpenCV's elliptic structuring element of size (2r + 1) × (2r + 1)."""
+    import cv2
+
+    size = 2 * int(radius_px) + 1
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
+
+
+# ----------------------------------------------------------------------------
+# one chunk of frames
+# ----------------------------------------------------------------------------
+COUNTERS = (
+    "frames", "frames_unreadable", "frames_dark", "frames_saturated",
+    "frames_too_much_foreground", "frames_duplicate", "frames_segmented", "frames_empty",
+    "frames_with_border_cut", "objects_too_small", "debris_dropped", "contour_errors",
+    "suspect_merged", "events",
+)
+
+
+@dataclass
+class ChunkResult:
+    """Events of one chunk, before concatenation."""
+
+    events: pd.DataFrame
+    points: np.ndarray  # (M, 2) int32 contour points, frame coordinates (x=col, y=row)
+    offsets: np.ndarray  # (n + 1,) int64
+    masks: np.ndarray | None
+    counts: dict
+    frame_flags: dict  # reason -> frame indices (absolute)
+
+
+class _TallImage:
+    """A chunk of frames stacked into one image with separator rows and side columns.
+
+    Layout: ``sep`` blank rows, frame 0, ``sep`` rows, frame 1, …, ``sep`` rows;
+    one blank column on each side. The separators and side columns (the
+    "ladder") form one connected frame around every image, so one flood fill
+    from the corner reaches every frame border at once.
+    """
+
+    def __init__(self, n: int, h: int, w: int, sep: int):
+        self.n, self.h, self.w, self.sep = n, h, w, sep
+        self.stride = h + sep
+        self.buf = np.zeros((n * self.stride + sep, w + 2), np.uint8)
+        self.frames = self.buf[sep:].reshape(n, self.stride, w + 2)[:, :h, 1:w + 1]
+        self._ladder = np.ones(self.buf.shape, bool)
+        self._ladder[sep:].reshape(n, self.stride, w + 2)[:, :h, 1:w + 1] = False
+        # the ladder as row/column slices keeps resets cheap
+        self._sep_rows = self.buf[sep:].reshape(n, self.stride, w + 2)[:, h:, :]
+
+    def set_ladder(self, value: int) -> None:
+        self.buf[:self.sep, :] = value
+        self._sep_rows[...] = value
+        self.buf[:, 0] = value
+        self.buf[:, -1] = value
+
+    def frame_and_row(self, y: np.ndarray):
+        yy = y - self.sep
+        return yy // self.stride, yy % self.stride
+
+
+def _threshold(frames: np.ndarray, bgc, threshold: float, out: np.ndarray) -> None:
+    """``out = frames − bg − bg_off < threshold`` without a float image.
+
+    For integer grey values, a − off < t ⇔ a < ⌈t + off⌉, so each frame is
+    compared with its background plus one integer per frame.
+    """
+    shift = np.ceil(threshold + bgc.bg_off).astype(np.int16)
+    images16 = bgc.images.astype(np.int16)
+    n = len(frames)
+    which = bgc.which
+    if len(images16) == n and np.array_equal(which, np.arange(n)):
+        np.less(frames.astype(np.int16) - shift[:, None, None], images16, out=out)
+        return
+    # few background images (sparse median): runs of frames share one image
+    change = np.flatnonzero(np.diff(which)) + 1
+    bounds = np.concatenate([[0], change, [n]])
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        np.less(frames[lo:hi].astype(np.int16) - shift[lo:hi, None, None],
+                images16[which[lo]][None], out=out[lo:hi])
+
+
+def _frame_checks(frames, bgc, params: SegmentParams):
+    """Dark and saturated frames (flash failures), from a 4× subsampled view."""
+    sub = frames[:, ::4, ::4]
+    mean = sub.mean(axis=(1, 2), dtype=np.float64)
+    bg_mean = bgc.images[:, ::4, ::4].mean(axis=(1, 2), dtype=np.float64)[bgc.which]
+    dark = mean < params.dark_fraction * bg_mean
+    saturated = (sub == 255).mean(axis=(1, 2)) > params.saturated_fraction
+    return dark, saturated & ~dark
+
+
+def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um: float, *,
+                   bad: np.ndarray | None = None, duplicate: np.ndarray | None = None,
+                   start: int = 0, keep_masks: bool = False, columns: str = "all",
+                   brightness: bool = False) -> ChunkResult:
+    """Segment one chunk of frames (n, H, W) uint8 with its :class:`BackgroundChunk`.
+
+    ``bad`` and ``duplicate`` flag frames to skip (from the reader and the
+    frame numbers); ``start`` is the index of the first frame in the stack.
+    Returns the events (one row per cell: ``frame_index`` in the stack, the
+    object index within its frame, pixel count, ``bg_off`` and the contour
+    measures), their packed contours, optional masks and the counters.
+    """
+    import cv2
+
+    from rtdc_analysis import contour as contour_mod
+
+    frames = np.asarray(frames)
+    n, h, w = frames.shape
+    counts = dict.fromkeys(COUNTERS, 0)
+    counts["frames"] = n
+    flags = {}
+    skip = np.zeros(n, bool)
+    if bad is not None:
+        skip |= bad
+        counts["frames_unreadable"] = int(bad.sum())
+        flags["unreadable"] = start + np.flatnonzero(bad)
+    if duplicate is not None:
+        dup = duplicate & ~skip
+        skip |= dup
+        counts["frames_duplicate"] = int(dup.sum())
+    dark, saturated = _frame_checks(frames, bgc, params)
+    dark &= ~skip
+    saturated &= ~skip
+    skip |= dark | saturated
+    counts["frames_dark"] = int(dark.sum())
+    counts["frames_saturated"] = int(saturated.sum())
+    flags["dark"] = start + np.flatnonzero(dark)
+    flags["saturated"] = start + np.flatnonzero(saturated)
+
+    radius = int(params.kernel_radius_px) if params.morphology != "none" else 0
+    tall = _TallImage(n, h, w, sep=max(1, radius))
+    mask = tall.frames
+    _threshold(frames, bgc, params.threshold, mask.view(bool))
+    fg_fraction = np.count_nonzero(mask.reshape(n, -1), axis=1) / float(h * w)
+    too_much = (fg_fraction > params.max_foreground_fraction) & ~skip
+    counts["frames_too_much_foreground"] = int(too_much.sum())
+    flags["too_much_foreground"] = start + np.flatnonzero(too_much)
+    skip |= too_much
+    mask[skip] = 0
+    buf = tall.buf
+
+    if params.clear_border:
+        before = np.count_nonzero(mask.reshape(n, -1), axis=1)
+        tall.set_ladder(1)
+        # the ladder touches every frame border: one 8-connected fill removes cut objects
+        cv2.floodFill(buf, None, (0, 0), 0, 0, 0, 8)
+        removed = before - np.count_nonzero(mask.reshape(n, -1), axis=1)
+        counts["frames_with_border_cut"] = int((removed > params.min_size_px).sum())
+    tall.set_ladder(0)
+    if params.fill_holes:
+        _fill_holes(tall)
+    if radius:
+        kernel = (disk_kernel(radius) if params.kernel_shape == "disk" else ellipse_kernel(radius))
+        # per-frame OpenCV semantics: outside the frame counts as set for erosion,
+        # unset for dilation
+        if params.morphology == "open":
+            tall.set_ladder(1)
+            eroded = cv2.erode(buf, kernel)
+            buf[...] = eroded
+            tall.set_ladder(0)
+            buf[...] = cv2.dilate(buf, kernel)
+        else:
+            tall.set_ladder(0)
+            dilated = cv2.dilate(buf, kernel)
+            buf[...] = dilated
+            tall.set_ladder(1)
+            buf[...] = cv2.erode(buf, kernel)
+        tall.set_ladder(0)
+        if params.morphology == "close" and params.fill_holes:
+            _fill_holes(tall)
+    np.minimum(buf, 1, out=buf)
+
+    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(buf, connectivity=8,
+                                                               ltype=cv2.CV_32S)
+    pixels = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
+    big = pixels > params.min_size_px
+    big[0] = False
+    counts["objects_too_small"] = int(n_lab - 1 - big.sum())
+    conts, _ = cv2.findContours(buf, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if conts:
+        lens = np.fromiter((len(c) for c in conts), np.int64, len(conts))
+        pts = np.concatenate(conts).reshape(-1, 2)
+        c_off = np.concatenate([[0], np.cumsum(lens)])
+        first = pts[c_off[:-1]]
+        lab_of = labels[first[:, 1], first[:, 0]]
+        keep = big[lab_of]
+        order = np.flatnonzero(keep)[np.argsort(lab_of[keep], kind="stable")]
+    else:
+        lens = np.zeros(0, np.int64)
+        pts = np.zeros((0, 2), np.int32)
+        c_off = np.zeros(1, np.int64)
+        lab_of = np.zeros(0, np.int64)
+        order = np.zeros(0, np.int64)
+
+    sel_len = lens[order]
+    offsets = np.concatenate([[0], np.cumsum(sel_len)]).astype(np.int64)
+    if len(order):
+        idx = np.concatenate([np.arange(c_off[c], c_off[c + 1]) for c in order])
+    else:
+        idx = np.zeros(0, np.int64)
+    points = pts[idx].astype(np.int32)
+    ev_lab = lab_of[order]
+    top = stats[ev_lab, cv2.CC_STAT_TOP] if len(order) else np.zeros(0, np.int64)
+    ev_frame, _ = tall.frame_and_row(top.astype(np.int64))
+    owner = np.repeat(ev_frame, sel_len)
+    points[:, 0] -= 1
+    points[:, 1] -= (tall.sep + owner * tall.stride).astype(np.int32)
+
+    df = contour_mod.measure((points, offsets), pixel_size_um, columns=columns)
+    df.insert(0, "frame_index", (start + ev_frame).astype(np.int64))
+    obj = np.zeros(len(ev_frame), np.int64)
+    if len(ev_frame):
+        # index of each object within its frame, in raster order (as dcnum)
+        new_frame = np.r_[True, ev_frame[1:] != ev_frame[:-1]]
+        group_start = np.maximum.accumulate(np.where(new_frame, np.arange(len(ev_frame)), 0))
+        obj = np.arange(len(ev_frame)) - group_start
+    df.insert(1, "object_index", obj)
+    df["mask_pixels"] = pixels[ev_lab]
+    df["bg_off"] = bgc.bg_off[ev_frame] if len(ev_frame) else np.zeros(0)
+
+    masks = None
+    if keep_masks or brightness:
+        lab_frames = labels[tall.sep:].reshape(n, tall.stride, w + 2)[:, :h, 1:w + 1]
+        if brightness:
+            _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab)
+        if keep_masks:
+            masks = lab_frames[ev_frame] == ev_lab[:, None, None]
+
+    valid = df["error"].to_numpy() == ""
+    counts["contour_errors"] = int((~valid).sum())
+    debris = valid & (df["area_um"].to_numpy() < params.min_area_um) if "area_um" in df else \
+        valid & (df["area_um_raw"].to_numpy() < params.min_area_um)
+    counts["debris_dropped"] = int(debris.sum())
+    keep_ev = ~debris
+    if "area_ratio" in df:
+        counts["suspect_merged"] = int((df["area_ratio"].to_numpy()[keep_ev] > 1.1).sum())
+    if not keep_ev.all():
+        df, points, offsets, masks = _select(df, points, offsets, masks, keep_ev)
+    counts["events"] = len(df)
+    segmented = ~skip
+    with_events = np.zeros(n, bool)
+    with_events[df["frame_index"].to_numpy() - start] = True
+    counts["frames_segmented"] = int(segmented.sum())
+    counts["frames_empty"] = int((segmented & ~with_events).sum())
+    return ChunkResult(df, points, offsets, masks, counts, flags)
+
+
+def _fill_holes(tall: _TallImage) -> None:
+    """Fill enclosed background: flood the outside from the ladder, invert."""
+    import cv2
+
+    buf = tall.buf
+    tall.set_ladder(0)
+    cv2.floodFill(buf, None, (0, 0), 2, 0, 0, 4)
+    # 2 = reachable background; everything else is a cell or a hole in one
+    np.not_equal(buf, 2, out=buf.view(bool))
+
+
+def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
+    """Mean and SD of the raw and background-corrected grey values inside each mask."""
+    from scipy import ndimage
+
+    if len(ev_lab) == 0:
+        for k in ("bright_avg", "bright_sd", "bright_bc_avg", "bright_bc_sd"):
+            df[k] = np.zeros(0)
+        return
+    lab = lab_frames
+    img = frames.astype(np.float64)
+    corr = img - bgc.images[bgc.which].astype(np.float64) - bgc.bg_off[:, None, None]
+    df["bright_avg"] = ndimage.mean(img, lab, ev_lab)
+    df["bright_sd"] = ndimage.standard_deviation(img, lab, ev_lab)
+    df["bright_bc_avg"] = ndimage.mean(corr, lab, ev_lab)
+    df["bright_bc_sd"] = ndimage.standard_deviation(corr, lab, ev_lab)
+
+
+def _select(df, points, offsets, masks, keep):
+    lens = np.diff(offsets)
+    point_keep = np.repeat(keep, lens)
+    new_off = np.concatenate([[0], np.cumsum(lens[keep])]).astype(np.int64)
+    return (df[keep].reset_index(drop=True), points[point_keep], new_off,
+            None if masks is None else masks[keep])
+
+
+# ----------------------------------------------------------------------------
+# whole stacks
+# ----------------------------------------------------------------------------
+@dataclass
+class SegmentResult:
+    """Events of a whole stack and what happened on the way.
+
+    ``events``: one row per cell — ``frame`` (camera frame number),
+    ``frame_index`` (position in the stack), ``time`` [s], ``object_index``,
+    ``pos_x``, ``pos_y`` [µm], every contour measure (``area_um``,
+    ``deform``, ``inert_ratio_raw``, ``deform_even``, ``deform_odd`` …),
+    ``mask_pixels`` [px] and ``bg_off`` [grey levels]. ``contours``: packed
+    pixel-centre contours ``(points (M, 2) int32 (x=col, y=row), offsets)``,
+    event i = ``points[offsets[i]:offsets[i+1]]``. ``masks``: (n, H, W) bool
+    when requested. ``report``: counters (frames skipped by reason, debris,
+    cut cells, events). ``meta``: ``section:key`` metadata for an .rtdc
+    file, with the segmentation parameters under ``user:``.
+    """
+
+    events: pd.DataFrame
+    contours: tuple
+    masks: np.ndarray | None
+    report: dict
+    meta: dict
+    params: SegmentParams
+    background: dict
+    source: dict
+    frame_flags: dict = field(default_factory=dict)
+    image_shape: tuple = (0, 0)
+
+    def contour(self, i: int) -> np.ndarray:
+        points, offsets = self.contours
+        return points[offsets[i]:offsets[i + 1]]
+
+    def summary(self) -> str:
+        """The report as short text lines for a log or the terminal."""
+        r = self.report
+        lines = [
+            f"{r['frames']} frames, {r['events']} events "
+            f"({r['frames_segmented']} frames segmented, {r['frames_empty']} without a cell)",
+        ]
+        skipped = {k: r[k] for k in ("frames_unreadable", "frames_dark", "frames_saturated",
+                                      "frames_too_much_foreground", "frames_duplicate") if r[k]}
+        if skipped:
+            lines.append("skipped frames: " + ", ".join(f"{k[7:].replace('_', ' ')} {v}"
+                                                        for k, v in skipped.items()))
+        lines.append(f"dropped: {r['debris_dropped']} debris (< {self.params.min_area_um} µm²), "
+                     f"{r['objects_too_small']} objects <= {self.params.min_size_px} px, "
+                     f"cells cut by the border in {r['frames_with_border_cut']} frames")
+        if r["suspect_merged"]:
+            lines.append(f"{r['suspect_merged']} events look like touching cells "
+                         f"(convex-hull/raw area > 1.1)")
+        if r["contour_errors"]:
+            lines.append(f"{r['contour_errors']} contours could not be measured (NaN, reason in "
+                         f"'error')")
+        if "frames_per_s" in r:
+            lines.append(f"{r['frames_per_s']:.0f} frames/s ({r['seconds']:.2f} s)")
+        return "\n".join(lines)
+
+    def to_rtdc(self, path, *, with_masks: bool = True, with_contours: bool = True,
+                images=None, image_bg=None):
+        """Write the events as an .rtdc file with the lead's writer (:mod:`rtdc_analysis.io`)."""
+        from rtdc_analysis.io import write_rtdc  # the .rtdc writer of the io package
+
+        contours = None
+        if with_contours:
+            points, offsets = self.contours
+            contours = [points[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
+        logs = {"rtdc-analysis-segment": json.dumps(
+            {"params": self.params.describe(), "background": self.background,
+             "source": self.source, "report": _jsonable(self.report)}, indent=2).splitlines()}
+        return write_rtdc(path, self.events, self.meta, images=images, image_bg=image_bg,
+                          masks=self.masks if with_masks else None, contours=contours, logs=logs)
+
+
+def _jsonable(d):
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in d.items()}
+
+
+def _duplicates(frame_number: np.ndarray, frames: np.ndarray, prev_frame, prev_number):
+    """Frames repeating the previous one: same camera frame number and identical pixels."""
+    n = len(frames)
+    dup = np.zeros(n, bool)
+    if n == 0:
+        return dup
+    same = np.zeros(n, bool)
+    same[1:] = frame_number[1:] == frame_number[:-1]
+    if prev_number is not None:
+        same[0] = frame_number[0] == prev_number
+    for i in np.flatnonzero(same):
+        other = frames[i - 1] if i > 0 else prev_frame
+        dup[i] = other is not None and np.array_equal(frames[i], other)
+    return dup
+
+
+def _segment_range(stack, background, params, px, start, stop, keep_masks, columns,
+                   brightness):
+    """Worker: read, correct and segment frames start:stop of a stack."""
+    stack = stack.clone()  # own file handle: threads never share one
+    frames, bad = stack.read(start, stop)
+    fn = stack.frame_number
+    prev_frame = prev_number = None
+    if params.skip_duplicates and start > 0:
+        prev_number = fn[start - 1]
+        if prev_number == fn[start]:
+            prev_frame = stack.read(start - 1, start)[0][0]
+    dup = _duplicates(fn[start:stop], frames, prev_frame, prev_number) \
+        if params.skip_duplicates else None
+    bgc = background.get(start, stop, frames)
+    res = segment_frames(frames, bgc, params, px, bad=bad, duplicate=dup, start=start,
+                         keep_masks=keep_masks, columns=columns, brightness=brightness)
+    res.frame_flags["unreadable_reasons"] = [f"{k}: {v}" for k, v in
+                                             sorted(stack.bad_reasons.items())]
+    stack.close()
+    return res
+
+
+def segment_stack(source, *, background="auto", params: SegmentParams | str | None = None,
+                  pixel_size_um: float | None = None, frame_rate_hz: float | None = None,
+                  chunk_size: int = 1000, workers: int = 1, scheduler: str | None = None,
+                  keep_masks: bool = False, columns: str = "all", brightness: bool = False,
+                  background_kwargs: dict | None = None, progress: bool = False,
+                  start: int = 0, stop: int | None = None) -> SegmentResult:
+    """Segment every frame of an image stack into cell events.
+
+    Parameters
+    ----------
+    source
+        A path (.rtdc with ``events/image``, multi-page .tif, .avi), a numpy
+        array (n, H, W), an :class:`~rtdc_analysis.io.stacks.ImageStack` or a
+        :class:`~rtdc_analysis.synth.SyntheticStack`.
+    background
+        ``"auto"`` (stored ``image_bg`` if present, else sparse median),
+        ``"sparsemed"``, ``"rollmed"``, ``"stored"`` or a
+        :class:`~rtdc_analysis.background.Background`;
+        ``background_kwargs`` go to it (``kernel_size``, ``split_time_s``…).
+    params
+        :class:`SegmentParams` or a preset name (``"default"``, ``"dcnum"``,
+        ``"shapein"``).
+    pixel_size_um, frame_rate_hz
+        [µm/px], [Hz]: override or supply what the file stores; the pixel
+        size is required.
+    chunk_size, workers, scheduler
+        Frames per chunk (memory ∝ chunk); ``workers`` > 1 runs chunks in
+        parallel on dask (threads by default — OpenCV and numpy release the
+        GIL); ``scheduler="processes"`` for local processes or a dask
+        scheduler address (``"tcp://host:8786"``) for a cluster, whose workers
+        must see the same file path.
+    keep_masks, columns, brightness
+        Keep one (H, W) mask per event; contour measure set
+        (``"all"``/``"dclab"``/``"seed"``); add ``bright_*`` features.
+    """
+    from rtdc_analysis.background import make_background
+    from rtdc_analysis.io.stacks import open_stack
+
+    t0 = _time.perf_counter()
+    if params is None:
+        params = PRESETS["default"]
+    elif isinstance(params, str):
+        if params not in PRESETS:
+            raise ValueError(f"unknown segmentation preset {params!r}; choose from "
+                             f"{sorted(PRESETS)}")
+        params = PRESETS[params]
+    stack = open_stack(source, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
+    px = stack.pixel_size_um
+    if not px:
+        raise ValueError("the pixel size is unknown: pass pixel_size_um (µm per pixel, e.g. 0.34)")
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm
+    bg = make_background(stack, background, progress=bar, **(background_kwargs or {}))
+    stop = stack.n_frames if stop is None else min(stop, stack.n_frames)
+    ranges = [(lo, min(lo + chunk_size, stop)) for lo in range(start, stop, chunk_size)]
+    args = (params, px)
+    kw = dict(keep_masks=keep_masks, columns=columns, brightness=brightness)
+
+    results = []
+    pbar = None
+    if progress:
+        pbar = bar(total=stop - start, desc="segment", unit="frame")
+    if workers <= 1 and scheduler is None:
+        for lo, hi in ranges:
+            results.append(_segment_range(stack, bg, *args, lo, hi, **kw))
+            if pbar is not None:
+                pbar.update(hi - lo)
+    else:
+        results = _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar)
+    if pbar is not None:
+        pbar.close()
+    stack.close()
+    return _combine(results, stack, bg, params, px, t0, keep_masks)
+
+
+def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
+    """Run the chunks on dask: threads (default), processes or a distributed cluster."""
+    import dask
+
+    tasks = [dask.delayed(_segment_range)(stack, bg, *args, lo, hi, **kw) for lo, hi in ranges]
+    if scheduler in (None, "threads", "processes", "sync", "synchronous"):
+        sched = "threads" if scheduler is None else scheduler
+        results = []
+        # compute in batches so that finished chunks can be reported and memory stays bounded
+        batch = max(1, 4 * max(1, workers))
+        for i in range(0, len(tasks), batch):
+            part = dask.compute(*tasks[i:i + batch], scheduler=sched, num_workers=workers)
+            results.extend(part)
+            if pbar is not None:
+                pbar.update(sum(hi - lo for lo, hi in ranges[i:i + batch]))
+        return results
+    from dask.distributed import Client, as_completed
+
+    client = Client(scheduler)
+    try:
+        futures = client.compute(tasks)
+        index = {f.key: i for i, f in enumerate(futures)}
+        results = [None] * len(futures)
+        for fut in as_completed(futures):
+            results[index[fut.key]] = fut.result()
+            if pbar is not None:
+                lo, hi = ranges[index[fut.key]]
+                pbar.update(hi - lo)
+        return results
+    finally:
+        client.close()
+
+
+def _combine(results, stack, bg, params, px, t0, keep_masks) -> SegmentResult:
+    counts = dict.fromkeys(COUNTERS, 0)
+    flags: dict[str, list] = {}
+    frames_list, pts, offs, masks = [], [], [0], []
+    base = 0
+    for r in results:
+        for k, v in r.counts.items():
+            counts[k] += v
+        for k, v in r.frame_flags.items():
+            flags.setdefault(k, []).extend(np.asarray(v).tolist())
+        frames_list.append(r.events)
+        pts.append(r.points)
+        offs.append(r.offsets[1:] + base)
+        base += len(r.points)
+        if keep_masks and r.masks is not None:
+            masks.append(r.masks)
+    events = pd.concat(frames_list, ignore_index=True) if frames_list else pd.DataFrame()
+    fi = events["frame_index"].to_numpy() if len(events) else np.zeros(0, np.int64)
+    events.insert(0, "frame", np.asarray(stack.frame_number)[fi].astype(np.int64))
+    events.insert(2, "time", np.asarray(stack.time_s, float)[fi])
+    points = np.concatenate(pts) if pts else np.zeros((0, 2), np.int32)
+    offsets = np.concatenate([np.asarray(o, np.int64).ravel() for o in offs])
+    mask_arr = None
+    if keep_masks:
+        h, w = stack.frame_shape
+        mask_arr = np.concatenate(masks) if masks else np.zeros((0, h, w), bool)
+    seconds = _time.perf_counter() - t0
+    counts["seconds"] = seconds
+    counts["frames_per_s"] = counts["frames"] / seconds if seconds > 0 else float("nan")
+    src = stack.describe()
+    meta = _metadata(stack, params, bg, px, counts)
+    return SegmentResult(events=events, contours=(points, offsets), masks=mask_arr,
+                         report=counts, meta=meta, params=params, background=bg.describe(),
+                         source=src, frame_flags=flags, image_shape=tuple(stack.frame_shape))
+
+
+def _metadata(stack, params, bg, px, counts) -> dict:
+    """``section:key`` metadata for the output file; our parameters under ``user:``."""
+    meta = {k: v for k, v in stack.meta.items()
+            if k.split(":")[0] in ("experiment", "imaging", "setup", "fluorescence")}
+    h, w = stack.frame_shape
+    meta["imaging:pixel size"] = float(px)
+    if stack.frame_rate_hz:
+        meta["imaging:frame rate"] = float(stack.frame_rate_hz)
+    meta["imaging:roi size x"] = int(w)
+    meta["imaging:roi size y"] = int(h)
+    meta["experiment:event count"] = int(counts["events"])
+    p = params.describe()
+    for k, v in p.items():
+        meta[f"user:segment {k}"] = v if not isinstance(v, bool) else str(v)
+    for k, v in bg.describe().items():
+        meta[f"user:background {k}"] = v if not isinstance(v, bool) else str(v)
+    meta["user:segment source"] = str(stack.path) if stack.path else "array"
+    return meta
