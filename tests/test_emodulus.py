@@ -1,0 +1,177 @@
+"""Young's modulus look-up against dclab (run on the same inputs) and a real file."""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from rtdc_analysis import emodulus
+from rtdc_analysis.io.lut import read_lut
+from tests.conftest import real_file
+
+dclab_em = pytest.importorskip("dclab.features.emodulus")
+
+SHIPPED = ["LE-2D-FEM-19", "HE-2D-FEM-22", "HE-3D-FEM-22"]
+
+
+def _events(n=4000, seed=0):
+    """Random (area, deform) covering each table and beyond (outside points included)."""
+    rng = np.random.default_rng(seed)
+    return rng.uniform(15, 650, n), rng.uniform(-0.002, 0.16, n)
+
+
+def _dclab(area, deform, lut, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return dclab_em.get_emodulus(deform=deform, area_um=area, lut_data=lut, **kw) * 1e3
+
+
+def _assert_same(ours, ref, rtol=1e-6):
+    np.testing.assert_array_equal(np.isnan(ours), np.isnan(ref))
+    ok = ~np.isnan(ref)
+    assert ok.sum() > 100  # the comparison covers many points inside the table
+    np.testing.assert_allclose(ours[ok], ref[ok], rtol=rtol, atol=0)
+
+
+@pytest.mark.parametrize("lut", SHIPPED)
+def test_unscaled_no_pixel_correction_equals_dclab(lut):
+    area, deform = _events()
+    eta = read_lut(lut).fluid_viscosity_mpa_s
+    ref = _dclab(area, deform, lut, medium=eta, channel_width=20.0, flow_rate=0.04, px_um=0,
+                 temperature=None, visc_model=None)
+    with pytest.warns(emodulus.LUTRangeWarning):
+        ours = emodulus.get_emodulus(area, deform, lut=lut)
+    _assert_same(ours, ref)
+
+
+CONDITIONS = [
+    # width, flow, pixel size, medium, temperature, model
+    (20.0, 0.04, 0.34, "CellCarrier", 23.0, "buyukurganci-2022"),
+    (30.0, 0.16, 0.339, "CellCarrierB", 25.1, "herold-2017"),
+    (40.0, 0.32, 0.2645, "0.83% MC-PBS", 30.0, "buyukurganci-2022"),
+    (15.0, 0.02, 0.68, "water", 21.0, "buyukurganci-2022"),
+    (30.0, 0.12, 0.34, "CellCarrier", "per-event", "herold-2017"),
+]
+
+
+@pytest.mark.parametrize("lut", SHIPPED)
+@pytest.mark.parametrize("cond", CONDITIONS, ids=lambda c: f"W{c[0]:g}-{c[3]}-{c[5]}")
+def test_scaled_with_pixel_correction_equals_dclab(lut, cond):
+    width, flow, px, medium, temp, model = cond
+    area, deform = _events(seed=int(width))
+    if temp == "per-event":
+        temp = np.random.default_rng(5).uniform(22.0, 26.0, area.size)
+    ref = _dclab(area, deform, lut, medium=medium, channel_width=width, flow_rate=flow,
+                 px_um=px, temperature=temp, visc_model=model)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", emodulus.LUTRangeWarning)
+        ours = emodulus.get_emodulus(area, deform, lut=lut, channel_width_um=width,
+                                     flow_rate_ul_s=flow, medium=medium, temperature_c=temp,
+                                     pixel_size_um=px, viscosity_model=model)
+    _assert_same(ours, ref)
+
+
+@pytest.mark.parametrize("lut", SHIPPED)
+def test_given_viscosity_equals_dclab(lut):
+    area, deform = _events(seed=11)
+    ref = _dclab(area, deform, lut, medium=4.2, channel_width=25.0, flow_rate=0.08, px_um=0.34,
+                 temperature=None, visc_model=None)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", emodulus.LUTRangeWarning)
+        ours = emodulus.get_emodulus(area, deform, lut=lut, channel_width_um=25.0,
+                                     flow_rate_ul_s=0.08, viscosity_mpa_s=4.2,
+                                     pixel_size_um=0.34)
+    _assert_same(ours, ref)
+
+
+def test_reproduces_stored_emodulus_of_real_file():
+    import h5py
+    import hdf5plugin  # noqa: F401  (Zstd filter)
+
+    with h5py.File(real_file("wide_channel_issue_212.rtdc"), "r") as h5:
+        ev = {k: h5["events"][k][:] for k in ("area_um", "deform", "temp", "emodulus")}
+        attrs = dict(h5.attrs)
+    ours = emodulus.get_emodulus(
+        ev["area_um"], ev["deform"], lut="LE-2D-FEM-19",
+        channel_width_um=attrs["setup:channel width"], flow_rate_ul_s=attrs["setup:flow rate"],
+        medium=attrs["setup:medium"], temperature_c=ev["temp"],
+        pixel_size_um=attrs["imaging:pixel size"], viscosity_model="herold-2017")
+    # The file stores kPa. dclab evaluated the viscosity with the float32 'temp'
+    # array in float32 arithmetic; we compute in float64, hence ~1e-7, not 0.
+    np.testing.assert_allclose(ours / 1e3, ev["emodulus"], rtol=1e-6, atol=0)
+
+
+def test_result_is_pa_not_kpa():
+    lut = read_lut("HE-2D-FEM-22")
+    # a table node is reproduced exactly (interpolation at a vertex)
+    i = len(lut) // 2
+    value = emodulus.get_emodulus(lut.area_um[i:i + 1], lut.deform[i:i + 1], lut=lut)
+    assert value[0] == pytest.approx(lut.emodulus_kpa[i] * 1e3, rel=1e-9)
+
+
+def test_outside_points_are_nan_with_count_and_warning():
+    area = np.array([100.0, 100.0, 5000.0, np.nan, 80.0])
+    deform = np.array([0.02, 0.5, 0.02, 0.02, np.nan])
+    with pytest.warns(emodulus.LUTRangeWarning, match=r"2 of 3 events"):
+        e = emodulus.get_emodulus(area, deform)
+    assert np.isfinite(e[0]) and np.isnan(e[1:]).all()
+    np.testing.assert_array_equal(emodulus.outside_lut(area, deform),
+                                  [False, True, True, False, False])
+
+
+def test_extrapolation_only_when_asked_and_like_dclab():
+    area20 = np.array([60.0, 300.0, 320.0])  # µm² in the table's 20 µm channel
+    deform = np.array([0.02, 0.12, 0.14])
+    with pytest.warns(emodulus.LUTRangeWarning):
+        plain = emodulus.get_emodulus(area20, deform, lut="LE-2D-FEM-19", viscosity_mpa_s=15.0)
+    assert np.isfinite(plain[0]) and np.isnan(plain[1:]).all()
+    for visc, width in [(15.0, 20.0), (5.0, 30.0)]:
+        area = area20 * (width / 20.0) ** 2  # the same points after scaling
+        with pytest.warns(emodulus.ExtrapolationWarning):
+            ours = emodulus.get_emodulus(area, deform, lut="LE-2D-FEM-19",
+                                         channel_width_um=width, viscosity_mpa_s=visc,
+                                         extrapolate=True)
+        ref = _dclab(area, deform, "LE-2D-FEM-19", medium=visc, channel_width=width,
+                     flow_rate=0.04, px_um=0, temperature=None, visc_model=None,
+                     extrapolate=True)
+        assert np.isfinite(ours).all()
+        np.testing.assert_allclose(ours, ref, rtol=1e-9)
+
+
+def test_inputs_are_checked():
+    with pytest.raises(ValueError, match="needs the medium viscosity"):
+        emodulus.get_emodulus([100.0], [0.02], channel_width_um=30.0)
+    with pytest.raises(ValueError, match="either viscosity_mpa_s or medium"):
+        emodulus.get_emodulus([100.0], [0.02], viscosity_mpa_s=6.0, medium="CellCarrier")
+    with pytest.raises(ValueError, match="temperature"):
+        emodulus.get_emodulus([100.0], [0.02], medium="CellCarrier")
+    with pytest.raises(ValueError, match="same shape"):
+        emodulus.get_emodulus([100.0, 90.0], [0.02])
+    with pytest.raises(ValueError, match="per-event"):
+        emodulus.get_emodulus([100.0, 90.0], [0.02, 0.03], medium="CellCarrier",
+                              temperature_c=[23.0, 23.0, 23.0])
+
+
+def test_pixelation_delta_equals_dclab():
+    from dclab.features.emodulus.pxcorr import corr_deform_with_area_um
+
+    area = np.linspace(1, 1500, 300)
+    for px in (0.34, 0.2645, 0.68):
+        np.testing.assert_allclose(emodulus.pixelation_delta_deform(area, px),
+                                   corr_deform_with_area_um(area, px_um=px), rtol=1e-14)
+
+
+def test_table_object_path_and_identifier_agree(tmp_path):
+    from rtdc_analysis.io.lut import dclab_lut_path
+
+    area, deform = _events(n=500, seed=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", emodulus.LUTRangeWarning)
+        by_id = emodulus.get_emodulus(area, deform, lut="HE-3D-FEM-22")
+        by_path = emodulus.get_emodulus(area, deform, lut=dclab_lut_path("HE-3D-FEM-22"))
+        by_obj = emodulus.get_emodulus(area, deform, lut=read_lut("HE-3D-FEM-22"))
+        by_tuple = emodulus.get_emodulus(area, deform, lut=dclab_em.load_lut("HE-3D-FEM-22"))
+        again = emodulus.get_emodulus(area, deform, lut="HE-3D-FEM-22")
+    for other in (by_path, by_obj, by_tuple, again):
+        np.testing.assert_array_equal(other, by_id)
