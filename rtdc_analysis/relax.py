@@ -64,6 +64,7 @@ __all__ = [
     "fit_correction",
     "fit_relaxation_curve",
     "fit_tracks",
+    "analyse_tracks",
 ]
 
 #: strain measure name -> (columns it needs, description)
@@ -850,3 +851,112 @@ def fit_tracks(events, *, measure: str = "inert_ratio_sq", inlet_x_um: float = 0
             table.at[i, "identified"] = False
     table["measure"] = _MEASURE_ALIASES.get(measure, measure)
     return table.set_index("track_id")
+
+
+def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq",
+                   window_x_um: tuple = (50.0, 300.0), stationary_x_um: tuple = (250.0, 300.0),
+                   method: str = "lmfit", confidence: float = 0.95, lut="HE-2D-FEM-22",
+                   channel_width_um: float = 20.0, flow_rate_ul_s: float = 0.04,
+                   viscosity_mpa_s=None, medium=None, temperature_c=None,
+                   viscosity_model: str = "buyukurganci-2022", pixel_size_um=None,
+                   correction: ViscosityCorrection = PAPER_CORRECTION,
+                   progress: bool = False):
+    """Mechanics of every track: τ_a, E_a, η_a = E_a·τ_a and η_corr (seed §3.4, §3.5).
+
+    ``events``: one row per sighting with ``track_id``, ``time`` [s], ``pos_x``
+    [µm], the strain column(s) of ``measure``, ``area_um`` and ``deform`` (for
+    E_a), and optionally ``volume`` [µm³] (for the radius) and ``temp`` [°C].
+    The relaxation is fitted in ``window_x_um`` after the inlet
+    (:func:`fit_tracks`); E_a is the mean of the per-frame moduli from the LUT
+    (:func:`rtdc_analysis.emodulus.get_emodulus`, keywords as there) over the
+    frames in ``stationary_x_um``, with its standard error of the mean. The
+    radius for the correction is the volume-equivalent radius (median over the
+    track), or √(A/π) of the stationary frames without a volume column.
+    ``temperature_c`` may be a scalar or one value per event row.
+
+    Returns a DataFrame, one row per track: the fit fields, ``emodulus_pa``,
+    ``emodulus_stderr_pa``, ``n_stationary``, ``radius_um``, ``eta_a_pa_s``,
+    ``eta_a_stderr_pa_s``, ``eta_corr_pa_s`` and ``flags`` (reasons to distrust
+    the row, separated by "; "; empty when all is well).
+    """
+    import pandas as pd
+
+    from rtdc_analysis import emodulus as _emodulus
+
+    frame = pd.DataFrame(events).reset_index(drop=True)
+    for col in ("area_um", "deform"):
+        if col not in frame.columns:
+            raise ValueError(f"the events table lacks {col!r}, needed for the Young's modulus")
+    fits = fit_tracks(frame, measure=measure, inlet_x_um=inlet_x_um, window_x_um=window_x_um,
+                      method=method, confidence=confidence, progress=progress)
+
+    x_rel = frame["pos_x"].to_numpy(dtype=float) - inlet_x_um
+    stationary = (x_rel >= stationary_x_um[0]) & (x_rel <= stationary_x_um[1])
+    temps = temperature_c
+    if temps is not None and np.ndim(temps):
+        temps = np.asarray(temps, dtype=float)
+        if temps.shape != (len(frame),):
+            raise ValueError(f"temperature_c has {temps.shape} values for {len(frame)} events")
+        temps = temps[stationary]
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always", _emodulus.LUTRangeWarning)
+        emod = _emodulus.get_emodulus(
+            frame["area_um"].to_numpy(dtype=float)[stationary],
+            frame["deform"].to_numpy(dtype=float)[stationary], lut=lut,
+            channel_width_um=channel_width_um, flow_rate_ul_s=flow_rate_ul_s,
+            viscosity_mpa_s=viscosity_mpa_s, medium=medium, temperature_c=temps,
+            pixel_size_um=pixel_size_um, viscosity_model=viscosity_model)
+    stat = pd.DataFrame({"track_id": frame["track_id"].to_numpy()[stationary], "e": emod,
+                         "area": frame["area_um"].to_numpy(dtype=float)[stationary]})
+    grouped = stat.groupby("track_id")
+    e_mean = grouped["e"].mean()
+    e_count = grouped["e"].count()
+    e_sem = grouped["e"].std(ddof=1) / np.sqrt(e_count)
+    n_stat = grouped.size()
+    if "volume" in frame.columns:
+        radius = frame.groupby("track_id")["volume"].median().pipe(
+            lambda v: np.cbrt(3.0 * v / (4.0 * np.pi)))
+        radius_note = ""
+    else:
+        radius = grouped["area"].median().pipe(lambda a: np.sqrt(a / np.pi))
+        radius_note = "radius from the projected area (no volume column)"
+
+    out = fits.copy()
+    ids = out.index
+    out["n_stationary"] = n_stat.reindex(ids).fillna(0).astype(int).to_numpy()
+    out["emodulus_pa"] = e_mean.reindex(ids).to_numpy()
+    out["emodulus_stderr_pa"] = e_sem.reindex(ids).to_numpy()
+    out["radius_um"] = radius.reindex(ids).to_numpy()
+    eta, eta_se = apparent_viscosity(out["emodulus_pa"].to_numpy(), out["tau_s"].to_numpy(),
+                                     out["emodulus_stderr_pa"].to_numpy(),
+                                     out["tau_stderr_s"].to_numpy())
+    out["eta_a_pa_s"] = eta
+    out["eta_a_stderr_pa_s"] = eta_se
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", NegativeViscosityWarning)
+        eta_corr = correction(eta, out["radius_um"].to_numpy(), out["emodulus_pa"].to_numpy())
+    out["eta_corr_pa_s"] = eta_corr
+
+    # time from the window start to the stationary region, to judge stationarity
+    speed_um_s = out["velocity_m_s"].to_numpy() * 1e6
+    lag_s = (stationary_x_um[0] - window_x_um[0]) / speed_um_s
+    remaining = np.exp(-lag_s / out["tau_s"].to_numpy())
+    flags = []
+    for j, track_id in enumerate(ids):
+        notes = [] if out["identified"].iloc[j] else [str(out["reason"].iloc[j]) or "τ not identified"]
+        n_s, n_ok = out["n_stationary"].iloc[j], int(e_count.get(track_id, 0))
+        if n_s == 0:
+            notes.append(f"no frames in the stationary region x = {stationary_x_um[0]:g}–"
+                         f"{stationary_x_um[1]:g} µm")
+        elif n_ok < n_s:
+            notes.append(f"E: {n_s - n_ok} of {n_s} stationary frames outside the LUT")
+        if np.isfinite(remaining[j]) and remaining[j] > 0.05:
+            notes.append(f"not stationary: {100 * remaining[j]:.0f} % of the relaxation "
+                         f"remains at x = {stationary_x_um[0]:g} µm")
+        if radius_note:
+            notes.append(radius_note)
+        if eta_corr[j] < 0:
+            notes.append("negative corrected viscosity (outside the correction's validity)")
+        flags.append("; ".join(notes))
+    out["flags"] = flags
+    return out

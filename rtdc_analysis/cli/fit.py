@@ -1,0 +1,239 @@
+"""``rtdc-analysis fit``: relaxation time, Young's modulus and viscosity of tracked cells."""
+from __future__ import annotations
+
+import pathlib
+
+HELP = "relaxation time, Young's modulus and viscosity of every tracked cell"
+
+DESCRIPTION = """\
+Fit how each tracked cell relaxes after entering the narrow channel and turn it
+into mechanics (Wittwer et al., sections 3.4-3.5):
+
+  tau     relaxation time: a Kelvin-Voigt fit  strain(t) = eps1 + eps2*exp(-t/tau)
+          of the cell's shape between 50 and 300 µm after the channel inlet
+  E_a     apparent Young's modulus from its stationary shape (area and
+          deformation) near the end of the channel, from a look-up table
+  eta_a   apparent viscosity E_a * tau, with its uncertainty
+  eta_corr  eta_a corrected by the paper's linear regression on radius and E
+
+TRACKS is an events table (.csv, or .rtdc) with one row per sighting of a cell:
+track_id, time [s], pos_x [µm], the shape measure to fit (inert_ratio_raw for
+the default I², or deform_even / deform_odd / deform), area_um and deform, and
+optionally volume [µm³] and temp [°C]. Cells must move towards larger x.
+
+Channel width, flow rate, medium, temperature and pixel size are read from an
+.rtdc file's metadata; give them as options for a .csv table (or to override).
+
+Writes one row per track to the -o table (CSV or .h5) and a figure of the
+fitted curves next to it (or to --figure). Rows whose relaxation time cannot be
+told from the data have identified = False and a reason in 'flags'.
+"""
+
+MEASURES = ("inert_ratio_sq", "deform_even", "deform_odd", "deform")
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("tracks", metavar="TRACKS", help="events table with track_id "
+                        "(.csv or .rtdc)")
+    parser.add_argument("-o", "--output", required=True, metavar="RESULTS",
+                        help="per-track results table to write (.csv or .h5)")
+    parser.add_argument("--figure", metavar="PNG", help="figure of the fitted curves "
+                        "(default: RESULTS with the suffix _fits.png)")
+    parser.add_argument("--no-figure", action="store_true", help="do not draw the figure")
+    where = parser.add_argument_group("where the channel is")
+    inlet = where.add_mutually_exclusive_group(required=True)
+    inlet.add_argument("--inlet-x-um", type=float, metavar="X",
+                       help="x position of the channel inlet in the image, in µm (the "
+                       "coordinates of pos_x)")
+    inlet.add_argument("--inlet-x-px", type=float, metavar="X",
+                       help="the same in pixels (needs the pixel size)")
+    where.add_argument("--window-um", type=float, nargs=2, default=(50.0, 300.0),
+                       metavar=("START", "END"), help="fit the relaxation between these "
+                       "distances after the inlet [µm] (default: 50 300)")
+    where.add_argument("--stationary-um", type=float, nargs=2, default=(250.0, 300.0),
+                       metavar=("START", "END"), help="frames used for the Young's modulus, "
+                       "distance after the inlet [µm] (default: 250 300)")
+    fitting = parser.add_argument_group("fit")
+    fitting.add_argument("--measure", choices=MEASURES, default="inert_ratio_sq",
+                         help="shape measure used as strain: inert_ratio_sq = squared "
+                         "inertia ratio I² (recommended), deform_even, deform_odd, or deform "
+                         "(not recommended: not monotonic after the inlet)")
+    fitting.add_argument("--fast", action="store_true",
+                         help="fit all tracks at once (variable projection; same τ as the "
+                         "default lmfit fits, much faster for thousands of tracks)")
+    fitting.add_argument("--confidence", type=float, default=0.95,
+                         help="level of the confidence interval of τ (default: 0.95)")
+    mech = parser.add_argument_group("Young's modulus look-up")
+    mech.add_argument("--lut", default="HE-2D-FEM-22",
+                      help="look-up table: LE-2D-FEM-19, HE-2D-FEM-22 (default), "
+                      "HE-3D-FEM-22 or the path of a lut_<ID>.txt file")
+    mech.add_argument("--channel-width-um", type=float, help="channel width [µm]")
+    mech.add_argument("--flow-rate-ul-s", type=float, help="total flow rate [µl/s]")
+    mech.add_argument("--medium", help="medium name, e.g. CellCarrier, CellCarrierB, "
+                      "'0.83%% MC-PBS', water")
+    mech.add_argument("--temperature-c", type=float,
+                      help="medium temperature [°C] (default: the per-event 'temp' column "
+                      "or the file's setup:temperature)")
+    mech.add_argument("--viscosity-mpa-s", type=float,
+                      help="medium viscosity [mPa s], instead of --medium")
+    mech.add_argument("--viscosity-model", default="buyukurganci-2022",
+                      choices=("buyukurganci-2022", "herold-2017"),
+                      help="medium viscosity model (default: buyukurganci-2022)")
+    mech.add_argument("--pixel-size-um", type=float,
+                      help="camera pixel size [µm] for the pixelation correction; 0 "
+                      "disables it (simulated data)")
+
+
+def _metadata(path: pathlib.Path) -> dict:
+    if path.suffix.lower() != ".rtdc":
+        return {}
+    from rtdc_analysis.io import read_rtdc
+
+    with read_rtdc(path) as f:
+        return dict(f.meta)
+
+
+def run(args) -> int:
+    import warnings
+
+    import numpy as np
+
+    from rtdc_analysis import relax
+    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.io import read_table, write_table
+
+    path = pathlib.Path(args.tracks)
+    if not path.exists():
+        raise CLIError(f"{path}: no such file")
+    events = read_table(path)
+    meta = _metadata(path)
+    missing = [c for c in ("track_id", "time", "pos_x", "area_um", "deform")
+               if c not in events.columns]
+    if missing:
+        raise CLIError(f"{path} lacks the column(s) {', '.join(missing)}; run the tracking "
+                       "step first (the table needs one row per sighting with a track_id)")
+
+    def setting(option, key, what):
+        value = getattr(args, option)
+        if value is None and key in meta:
+            value = float(meta[key])
+        if value is None:
+            raise CLIError(f"the {what} is unknown: give --{option.replace('_', '-')}")
+        return value
+
+    pixel_size_um = args.pixel_size_um
+    if pixel_size_um is None and "imaging:pixel size" in meta:
+        pixel_size_um = float(meta["imaging:pixel size"])
+    if args.inlet_x_px is not None:
+        if not pixel_size_um:
+            raise CLIError("--inlet-x-px needs the pixel size: give --pixel-size-um or use "
+                           "--inlet-x-um")
+        inlet_x_um = args.inlet_x_px * pixel_size_um
+    else:
+        inlet_x_um = args.inlet_x_um
+    if pixel_size_um is None:
+        raise CLIError("the pixel size is unknown: give --pixel-size-um (0 for simulated "
+                       "contours, which need no pixelation correction)")
+    width = setting("channel_width_um", "setup:channel width", "channel width")
+    flow = setting("flow_rate_ul_s", "setup:flow rate", "flow rate")
+
+    medium = args.medium
+    viscosity = args.viscosity_mpa_s
+    temperature = args.temperature_c
+    if viscosity is None and medium is None:
+        medium = meta.get("setup:medium")
+        if medium is None:
+            raise CLIError("the medium is unknown: give --medium (e.g. CellCarrier) or "
+                           "--viscosity-mpa-s")
+    if medium is not None and temperature is None:
+        if "temp" in events.columns:
+            temperature = events["temp"].to_numpy(dtype=float)
+        elif "setup:temperature" in meta:
+            temperature = float(meta["setup:temperature"])
+        else:
+            raise CLIError("the medium temperature is unknown: give --temperature-c")
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            results = relax.analyse_tracks(
+                events, inlet_x_um=inlet_x_um, measure=args.measure,
+                window_x_um=tuple(args.window_um), stationary_x_um=tuple(args.stationary_um),
+                method="batch" if args.fast else "lmfit", confidence=args.confidence,
+                lut=args.lut, channel_width_um=width, flow_rate_ul_s=flow,
+                viscosity_mpa_s=viscosity, medium=medium, temperature_c=temperature,
+                viscosity_model=args.viscosity_model, pixel_size_um=pixel_size_um,
+                progress=True)
+        except (ValueError, FileNotFoundError) as exc:
+            raise CLIError(str(exc)) from None
+    seen = set()
+    for w in caught:
+        text = str(w.message)
+        if issubclass(w.category, UserWarning) and text not in seen:
+            seen.add(text)
+            print(f"warning: {text}")
+
+    table = results.reset_index()
+    out = write_table(args.output, table)
+    n = len(table)
+    n_ok = int(table["identified"].sum())
+    print(f"{n} tracks, τ identified in {n_ok}; median τ = "
+          f"{np.nanmedian(table['tau_s'][table['identified']]) * 1e3 if n_ok else float('nan'):.3g}"
+          f" ms, median η_a = {np.nanmedian(table['eta_a_pa_s'][table['identified']]) if n_ok else float('nan'):.3g} Pa s -> {out}")
+    if not args.no_figure:
+        figure = pathlib.Path(args.figure) if args.figure else out.with_name(
+            out.stem + "_fits.png")
+        plot_fits(events, results, figure, inlet_x_um=inlet_x_um, measure=args.measure,
+                  window_x_um=tuple(args.window_um))
+        print(f"figure of the fitted curves -> {figure}")
+    return 0
+
+
+def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tracks=16):
+    """Strain against time since the inlet with the fitted curve, one panel per track."""
+    import warnings
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from rtdc_analysis import relax
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", relax.StrainMeasureWarning)
+        strain = relax.strain_measure(events, measure)
+    ids = list(results.index[:max_tracks])
+    ncol = min(4, max(1, len(ids)))
+    nrow = max(1, int(np.ceil(len(ids) / ncol)))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.6 * nrow), squeeze=False,
+                             constrained_layout=True)
+    label = {"inert_ratio_sq": "I²", "deform_even": "D_even", "deform_odd": "D_odd",
+             "deform": "D"}[measure]
+    track = events["track_id"].to_numpy()
+    x_rel = events["pos_x"].to_numpy(dtype=float) - inlet_x_um
+    time = events["time"].to_numpy(dtype=float)
+    for ax, track_id in zip(axes.flat, ids):
+        row = results.loc[track_id]
+        sel = track == track_id
+        t_ms = (time[sel] - row["t_inlet_s"]) * 1e3
+        inside = (x_rel[sel] >= window_x_um[0]) & (x_rel[sel] <= window_x_um[1])
+        ax.plot(t_ms[~inside], strain[sel][~inside], "o", ms=3, color="0.7")
+        ax.plot(t_ms[inside], strain[sel][inside], "o", ms=3, color="C0")
+        if np.isfinite(row["tau_s"]) and inside.any():
+            tt = np.linspace(t_ms[inside].min(), t_ms[inside].max(), 200)
+            fit = relax.kelvin_voigt(tt * 1e-3, row["eps1"], row["eps2"], row["tau_s"])
+            ax.plot(tt, fit, "-", color="C3" if row["identified"] else "C1")
+        status = "" if row["identified"] else " (not identified)"
+        ax.set_title(f"track {track_id}: τ = {row['tau_s'] * 1e3:.3g} ms{status}", fontsize=8)
+        ax.set_xlabel("time since inlet [ms]", fontsize=8)
+        ax.set_ylabel(label, fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in list(axes.flat)[len(ids):]:
+        ax.set_visible(False)
+    fig.suptitle(f"Kelvin–Voigt fits of {label} (blue: fit window, grey: not fitted)",
+                 fontsize=9)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
