@@ -14,6 +14,7 @@ import sys
 #: sub-command name -> module under rtdc_analysis.cli (order = order in --help)
 SUBCOMMANDS = {
     "measure": "measure",
+    "fit": "fit",
 }
 
 _DESCRIPTION = """\
