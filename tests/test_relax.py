@@ -280,3 +280,81 @@ def test_fit_tracks_lmfit_and_batch_agree():
     np.testing.assert_allclose(lm["eps2"], 0.2, atol=5 * lm["eps2_stderr"].max())
     with pytest.raises(ValueError, match="lacks the column"):
         relax.fit_tracks(events.drop(columns="time"))
+
+
+def _run_fit_cli(argv):
+    import argparse
+
+    from rtdc_analysis.cli import fit as fit_cli
+
+    parser = argparse.ArgumentParser()
+    fit_cli.add_arguments(parser)
+    return fit_cli.run(parser.parse_args(argv))
+
+
+def test_fit_cli_end_to_end(tmp_path):
+    """CSV tracks -> results with τ, E_a (checked against dclab), η_a, η_corr, figure."""
+    dclab_em = pytest.importorskip("dclab.features.emodulus")
+    rng = np.random.default_rng(21)
+    events = _track_table(rng, [4e-4, 8e-4], inlet_x_um=120.0)
+    events["area_um"] = rng.normal(90.0, 1.0, len(events))
+    events["deform"] = rng.normal(0.02, 0.001, len(events))
+    events["volume"] = 4 / 3 * np.pi * 5.0 ** 3
+    tracks = tmp_path / "tracks.csv"
+    events.to_csv(tracks, index=False)
+    out = tmp_path / "results.csv"
+    code = _run_fit_cli([str(tracks), "-o", str(out), "--inlet-x-um", "120",
+                         "--channel-width-um", "20", "--flow-rate-ul-s", "0.04",
+                         "--medium", "CellCarrier", "--temperature-c", "24",
+                         "--pixel-size-um", "0.34"])
+    assert code == 0
+    res = pd.read_csv(out, keep_default_na=False, na_values=[""])
+    assert list(res["track_id"]) == [0, 1]
+    for track_id, tau in [(0, 4e-4), (1, 8e-4)]:
+        row = res.set_index("track_id").loc[track_id]
+        assert abs(row["tau_s"] - tau) < 4 * row["tau_stderr_s"]
+        sel = (events.track_id == track_id) & (events.pos_x - 120.0).between(250, 300)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            e_ref = dclab_em.get_emodulus(
+                deform=events.deform[sel].to_numpy(), area_um=events.area_um[sel].to_numpy(),
+                medium="CellCarrier", channel_width=20.0, flow_rate=0.04, px_um=0.34,
+                temperature=24.0, lut_data="HE-2D-FEM-22",
+                visc_model="buyukurganci-2022") * 1e3
+        assert row["n_stationary"] == sel.sum()
+        assert row["emodulus_pa"] == pytest.approx(np.mean(e_ref), rel=1e-6)
+        assert row["emodulus_stderr_pa"] == pytest.approx(
+            np.std(e_ref, ddof=1) / np.sqrt(e_ref.size), rel=1e-6)
+        assert row["radius_um"] == pytest.approx(5.0, rel=1e-9)
+        assert row["eta_a_pa_s"] == pytest.approx(row["emodulus_pa"] * row["tau_s"], rel=1e-9)
+        assert row["eta_corr_pa_s"] == pytest.approx(
+            -5.49e-3 * 5.0 - 1.82e-5 * row["emodulus_pa"] + 1.12 * row["eta_a_pa_s"] - 0.01,
+            rel=1e-9)
+    figure = tmp_path / "results_fits.png"
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the fast path gives the same τ
+    out_fast = tmp_path / "fast.csv"
+    _run_fit_cli([str(tracks), "-o", str(out_fast), "--inlet-x-um", "120", "--fast",
+                  "--channel-width-um", "20", "--flow-rate-ul-s", "0.04",
+                  "--viscosity-mpa-s", "6.0", "--pixel-size-um", "0", "--no-figure"])
+    fast = pd.read_csv(out_fast)
+    np.testing.assert_allclose(fast["tau_s"], res["tau_s"], rtol=1e-6)
+
+
+def test_fit_cli_reports_missing_settings(tmp_path):
+    from rtdc_analysis.cli import CLIError
+
+    rng = np.random.default_rng(1)
+    events = _track_table(rng, [4e-4])
+    events["area_um"], events["deform"] = 90.0, 0.02
+    tracks = tmp_path / "tracks.csv"
+    events.to_csv(tracks, index=False)
+    base = [str(tracks), "-o", str(tmp_path / "r.csv"), "--inlet-x-um", "120",
+            "--pixel-size-um", "0.34"]
+    with pytest.raises(CLIError, match="channel width"):
+        _run_fit_cli(base)
+    with pytest.raises(CLIError, match="medium"):
+        _run_fit_cli(base + ["--channel-width-um", "20", "--flow-rate-ul-s", "0.04"])
+    events.drop(columns="track_id").to_csv(tracks, index=False)
+    with pytest.raises(CLIError, match="track_id"):
+        _run_fit_cli(base)

@@ -225,6 +225,11 @@ def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tr
             tt = np.linspace(t_ms[inside].min(), t_ms[inside].max(), 200)
             fit = relax.kelvin_voigt(tt * 1e-3, row["eps1"], row["eps2"], row["tau_s"])
             ax.plot(tt, fit, "-", color="C3" if row["identified"] else "C1")
+        if inside.any():
+            # frame the fitted part; the inlet peak may be far larger
+            lo, hi = np.nanmin(strain[sel][inside]), np.nanmax(strain[sel][inside])
+            pad = 0.5 * (hi - lo) + 1e-3 * max(abs(hi), 1e-12)
+            ax.set_ylim(lo - pad, hi + pad)
         status = "" if row["identified"] else " (not identified)"
         ax.set_title(f"track {track_id}: τ = {row['tau_s'] * 1e3:.3g} ms{status}", fontsize=8)
         ax.set_xlabel("time since inlet [ms]", fontsize=8)
