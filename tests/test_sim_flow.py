@@ -197,3 +197,31 @@ def test_power_law_channel_against_analytic_profile(geometry):
         assert -slope == pytest.approx(G, rel=0.02)
     assert errors[1] < 5e-3
     assert errors[1] < 0.6 * errors[0]  # mesh convergence
+
+
+@pytest.mark.parametrize("case", ["tri-cartesian", "tri-axisymmetric", "tet", "curved-tri2-axisymmetric"])
+def test_vectorized_assembly_equals_the_forms(case):
+    """The fast assembler evaluates exactly the decorated scikit-fem forms (all options)."""
+    if case == "tet":
+        mesh, geometry = skfem.MeshTet.init_tensor(np.linspace(0, 1, 4), np.linspace(0.1, 1, 3), np.linspace(0, 1, 3)), "cartesian"
+    elif case == "curved-tri2-axisymmetric":
+        mesh, geometry = skfem.MeshTri2.init_circle(1).translated((0.0, 2.0)), "axisymmetric"
+    else:
+        mesh = skfem.MeshTri.init_tensor(np.linspace(0, 2, 6), np.linspace(0.1, 1, 4))
+        geometry = case.split("-")[1]
+    basis = taylor_hood_basis(mesh)
+    rng = np.random.default_rng(5)
+    x = rng.standard_normal(basis.N)
+    fv = rng.standard_normal(basis.split_bases()[0].N)
+    options = ({}, {"frame_velocity": fv}, {"convective": fv},
+               {"u_previous": fv, "dt_s": 0.1, "body_force_n_m3": np.arange(mesh.dim()) + 1.0})
+    combos = [(f, i, kw) for f in (PowerLawFluid(0.4, 0.6, 800.0), PowerLawFluid.newtonian(0.1, 900.0))
+              for i in (True, False) for kw in options]
+    if case == "tet":  # the form path costs 34² calls per element: check a spanning subset
+        combos = [combos[1], combos[2], combos[7], combos[11]]
+    for fluid, inertia, kw in combos:
+        ns = NavierStokesForms(fluid, geometry, inertia)
+        J_ref, R_ref = ns.assemble(basis, x, method="forms", **kw)
+        J, R = ns.assemble(basis, x, **kw)
+        assert abs(J - J_ref).max() <= 1e-12 * abs(J_ref).max()
+        assert np.max(np.abs(R - R_ref)) <= 1e-12 * np.max(np.abs(R_ref))

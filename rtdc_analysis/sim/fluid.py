@@ -404,7 +404,7 @@ class NavierStokesForms:
         x = np.asarray(x, dtype=float)
         if x.shape != (basis.N,):
             raise ValueError(f"state vector has shape {x.shape}, the basis has {basis.N} DOFs")
-        u, p = basis.interpolate(x)
+        u, p = _interpolate(basis, x)
         X = np.asarray(basis.global_coordinates())
         axi = self.axisymmetric
         if axi and np.any(X[1] <= 0):
@@ -465,17 +465,34 @@ class NavierStokesForms:
             "newton_conv": float(flags[0]),
         }
 
-    def assemble(self, basis, x, **kwargs):
-        """(Jacobian CSR matrix, residual vector) at state ``x``."""
+    def assemble(self, basis, x, *, method: str = "vectorized", **kwargs):
+        """(Jacobian CSR matrix, residual vector) at state ``x``.
+
+        ``method="vectorized"`` (default) evaluates the same weak form as the
+        decorated :attr:`jacobian`/:attr:`residual` forms, but for all pairs of
+        local basis functions at once (einsum over scalar P2 shape functions,
+        chunked over elements): scikit-fem calls a form once per pair, 34² =
+        1156 times per P2/P1 tetrahedron, which is what made 3D assembly slow.
+        ``method="forms"`` assembles the decorated forms with ``skfem.asm``
+        (the reference; both agree to round-off, see the tests).
+        """
         import skfem
 
         w = self.coefficients(basis, x, **kwargs)
-        return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
+        if method == "forms":
+            return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
+        if method != "vectorized":
+            raise ValueError(f"method must be 'vectorized' or 'forms', got {method!r}")
+        return _assemble_vectorized(self, basis, w, jacobian=True)
 
-    def assemble_residual(self, basis, x, **kwargs):
+    def assemble_residual(self, basis, x, *, method: str = "vectorized", **kwargs):
+        """The residual vector only (cheap: no Jacobian)."""
         import skfem
 
-        return skfem.asm(self.residual, basis, **self.coefficients(basis, x, **kwargs))
+        w = self.coefficients(basis, x, **kwargs)
+        if method == "forms":
+            return skfem.asm(self.residual, basis, **w)
+        return _assemble_vectorized(self, basis, w, jacobian=False)[1]
 
     def assemble_schur(self, basis, x, **kwargs):
         """1/η-weighted pressure mass matrix on the pressure basis (Krylov preconditioner)."""
@@ -647,3 +664,201 @@ def solve_steady(
             x = result.x
     result.stages = stages
     return result
+
+
+# -- vectorised assembly ----------------------------------------------------------------------
+
+_SCALAR_P2 = {
+    "MeshTri1": "ElementTriP2", "MeshTri2": "ElementTriP2",
+    "MeshQuad1": "ElementQuad2", "MeshQuad2": "ElementQuad2",
+    "MeshTet1": "ElementTetP2", "MeshTet2": "ElementTetP2",
+    "MeshHex1": "ElementHex2", "MeshHex2": "ElementHex2",
+}
+
+
+#: about this many float64 values per temporary array in the vectorised assembly (~50 MB)
+_CHUNK_VALUES = 6_000_000
+
+
+def _interpolate(basis, x):
+    """Velocity (value, gradient) and pressure at the quadrature points; = basis.interpolate(x)."""
+    from skfem.element import DiscreteField
+
+    A = _assembly_data(basis)
+    d, nsc = A["d"], A["ns"]
+    coef = x[A["udofs"]].reshape(nsc, d, -1)  # [a, k, e]
+    uval = np.einsum("ake,aeq->keq", coef, A["phi"])
+    ugrad = np.einsum("ake,ajeq->kjeq", coef, A["grad"])
+    pval = np.einsum("ce,ceq->eq", x[A["pdofs"]], A["psi"])
+    return DiscreteField(uval, ugrad), DiscreteField(pval)
+
+
+def _chunk_rows_cols(A, sl):
+    """Global (row, col) of the local Jacobian entries of the elements ``sl``, in assembly order."""
+    nlu, npr = A["ns"] * A["d"], A["npr"]
+    ud = A["udofs"][:, sl].T  # (E_c, nlu)
+    pd = A["pdofs"][:, sl].T  # (E_c, npr)
+    rows = np.concatenate([np.repeat(ud, nlu, axis=1).ravel(), np.repeat(pd, nlu, axis=1).ravel(),
+                           np.repeat(ud, npr, axis=1).ravel()])
+    cols = np.concatenate([np.tile(ud, nlu).ravel(), np.tile(ud, npr).ravel(), np.tile(pd, nlu).ravel()])
+    return rows, cols
+
+
+def _jacobian_pattern(A):
+    """CSR pattern of the Jacobian and, per chunk, where each local entry goes (built once)."""
+    if A["pattern"] is not None:
+        return A["pattern"]
+    E, step, N = A["dx"].shape[0], A["step"], A["N"]
+    keys = []
+    for e0 in range(0, E, step):
+        r, c = _chunk_rows_cols(A, slice(e0, min(E, e0 + step)))
+        keys.append(r.astype(np.int64) * N + c)
+    sizes = [len(k) for k in keys]
+    unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
+    del keys
+    itype = np.int32 if len(unique) < 2**31 - 1 else np.int64
+    inverse = inverse.astype(itype)
+    rows = unique // N
+    indptr = np.zeros(N + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=N), out=indptr[1:])
+    pattern = dict(
+        indices=(unique % N).astype(itype),
+        indptr=indptr.astype(itype),
+        nnz=len(unique),
+        inverse=np.split(inverse, np.cumsum(sizes)[:-1]),
+    )
+    A["pattern"] = pattern
+    return pattern
+
+
+def _assembly_data(basis):
+    """Scalar velocity basis and local-to-global maps of the composite basis (cached)."""
+    cached = getattr(basis, "_rtdc_assembly_data", None)
+    if cached is not None:
+        return cached
+    import skfem
+
+    ub, pb = _split_bases(basis)
+    iu, ip = basis.split_indices()
+    scalar = skfem.CellBasis(
+        basis.mesh, getattr(skfem, _SCALAR_P2[type(basis.mesh).__name__])(), basis.mapping, quadrature=basis.quadrature
+    )
+    d = basis.mesh.dim()
+    ns = scalar.Nbfun
+    phi = np.array([scalar.basis[a][0] for a in range(ns)])  # (ns, E, Q)
+    grad = np.array([scalar.basis[a][0].grad for a in range(ns)])  # (ns, d, E, Q)
+    psi = np.array([pb.basis[c][0] for c in range(pb.Nbfun)])  # (np, E, Q)
+    # ElementVector numbers local DOFs as a*d + k (scalar function a, component k)
+    udofs = iu[ub.element_dofs]  # (ns*d, E) composite indices
+    pdofs = ip[pb.element_dofs]  # (np, E)
+    dx = np.asarray(basis.dx)
+    nlu = ns * d
+    # elements per chunk: the largest temporaries are (E_c, nlu, nlu) and (nlu, d, E_c, Q)
+    per_elem = max(nlu * (nlu + pb.Nbfun), nlu * d * dx.shape[1])
+    data = dict(d=d, ns=ns, npr=pb.Nbfun, phi=phi, grad=grad, psi=psi, udofs=udofs, pdofs=pdofs,
+                dx=dx, x=np.asarray(basis.global_coordinates()), N=basis.N,
+                step=max(1, int(_CHUNK_VALUES // per_elem)), pattern=None)
+    try:
+        basis._rtdc_assembly_data = data
+    except AttributeError:  # pragma: no cover
+        pass
+    return data
+
+
+def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
+    """Jacobian and residual of :class:`NavierStokesForms` for all local pairs at once."""
+    import scipy.sparse as sp
+
+    A = _assembly_data(basis)
+    d, nsc, npr = A["d"], A["ns"], A["npr"]
+    E = A["dx"].shape[0]
+    axi = ns_forms.axisymmetric
+    rho = ns_forms.fluid.density_kg_m3
+    inertia = ns_forms.inertia
+    newtonian = ns_forms.fluid.is_newtonian
+    N = A["N"]
+    R = np.zeros(N)
+    nlu = nsc * d
+    Q = A["dx"].shape[1]
+    step = A["step"]
+    if jacobian:
+        pattern = _jacobian_pattern(A)
+        data = np.zeros(pattern["nnz"])
+
+    u_val = np.asarray(w["u"])
+    u_grad = np.asarray(w["u"].grad)
+    for chunk, e0 in enumerate(range(0, E, step)):
+        sl = slice(e0, min(E, e0 + step))
+        phi, G, psi = A["phi"][:, sl], A["grad"][:, :, sl], A["psi"][:, sl]
+        X = A["x"][:, sl]
+        dxw = A["dx"][sl] * (2.0 * np.pi * X[1] if axi else 1.0)
+        eta = np.asarray(w["eta"])[sl]
+        S_u = np.asarray(w["strain"])[:, :, sl]
+        uv, ug = u_val[:, sl], u_grad[:, :, sl]
+        p_val = np.asarray(w["p"])[sl]
+        inv_r = 1.0 / X[1] if axi else None
+        # T[a, k] = S_u : S(φ_a e_k); Dv[a, k] = div(φ_a e_k)
+        T = np.empty((nsc, d) + dxw.shape)
+        for k in range(d):
+            T[:, k] = S_u[k, 0] * G[:, 0]
+            for j in range(1, d):
+                T[:, k] += S_u[k, j] * G[:, j]
+        Dv = G.copy()
+        if axi:
+            hoop = np.asarray(w["hoop"])[sl]
+            T[:, 1] += hoop * phi * inv_r
+            Dv[:, 1] += phi * inv_r
+        div_u = np.einsum("iieq->eq", ug) + (uv[1] * inv_r if axi else 0.0)
+        # residual -------------------------------------------------------------
+        ru = np.einsum("akeq,eq->eak", T, 2.0 * eta * dxw) - np.einsum("akeq,eq->eak", Dv, p_val * dxw)
+        acc = np.zeros_like(uv)
+        if inertia:
+            acc = acc + np.einsum("kjeq,jeq->keq", ug, np.asarray(w["conv"])[:, sl])
+        if w["inv_dt"]:
+            acc = acc + w["inv_dt"] * (uv - np.asarray(w["u_prev"])[:, sl])
+        force = rho * acc - np.asarray(w["force"])[:, sl]
+        ru = ru + np.einsum("aeq,keq,eq->eak", phi, force, dxw)
+        rp = -np.einsum("ceq,eq->ec", psi, div_u * dxw)
+        R += np.bincount(A["udofs"][:, sl].T.ravel(), weights=ru.reshape(-1), minlength=N)
+        R += np.bincount(A["pdofs"][:, sl].T.ravel(), weights=rp.reshape(-1), minlength=N)
+        if not jacobian:
+            continue
+        # Jacobian: batched matrix products over the quadrature points ----------------
+        Ec = phi.shape[1]
+
+        def pairs(left, right, weight):
+            """Σ_q left[i, e, q] weight[e, q] right[j, e, q] -> (e, i, j)."""
+            lt = left.reshape(left.shape[0], Ec, Q).transpose(1, 0, 2)  # (e, i, q)
+            rt = (right.reshape(right.shape[0], Ec, Q) * weight).transpose(1, 2, 0)  # (e, q, j)
+            return np.matmul(lt, rt)
+
+        ew = eta * dxw
+        Gflat = G.reshape(nsc * d, Ec, Q)  # index a*d + l
+        M = pairs(Gflat, Gflat, ew).reshape(Ec, nsc, d, nsc, d)  # [e, a, l, b, k]
+        Kuu = np.ascontiguousarray(M.transpose(0, 1, 4, 3, 2))  # ∂_l φ_a ∂_k φ_b -> [e, a, k, b, l]
+        diag = np.einsum("eaibi->eab", M)  # ∇φ_a·∇φ_b
+        if axi:
+            Kuu[:, :, 1, :, 1] += pairs(phi, phi, 2.0 * ew * inv_r**2)
+        if not newtonian:
+            Tflat = T.reshape(nsc * d, Ec, Q)
+            Kuu += pairs(Tflat, Tflat, 8.0 * np.asarray(w["deta"])[sl] * dxw).reshape(Ec, nsc, d, nsc, d)
+        if inertia:
+            c = np.asarray(w["conv"])[:, sl]
+            c_grad = np.einsum("jeq,bjeq->beq", c, G)  # c·∇φ_b
+            diag = diag + pairs(phi, c_grad, rho * dxw)
+            if w["newton_conv"]:
+                for k in range(d):
+                    for l in range(d):
+                        Kuu[:, :, k, :, l] += pairs(phi, phi, rho * dxw * ug[k, l])
+        if w["inv_dt"]:
+            diag = diag + pairs(phi, phi, rho * w["inv_dt"] * dxw)
+        for k in range(d):
+            Kuu[:, :, k, :, k] += diag
+        Bpu = -pairs(psi, Dv.reshape(nsc * d, Ec, Q), dxw)  # (e, c, a*d + k)
+        vals = np.concatenate([Kuu.reshape(-1), Bpu.reshape(-1), np.transpose(Bpu, (0, 2, 1)).reshape(-1)])
+        np.add.at(data, pattern["inverse"][chunk], vals)
+    J = None
+    if jacobian:
+        J = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
+        J.has_sorted_indices = True
+    return J, R
