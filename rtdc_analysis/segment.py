@@ -427,6 +427,10 @@ def _select(df, points, offsets, masks, keep):
 # ----------------------------------------------------------------------------
 # whole stacks
 # ----------------------------------------------------------------------------
+#: pixels per chunk by default: large enough to amortise each OpenCV call,
+#: small enough to stay in a few hundred MB including the label image
+CHUNK_PIXELS = 20_000_000
+
 @dataclass
 class SegmentResult:
     """Events of a whole stack and what happened on the way.
@@ -543,7 +547,8 @@ def _segment_range(stack, background, params, px, start, stop, keep_masks, colum
 
 def segment_stack(source, *, background="auto", params: SegmentParams | str | None = None,
                   pixel_size_um: float | None = None, frame_rate_hz: float | None = None,
-                  chunk_size: int = 1000, workers: int = 1, scheduler: str | None = None,
+                  chunk_size: int | None = None, workers: int = 1,
+                  scheduler: str | None = None,
                   keep_masks: bool = False, columns: str = "all", brightness: bool = False,
                   background_kwargs: dict | None = None, progress: bool = False,
                   start: int = 0, stop: int | None = None) -> SegmentResult:
@@ -567,7 +572,8 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         [µm/px], [Hz]: override or supply what the file stores; the pixel
         size is required.
     chunk_size, workers, scheduler
-        Frames per chunk (memory ∝ chunk); ``workers`` > 1 runs chunks in
+        Frames per chunk (memory ∝ chunk; default: about 2·10⁷ pixels, i.e.
+        1000 frames of 80 × 250 px); ``workers`` > 1 runs chunks in
         parallel on dask (threads by default — OpenCV and numpy release the
         GIL); ``scheduler="processes"`` for local processes or a dask
         scheduler address (``"tcp://host:8786"``) for a cluster, whose workers
@@ -598,6 +604,9 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         bar = tqdm
     bg = make_background(stack, background, progress=bar, **(background_kwargs or {}))
     stop = stack.n_frames if stop is None else min(stop, stack.n_frames)
+    if chunk_size is None:
+        h, w = stack.frame_shape
+        chunk_size = int(max(1, min(1000, CHUNK_PIXELS // max(1, h * w))))
     ranges = [(lo, min(lo + chunk_size, stop)) for lo in range(start, stop, chunk_size)]
     args = (params, px)
     kw = dict(keep_masks=keep_masks, columns=columns, brightness=brightness)
