@@ -126,7 +126,8 @@ class _TableInterpolator:
             row = np.clip((ds * g).astype(np.int64), 0, g - 1)
             col = np.clip((xs * g).astype(np.int64), 0, g - 1)
             col = np.where(row & 1, g - 1 - col, col)
-            order = np.argsort(row * g + col, kind="stable")
+            # keys < 2**16: numpy sorts uint16 by radix sort, in linear time
+            order = np.argsort((row * g + col).astype(np.uint16), kind="stable")
             values = np.empty(xs.size)
             values[order] = self.interpolator(xs[order], ds[order])
         else:

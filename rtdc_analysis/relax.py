@@ -86,8 +86,10 @@ _SEARCH_MAX_WINDOWS = 20.0
 #: range searched for the profile-interval ends
 _CI_MIN_SAMPLE_INTERVALS = 1e-3
 _CI_MAX_WINDOWS = 1e3
-_GRID_POINTS = 48
-_LOG_TAU_TOL = 1e-11
+_GRID_POINTS = 32
+_GOLDEN_TOL = 1e-3
+_NEWTON_STEPS = 30
+_LOG_TAU_TOL = 1e-12
 _MIN_POINTS = 5
 _PHI = (math.sqrt(5.0) - 1.0) / 2.0
 
@@ -176,48 +178,71 @@ class _Packed:
     window: np.ndarray  # (m,) tt of the last sample [s]
     reason: list        # why a curve cannot be fitted ("" if it can)
 
+    def __post_init__(self):
+        # τ-independent sums of the variable projection, computed once
+        with np.errstate(invalid="ignore", divide="ignore"):
+            self.sw = self.w.sum(-1)
+            y_mean = (self.w * self.y).sum(-1) / self.sw
+            self.yc = np.where(self.w > 0, self.y - y_mean[:, None], 0.0)
+        self.wyc = self.w * self.yc
+        self.syy = (self.wyc * self.yc).sum(-1)
+
 
 def _pack(ts: Sequence, ys: Sequence, ws: Sequence | None) -> _Packed:
     m = len(ts)
     if len(ys) != m or (ws is not None and len(ws) != m):
         raise ValueError("t_s, strain (and weights) must hold the same number of curves")
-    curves = []
+    t_list = [np.asarray(t, dtype=float).ravel() for t in ts]
+    y_list = [np.asarray(y, dtype=float).ravel() for y in ys]
+    sizes = np.array([t.size for t in t_list], dtype=np.int64)
+    if ws is None:
+        w_list = None
+    else:
+        w_list = [np.ones(sizes[i]) if w is None else np.asarray(w, dtype=float).ravel()
+                  for i, w in enumerate(ws)]
     for i in range(m):
-        t = np.asarray(ts[i], dtype=float).ravel()
-        y = np.asarray(ys[i], dtype=float).ravel()
-        w = (np.ones_like(t) if ws is None or ws[i] is None
-             else np.asarray(ws[i], dtype=float).ravel())
-        if not t.shape == y.shape == w.shape:
-            raise ValueError(f"curve {i}: t_s, strain and weights differ in length "
-                             f"({t.size}, {y.size}, {w.size})")
-        keep = np.isfinite(t) & np.isfinite(y) & np.isfinite(w) & (w > 0)
-        t, y, w = t[keep], y[keep], w[keep]
-        order = np.argsort(t, kind="stable")
-        curves.append((t[order], y[order], w[order]))
-    length = max([c[0].size for c in curves] + [1])
+        if y_list[i].size != sizes[i] or (w_list is not None and w_list[i].size != sizes[i]):
+            raise ValueError(f"curve {i}: t_s, strain and weights differ in length")
+    # all curves as one flat array, sorted by (curve, time): no per-curve loop
+    curve = np.repeat(np.arange(m), sizes)
+    t = np.concatenate(t_list) if m else np.zeros(0)
+    y = np.concatenate(y_list) if m else np.zeros(0)
+    w = np.concatenate(w_list) if (m and w_list is not None) else np.ones(t.size)
+    keep = np.isfinite(t) & np.isfinite(y) & np.isfinite(w) & (w > 0)
+    curve, t, y, w = curve[keep], t[keep], y[keep], w[keep]
+    order = np.lexsort((t, curve))
+    curve, t, y, w = curve[order], t[order], y[order], w[order]
+    n = np.bincount(curve, minlength=m).astype(int)
+    first = np.concatenate([[0], np.cumsum(n)[:-1]]) if m else np.zeros(0, dtype=int)
+    col = np.arange(t.size) - np.repeat(first, n)
+    length = max(int(n.max()) if m else 0, 1)
     tt = np.zeros((m, length))
     yy = np.zeros((m, length))
     ww = np.zeros((m, length))
     t_ref = np.full(m, np.nan)
-    n = np.zeros(m, dtype=int)
-    dt = np.full(m, np.nan)
-    window = np.full(m, np.nan)
+    has = n > 0
+    t_ref[has] = t[first[has]]
+    tt[curve, col] = t - t_ref[curve]
+    yy[curve, col] = y
+    ww[curve, col] = w**2
+    valid = np.arange(length)[None, :] < n[:, None]
+    steps = np.where(valid[:, 1:], np.diff(tt, axis=1), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows of short curves
+        dt = np.nanmedian(steps, axis=1) if length > 1 else np.full(m, np.nan)
+    window = np.where(has, tt[np.arange(m), np.maximum(n - 1, 0)], np.nan)
+    repeated = np.any(steps <= 0, axis=1)
     reason = [""] * m
-    for i, (t, y, w) in enumerate(curves):
-        n[i] = t.size
-        if t.size < _MIN_POINTS:
-            reason[i] = f"only {t.size} usable samples (need ≥ {_MIN_POINTS})"
-            continue
-        steps = np.diff(t)
-        if np.any(steps <= 0):
-            reason[i] = "repeated time stamps"
-            continue
-        t_ref[i] = t[0]
-        tt[i, :t.size] = t - t[0]
-        yy[i, :t.size] = y
-        ww[i, :t.size] = w**2
-        dt[i] = float(np.median(steps))
-        window[i] = t[-1] - t[0]
+    for i in np.flatnonzero((n < _MIN_POINTS) | repeated):
+        reason[i] = (f"only {n[i]} usable samples (need ≥ {_MIN_POINTS})" if n[i] < _MIN_POINTS
+                     else "repeated time stamps")
+    bad = (n < _MIN_POINTS) | repeated
+    # unusable curves keep zero weight so that they cannot disturb vectorised sums
+    ww[bad] = 0.0
+    tt[bad] = 0.0
+    yy[bad] = 0.0
+    for arr in (t_ref, dt, window):
+        arr[bad] = np.nan
     return _Packed(tt, yy, ww, t_ref, n, dt, window, reason)
 
 
@@ -245,7 +270,46 @@ def _linear_part(tt, y, w, tau):
 
 
 def _rss(p: _Packed, tau):
-    return _linear_part(p.tt, p.y, p.w, tau)[2]
+    """RSS of the best (ε1, ε2) at fixed τ from running sums (few passes over the data).
+
+    RSS = Σw·yc² − (Σw·gc·yc)²/Σw·gc², with yc, gc centred by their weighted
+    means; y is centred once, so only Σw·gc² can lose digits (for τ ≫ T).
+    """
+    extra = tau.ndim - 1
+
+    def lift(a):
+        return a.reshape(a.shape[:1] + (1,) * extra + a.shape[1:])
+
+    tt, w, wyc = lift(p.tt), lift(p.w), lift(p.wyc)
+    sw, syy = lift(p.sw), lift(p.syy)
+    with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
+        g = np.exp(-tt / tau[..., None])
+        wg = w * g
+        sg = wg.sum(-1)
+        sgg = (wg * g).sum(-1) - sg * sg / sw
+        sgy = (wyc * g).sum(-1)
+        rss = syy - sgy * sgy / sgg
+    return np.where(np.isfinite(rss), np.maximum(rss, 0.0), np.inf)
+
+
+def _gauss_newton_log_tau(p: _Packed, tau):
+    """Gauss–Newton step in log τ of the variable-projection problem (Kaufman).
+
+    The Jacobian of the projected residual with respect to τ is ε2·P⊥(∂g/∂τ);
+    its gradient is exact, so the fixed point is the least-squares optimum.
+    """
+    with np.errstate(over="ignore", under="ignore", divide="ignore", invalid="ignore"):
+        g = np.exp(-p.tt / tau[:, None])
+        h = g * p.tt / tau[:, None] ** 2
+        gc = g - ((p.w * g).sum(-1) / p.sw)[:, None]
+        hc = h - ((p.w * h).sum(-1) / p.sw)[:, None]
+        sgg = (p.w * gc * gc).sum(-1)
+        b = (p.wyc * gc).sum(-1) / sgg
+        r = p.yc - b[:, None] * gc
+        hp = hc - ((p.w * hc * gc).sum(-1) / sgg)[:, None] * gc
+        jac = b[:, None] * hp
+        step = (p.w * jac * r).sum(-1) / (p.w * jac * jac).sum(-1)
+    return np.where(np.isfinite(step), step / tau, 0.0)
 
 
 def _log_tau_bounds(p: _Packed, lo_intervals, hi_windows):
@@ -253,7 +317,12 @@ def _log_tau_bounds(p: _Packed, lo_intervals, hi_windows):
 
 
 def _minimise_log_tau(p: _Packed, ok: np.ndarray):
-    """Global minimiser of RSS(log τ) per curve: grid scan, then golden section."""
+    """Global minimiser of RSS(log τ) per curve.
+
+    A log grid locates the global minimum, a short golden-section search
+    narrows it, Gauss–Newton steps (accepted only when RSS does not rise)
+    converge to the optimum.
+    """
     m = p.n.size
     u = np.full(m, np.nan)
     at_bound = np.zeros(m, dtype=bool)
@@ -272,7 +341,7 @@ def _minimise_log_tau(p: _Packed, ok: np.ndarray):
     x2 = a + _PHI * (c - a)
     f1 = _rss(sub, np.exp(x1))
     f2 = _rss(sub, np.exp(x2))
-    while np.max(c - a) > _LOG_TAU_TOL:
+    while np.max(c - a) > _GOLDEN_TOL:
         left = f1 < f2  # minimum in [a, x2]
         c = np.where(left, x2, c)
         a = np.where(left, a, x1)
@@ -280,7 +349,22 @@ def _minimise_log_tau(p: _Packed, ok: np.ndarray):
         f_new = _rss(sub, np.exp(x_new))
         x2, f2, x1, f1 = (np.where(left, x1, x_new), np.where(left, f1, f_new),
                           np.where(left, x_new, x2), np.where(left, f_new, f2))
-    u_sub = np.where(f1 < f2, x1, x2)
+    best = f1 < f2
+    u_sub = np.where(best, x1, x2)
+    f_sub = np.where(best, f1, f2)
+    # RSS differences below this are rounding noise of the running sums
+    noise = 1e-13 * sub.syy + 1e-300
+    damping = np.ones_like(u_sub)
+    for _ in range(_NEWTON_STEPS):
+        step = damping * _gauss_newton_log_tau(sub, np.exp(u_sub))
+        trial = np.clip(u_sub + step, lo, hi)
+        f_trial = _rss(sub, np.exp(trial))
+        accept = f_trial <= f_sub + noise
+        u_sub = np.where(accept, trial, u_sub)
+        f_sub = np.where(accept, np.minimum(f_trial, f_sub), f_sub)
+        damping = np.where(accept, 1.0, 0.25 * damping)
+        if np.max(np.abs(np.where(accept, step, 0.0))) < _LOG_TAU_TOL:
+            break
     u[ok] = u_sub
     at_bound[ok] = (k == 0) | (k == _GRID_POINTS - 1)
     return u, at_bound
@@ -302,23 +386,42 @@ def _rss_threshold(rss_min, n, confidence, sigma_known):
 
 
 def _profile_interval(p: _Packed, u_hat, rss_min, confidence, sigma_known):
-    """Ends of the profile-likelihood interval of τ (0 / inf when open)."""
+    """Ends of the profile-likelihood interval of τ (0 / inf when open).
+
+    The crossing RSS(τ) = threshold between the optimum and a far limit: a few
+    bisection steps, then the Illinois variant of regula falsi.
+    """
     thr = _rss_threshold(rss_min, p.n, confidence, sigma_known)
     lo_lim, hi_lim = _log_tau_bounds(p, _CI_MIN_SAMPLE_INTERVALS, _CI_MAX_WINDOWS)
     ends = []
-    for limit, open_value in ((lo_lim, 0.0), (hi_lim, np.inf)):
-        f_limit = _rss(p, np.exp(limit))
-        closed = f_limit > thr
-        inner, outer = u_hat.copy(), limit.copy()
-        # bisection on the crossing RSS = threshold between the optimum and the limit
-        for _ in range(60):
-            mid = 0.5 * (inner + outer)
-            above = _rss(p, np.exp(mid)) > thr
-            outer = np.where(above, mid, outer)
-            inner = np.where(above, inner, mid)
-            if np.max(np.abs(outer - inner)) < 1e-7:
+    for limit in (lo_lim, hi_lim):
+        f_out = _rss(p, np.exp(limit)) - thr
+        closed = f_out > 0
+        x_in, f_in = u_hat.copy(), np.minimum(_rss(p, np.exp(u_hat)) - thr, -1e-300)
+        x_out = limit.copy()
+        for _ in range(8):
+            mid = 0.5 * (x_in + x_out)
+            f_mid = _rss(p, np.exp(mid)) - thr
+            above = f_mid > 0
+            x_out, f_out = np.where(above, mid, x_out), np.where(above, f_mid, f_out)
+            x_in, f_in = np.where(above, x_in, mid), np.where(above, f_in, f_mid)
+        for _ in range(40):
+            with np.errstate(invalid="ignore", divide="ignore"):
+                x = x_out - f_out * (x_out - x_in) / (f_out - f_in)
+            # open intervals have no sign change: keep them inside their bracket
+            x = np.clip(np.where(np.isfinite(x), x, 0.5 * (x_in + x_out)),
+                        np.minimum(x_in, x_out), np.maximum(x_in, x_out))
+            f_x = _rss(p, np.exp(x)) - thr
+            above = f_x > 0
+            # Illinois: halve the value kept at the end that did not move
+            f_in = np.where(above, f_in * 0.5, f_x)
+            x_in = np.where(above, x_in, x)
+            f_out = np.where(above, f_x, f_out * 0.5)
+            x_out = np.where(above, x, x_out)
+            if np.max(np.where(closed, np.abs(x_out - x_in), 0.0)) < 1e-8:
                 break
-        ends.append(np.where(closed, np.exp(0.5 * (inner + outer)), open_value))
+        crossing = np.exp(0.5 * (x_in + x_out))
+        ends.append(np.where(closed, crossing, 0.0 if limit is lo_lim else np.inf))
     return ends[0], ends[1]
 
 

@@ -287,12 +287,13 @@ def read_lut(path_or_id: str | os.PathLike) -> LookupTable:
     An existing path wins over an identifier of the same name. Reads are cached
     per path (re-read when the file changes on disk).
     """
-    path = pathlib.Path(path_or_id)
-    if not path.is_file():
-        path = dclab_lut_path(str(path_or_id))
-    path = path.resolve()
-    stat = path.stat()
-    return _read_lut_cached(str(path), stat.st_mtime_ns, stat.st_size)
+    name = os.fspath(path_or_id)
+    if os.path.isfile(name):
+        path = os.path.realpath(name)
+    else:
+        path = str(dclab_lut_path(name))
+    stat = os.stat(path)
+    return _read_lut_cached(path, stat.st_mtime_ns, stat.st_size)
 
 
 def resolve_lut(lut) -> LookupTable:
