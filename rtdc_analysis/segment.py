@@ -487,20 +487,63 @@ class SegmentResult:
             lines.append(f"{r['frames_per_s']:.0f} frames/s ({r['seconds']:.2f} s)")
         return "\n".join(lines)
 
-    def to_rtdc(self, path, *, with_masks: bool = True, with_contours: bool = True,
-                images=None, image_bg=None):
-        """Write the events as an .rtdc file with the lead's writer (:mod:`rtdc_analysis.io`)."""
-        from rtdc_analysis.io import write_rtdc  # the .rtdc writer of the io package
+    def rtdc_meta(self, *, channel_width_um: float | None = None,
+                  flow_rate_ul_s: float | None = None, medium: str | None = None,
+                  sample: str | None = None) -> dict:
+        """Complete .rtdc metadata: the source's, completed with the set-up given here.
 
-        contours = None
-        if with_contours:
-            points, offsets = self.contours
-            contours = [points[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
+        Channel width [µm], flow rate [µl/s] and medium must come from the
+        source file or these arguments (a ValueError names what is missing);
+        other required keys the source lacks (date, flash device …) get
+        neutral defaults, listed under ``user:metadata filled``.
+        """
+        from rtdc_analysis.io import REQUIRED_META, make_meta
+
+        meta = dict(self.meta)
+        given = {"setup:channel width": channel_width_um, "setup:flow rate": flow_rate_ul_s,
+                 "setup:medium": medium}
+        for k, v in given.items():
+            if v is not None:
+                meta[k] = v
+        missing = [k for k in given if k not in meta]
+        if missing:
+            raise ValueError("the output .rtdc file needs " + ", ".join(missing) + " which the "
+                             "input does not record: give channel width [µm], flow rate "
+                             "[µl/s] and medium")
+        h, w = self.image_shape
+        defaults = make_meta(pixel_size_um=meta["imaging:pixel size"],
+                             frame_rate_hz=meta.get("imaging:frame rate", float("nan")),
+                             channel_width_um=meta["setup:channel width"],
+                             flow_rate_ul_s=meta["setup:flow rate"],
+                             medium=str(meta["setup:medium"]), roi_shape=(h, w),
+                             sample=sample or "rtdc-analysis segment")
+        filled = [k for k in REQUIRED_META if k not in meta and k != "experiment:event count"]
+        for k in filled:
+            meta[k] = defaults[k]
+        if filled:
+            meta["user:metadata filled"] = ", ".join(filled)
+        meta.setdefault("setup:software version", defaults["setup:software version"])
+        return meta
+
+    def to_rtdc(self, path, *, with_masks: bool = True, with_contours: bool = True,
+                overwrite: bool = False, **setup):
+        """Write the events as an .rtdc file with :func:`rtdc_analysis.io.write_rtdc`.
+
+        ``setup``: ``channel_width_um``, ``flow_rate_ul_s``, ``medium``,
+        ``sample`` for inputs that do not record them (see :meth:`rtdc_meta`).
+        The parameters and the report go to the log ``rtdc-analysis-segment``.
+        """
+        from rtdc_analysis.io import write_rtdc
+
         logs = {"rtdc-analysis-segment": json.dumps(
             {"params": self.params.describe(), "background": self.background,
-             "source": self.source, "report": _jsonable(self.report)}, indent=2).splitlines()}
-        return write_rtdc(path, self.events, self.meta, images=images, image_bg=image_bg,
-                          masks=self.masks if with_masks else None, contours=contours, logs=logs)
+             "source": self.source, "report": _jsonable(self.report),
+             "frame_flags": {k: list(map(str, v)) for k, v in self.frame_flags.items()}},
+            indent=2).splitlines()}
+        return write_rtdc(path, self.events, self.rtdc_meta(**setup),
+                          masks=self.masks if with_masks else None,
+                          contours=self.contours if with_contours else None, logs=logs,
+                          overwrite=overwrite)
 
 
 def _jsonable(d):

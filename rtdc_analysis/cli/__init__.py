@@ -15,6 +15,8 @@ import sys
 SUBCOMMANDS = {
     "measure": "measure",
     "fit": "fit",
+    "segment": "segment",
+    "track": "track",
 }
 
 _DESCRIPTION = """\

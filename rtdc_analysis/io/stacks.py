@@ -496,10 +496,12 @@ class TiffStack(ImageStack):
 class VideoStack(ImageStack):
     """An AVI (or other video) file read with OpenCV, converted to grey.
 
-    Video containers store a nominal playback rate that rarely equals the
-    camera frame rate; pass ``frame_rate_hz`` to set the real one (the stored
-    rate is used only when none is given). Reading is sequential; a frame
-    that fails to decode is reported bad and reading resumes after it.
+    Video containers store a nominal playback rate (often 25 or 30 frames/s)
+    that is not the camera frame rate of a high-speed recording, so it is
+    never used as one: pass ``frame_rate_hz``, else the rate stays unknown
+    (the stored rate is kept in ``meta["video:stored fps"]``). Reading is
+    sequential; a frame that fails to decode is reported bad and reading
+    resumes after it.
     """
 
     def __init__(self, path, *, frame_rate_hz: float | None = None,
@@ -522,8 +524,7 @@ class VideoStack(ImageStack):
         cap.release()
         self.n_frames = max(n, 1)
         self.frame_shape = tuple(int(s) for s in frame.shape[:2])
-        self.frame_rate_hz = float(frame_rate_hz) if frame_rate_hz else (
-            float(stored_fps) if stored_fps and stored_fps > 0 else None)
+        self.frame_rate_hz = float(frame_rate_hz) if frame_rate_hz else None
         self.pixel_size_um = float(pixel_size_um) if pixel_size_um else None
         self.meta = {"video:stored fps": float(stored_fps or 0)}
         self._cap = None
