@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 # error codes (see contour.ERRORS)
-OK, FEW_POINTS, NON_FINITE, ZERO_AREA, SELF_INTERSECTING = 0, 1, 2, 3, 4
+OK, FEW_POINTS, NON_FINITE, ZERO_AREA, SELF_INTERSECTING, CROSSING = 0, 1, 2, 3, 4, 5
 
 # output columns
 (C_AREA, C_PERIM, C_ARC_CV, C_CX, C_CY, C_MU20, C_MU02, C_MU11, C_VOL_ROT,
@@ -146,6 +146,51 @@ def _turning_number(x, y, m, orientation):
 
 
 @njit(cache=True, nogil=True)
+def _star_shaped(x, y, m, bx, by, orientation):
+    """True if the polar angle about (bx, by) advances monotonically once
+    around: then every ray from the barycentre meets the contour once and the
+    polygon is simple. Sign tests and half-axis crossings only, no trigonometry."""
+    w = 0
+    for i in range(m):
+        j = i + 1 if i + 1 < m else 0
+        ax = x[i] - bx
+        ay = y[i] - by
+        cx_ = x[j] - bx
+        cy_ = y[j] - by
+        if (ax * cy_ - ay * cx_) * orientation < 0.0:
+            return False
+        w += _winding_step(ax, ay, cx_, cy_)
+    return abs(w) == 1
+
+
+@njit(cache=True, nogil=True)
+def _has_proper_crossing(x, y, m):
+    """Exact test for two non-adjacent edges crossing each other (touching, as at
+    the one-pixel necks of mask contours, is allowed). O(m²) with a bounding-box
+    rejection; only run on contours that are not star-shaped."""
+    for i in range(m):
+        i2 = i + 1 if i + 1 < m else 0
+        ax, ay, bx_, by_ = x[i], y[i], x[i2], y[i2]
+        xlo, xhi = min(ax, bx_), max(ax, bx_)
+        ylo, yhi = min(ay, by_), max(ay, by_)
+        for j in range(i + 2, m):
+            j2 = j + 1 if j + 1 < m else 0
+            if j2 == i:
+                continue
+            cx_, cy_, dx_, dy_ = x[j], y[j], x[j2], y[j2]
+            if max(cx_, dx_) < xlo or min(cx_, dx_) > xhi or max(cy_, dy_) < ylo \
+                    or min(cy_, dy_) > yhi:
+                continue
+            o1 = (bx_ - ax) * (cy_ - ay) - (by_ - ay) * (cx_ - ax)
+            o2 = (bx_ - ax) * (dy_ - ay) - (by_ - ay) * (dx_ - ax)
+            o3 = (dx_ - cx_) * (ay - cy_) - (dy_ - cy_) * (ax - cx_)
+            o4 = (dx_ - cx_) * (by_ - cy_) - (dy_ - cy_) * (bx_ - cx_)
+            if o1 * o2 < 0.0 and o3 * o4 < 0.0:
+                return True
+    return False
+
+
+@njit(cache=True, nogil=True)
 def _lexicographic_order(x, y, m):
     """Indices sorting the points by x, then y."""
     order = np.argsort(x[:m])
@@ -269,6 +314,14 @@ def _resample_radius(x, y, m, bx, by, orientation, n_res, rbar, theta, rad):
                 monotone = False
             theta[t] = theta[t - 1] + d
         prev = phi
+    # the closing step counts too, and one monotone turn adds up to 2π
+    d = theta[0] - prev
+    if d > np.pi:
+        d -= TWO_PI
+    elif d <= -np.pi:
+        d += TWO_PI
+    if d < -1e-12 or abs(theta[m - 1] + d - theta[0] - TWO_PI) > 1e-9:
+        monotone = False
     if not monotone:
         for t in range(m):
             theta[t] = np.arctan2(np.sin(theta[t]), np.cos(theta[t]))
@@ -282,15 +335,13 @@ def _resample_radius(x, y, m, bx, by, orientation, n_res, rbar, theta, rad):
     theta[m] = theta0 + TWO_PI  # close the contour
     rad[m] = rad[0]
     dphi = TWO_PI / n_res
-    j0 = int(np.ceil((theta0 + np.pi) / dphi - 1e-12))
+    # walk the grid from its first angle at or after θ0, once around
+    j0 = int(np.ceil((theta0 + np.pi) / dphi - 1e-9))
+    first = max(theta0, -np.pi + j0 * dphi)  # rounding may put it a hair below θ0
     p = 0
     for q in range(n_res):
         j = (j0 + q) % n_res
-        target = -np.pi + j * dphi
-        while target < theta0:
-            target += TWO_PI
-        while target >= theta0 + TWO_PI:
-            target -= TWO_PI
+        target = min(first + q * dphi, theta0 + TWO_PI)
         while p < m - 1 and theta[p + 1] <= target:
             p += 1
         t0 = theta[p]
@@ -328,8 +379,8 @@ def _reconstruction_deform(a, b, parity, quad_cos, quad_sin, n_modes):
 
 
 @njit(cache=True, nogil=True)
-def _one(px, py, want_seed, want_hull, n_res, grid_cos, grid_sin, quad_cos, quad_sin,
-         out, x, y, hx, hy, theta, rad, rbar, a, b):
+def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, quad_cos,
+         quad_sin, out, x, y, hx, hy, theta, rad, rbar, a, b):
     n_modes = grid_cos.shape[1]
     m, finite, integer = _compact(px, py, x, y)
     out[C_NPTS] = m
@@ -343,13 +394,16 @@ def _one(px, py, want_seed, want_hull, n_res, grid_cos, grid_sin, quad_cos, quad
         x[i] -= x0
         y[i] -= y0
     area, bx, by, mu20, mu02, mu11, per, arc = _polygon_moments(x, y, m)
-    if area == 0.0:
-        return ZERO_AREA
-    s = 1.0 if area > 0 else -1.0
+    s = 1.0 if area >= 0 else -1.0
+    # before the area test: a symmetric figure-eight has zero area too
     turning = _turning_number(x, y, m, s)
     out[C_TURNING] = turning
     if abs(np.round(turning)) != 1.0:
         return SELF_INTERSECTING
+    if area == 0.0:
+        return ZERO_AREA
+    if check_simple and not _star_shaped(x, y, m, bx, by, s) and _has_proper_crossing(x, y, m):
+        return CROSSING
     out[C_AREA] = abs(area)
     out[C_PERIM] = per
     out[C_ARC_CV] = arc if integer else per
@@ -401,8 +455,8 @@ def _one(px, py, want_seed, want_hull, n_res, grid_cos, grid_sin, quad_cos, quad
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def measure_packed(points, offsets, want_seed, want_hull, n_res, grid_cos, grid_sin,
-                   quad_cos, quad_sin, n_chunks):
+def measure_packed(points, offsets, want_seed, want_hull, check_simple, n_res, grid_cos,
+                   grid_sin, quad_cos, quad_sin, n_chunks):
     """Per-contour raw results (n, N_COLS) and error codes (n,) int8."""
     n = offsets.shape[0] - 1
     out = np.full((n, N_COLS), np.nan)
@@ -426,9 +480,9 @@ def measure_packed(points, offsets, want_seed, want_hull, n_res, grid_cos, grid_
         for i in range(c * n // n_chunks, (c + 1) * n // n_chunks):
             lo = offsets[i]
             hi = offsets[i + 1]
-            err[i] = _one(points[lo:hi, 0], points[lo:hi, 1], want_seed, want_hull, n_res,
-                          grid_cos, grid_sin, quad_cos, quad_sin, out[i], x, y, hx, hy,
-                          theta, rad, rbar, a, b)
+            err[i] = _one(points[lo:hi, 0], points[lo:hi, 1], want_seed, want_hull,
+                          check_simple, n_res, grid_cos, grid_sin, quad_cos, quad_sin, out[i],
+                          x, y, hx, hy, theta, rad, rbar, a, b)
     return out, err
 
 
@@ -456,11 +510,13 @@ def fourier_single(px, py, n_res, grid_cos, grid_sin):
         x[i] -= x0
         y[i] -= y0
     area, bx, by, _, _, _, _, _ = _polygon_moments(x, y, m)
-    if area == 0.0:
-        return ZERO_AREA, a, b, rbar, np.nan, np.nan
-    s = 1.0 if area > 0 else -1.0
+    s = 1.0 if area >= 0 else -1.0
     if abs(np.round(_turning_number(x, y, m, s))) != 1.0:
         return SELF_INTERSECTING, a, b, rbar, np.nan, np.nan
+    if area == 0.0:
+        return ZERO_AREA, a, b, rbar, np.nan, np.nan
+    if not _star_shaped(x, y, m, bx, by, s) and _has_proper_crossing(x, y, m):
+        return CROSSING, a, b, rbar, np.nan, np.nan
     theta = np.empty(n + 2)
     rad = np.empty(n + 2)
     _resample_radius(x, y, m, bx, by, s, n_res, rbar, theta, rad)

@@ -85,6 +85,7 @@ ERRORS = {
     2: "non-finite coordinates (NaN or inf)",
     3: "zero area (degenerate polygon)",
     4: "self-intersecting polygon (turning number {turning:.0f})",
+    5: "self-intersecting polygon (edges cross)",
 }
 
 
@@ -181,7 +182,7 @@ def _trig_tables(n_modes: int, n_resample: int):
 
 
 def _run_kernel(pc: PackedContours, want_seed: bool, want_hull: bool, n_modes: int,
-                n_resample: int):
+                n_resample: int, check_simple: bool = True):
     from rtdc_analysis import _contour_kernels as K
 
     _, gc, gs, qc, qs = _trig_tables(n_modes, n_resample)
@@ -190,8 +191,8 @@ def _run_kernel(pc: PackedContours, want_seed: bool, want_hull: bool, n_modes: i
 
     # a few chunks per thread balance the load; each chunk reuses its buffers
     n_chunks = 16 * numba.get_num_threads()
-    return K.measure_packed(pts, pc.offsets, want_seed, want_hull, int(n_resample),
-                            gc, gs, qc, qs, n_chunks)
+    return K.measure_packed(pts, pc.offsets, want_seed, want_hull, check_simple,
+                            int(n_resample), gc, gs, qc, qs, n_chunks)
 
 
 # --------------------------------------------------------------------------
@@ -315,12 +316,12 @@ def measure(
 
 
 def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
-           columns: str) -> pd.DataFrame:
+           columns: str, check_simple: bool = True) -> pd.DataFrame:
     from rtdc_analysis import _contour_kernels as K
 
     want_seed = columns in ("all", "seed")
     want_hull = columns in ("all", "dclab")
-    raw, err = _run_kernel(pc, want_seed, want_hull, n_modes, n_resample)
+    raw, err = _run_kernel(pc, want_seed, want_hull, n_modes, n_resample, check_simple)
     col = {name: raw[:, getattr(K, "C_" + name)] for name in (
         "AREA", "PERIM", "ARC_CV", "CX", "CY", "MU20", "MU02", "MU11", "VOL_ROT", "H_AREA",
         "H_PERIM", "H_ARC_CV", "H_CX", "H_CY", "H_MU20", "H_MU02", "VOLUME", "D_EVEN",
@@ -467,9 +468,15 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     ``columns="dclab"`` by default (the Shape-In/dcnum set); ``"all"`` adds
     the seed's polygon measures including D_even/D_odd.
     """
+    if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
+        raise ValueError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
+    if columns not in ("all", "seed", "dclab"):
+        raise ValueError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
+    _check_modes(n_modes, n_resample)
     points, offsets, counts = contours_from_masks(masks, return_counts=True)
-    df = measure((points, offsets), pixel_size_um, n_modes=n_modes, n_resample=n_resample,
-                 columns=columns)
+    # OpenCV's border following never produces crossing edges: skip that test
+    df = _table(PackedContours(points, offsets), float(pixel_size_um), n_modes, n_resample,
+                columns, check_simple=False)
     empty = counts == 0
     df.loc[empty, "error"] = "empty mask (no object)"
     df["n_objects"] = counts
