@@ -602,7 +602,6 @@ def fit_kelvin_voigt(t_s, strain, weights=None, *, confidence: float = 0.95,
     params["eps2_ref"].set(value=float(b0[0]))
     params["tau"].set(value=tau0, min=tau_lo, max=tau_hi)
     params["t_ref"].set(value=float(p.t_ref[0]), vary=False)
-    params.add("eps2", expr="eps2_ref*exp(t_ref/tau)")
     result = model.fit(y_fit, params, t=t_fit, weights=w_fit, scale_covar=not sigma_known,
                        max_nfev=2000, fit_kws={"Dfun": _kelvin_voigt_shifted_jacobian,
                                                  "ftol": 1e-12, "xtol": 1e-12})
@@ -614,6 +613,14 @@ def fit_kelvin_voigt(t_s, strain, weights=None, *, confidence: float = 0.95,
         return float(value) if value is not None else float("nan")
 
     corr = par["tau"].correl.get("eps1", float("nan")) if par["tau"].correl else float("nan")
+    # ε2 at t = 0 of the caller's clock, by the delta method on lmfit's covariance
+    # (an lmfit expression parameter would do the same, at several times the cost)
+    eps2_ref = np.array([float(par["eps2_ref"].value)])
+    if result.covar is not None and list(result.var_names) == ["eps1", "eps2_ref", "tau"]:
+        cov = np.asarray(result.covar, dtype=float)[None]
+    else:
+        cov = np.full((1, 3, 3), np.nan)
+    eps2, eps2_se = _eps2_at_zero(eps2_ref, np.array([tau]), p.t_ref[:1], cov)
     rss_min = float(np.sum((result.residual) ** 2))
     at_bound = not (tau_lo * 1.000001 < tau < tau_hi / 1.000001)
     if ci == "profile":
@@ -629,7 +636,7 @@ def fit_kelvin_voigt(t_s, strain, weights=None, *, confidence: float = 0.95,
         identified, reason = False, "; ".join(filter(None, [reason, "lmfit: " + result.message]))
     return KelvinVoigtFit(
         tau_s=tau, tau_stderr_s=stderr("tau"), eps1=float(par["eps1"].value),
-        eps1_stderr=stderr("eps1"), eps2=float(par["eps2"].value), eps2_stderr=stderr("eps2"),
+        eps1_stderr=stderr("eps1"), eps2=float(eps2[0]), eps2_stderr=float(eps2_se[0]),
         tau_ci_s=tau_ci, identified=identified, reason=reason, corr_tau_eps1=float(corr),
         rss=rss_min, n_points=n, sample_interval_s=float(p.dt[0]),
         window_s=float(p.window[0]), t_ref_s=float(p.t_ref[0]), confidence=confidence,
