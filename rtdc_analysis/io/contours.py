@@ -181,6 +181,10 @@ def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None 
     n = len(cs)
     if table is not None and len(table) != n:
         raise ValueError(f"table has {len(table)} rows for {n} contours")
+    reserved = {"contour", "x", "y", "x_um", "y_um", "x_px", "y_px"}
+    if table is not None and reserved & set(table.columns):
+        raise ValueError(f"table columns {sorted(reserved & set(table.columns))} would clash "
+                         "with the coordinate columns; rename them")
     if suffix == ".csv":
         ids = np.repeat(np.arange(n), np.diff(cs.offsets))
         df = pd.DataFrame({"contour": ids, f"x_{unit}": cs.points[:, 0],
