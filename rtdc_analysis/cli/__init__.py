@@ -20,11 +20,8 @@ SUBCOMMANDS = {
 }
 
 _DESCRIPTION = """\
-rtdc-analysis: turn deformability-cytometry recordings and simulations into cell mechanics.
-
-Typical steps:
-  measure    shape features (area, deformation, inertia ratio, Fourier shapes, volume)
-             of every cell contour in an .rtdc file or a table of contours
+rtdc-analysis: turn deformability-cytometry recordings and simulations into cell mechanics
+(shape features, Young's modulus, viscosity) and simulate cells in the channel.
 
 Run 'rtdc-analysis <command> --help' for what a command needs and writes.
 """

@@ -1,0 +1,125 @@
+"""``rtdc-analysis measure``: shape features of every contour in a file."""
+from __future__ import annotations
+
+HELP = "shape features (area, deformation, inertia ratio, Fourier shapes, volume) of cell contours"
+DESCRIPTION = """\
+Measure the shape of every cell in a recording or a set of simulated contours.
+
+INPUT is one of
+  an .rtdc file   contours are traced from its cell masks (or taken from its
+                  stored contours when it has no masks); the pixel size comes
+                  from the file
+  a contour file  .csv (columns contour, x_um, y_um — or x_px, y_px with
+                  --pixel-size), .h5 or .npz with points/offsets
+Use --example instead of INPUT for a small bundled example recording.
+
+Output (-o): a table with one row per cell — .csv, or .rtdc (the input's
+metadata, its images and masks, and the new features; readable by dclab and
+Shape-Out). Columns: area_um [µm²], deform (1 − circularity, on the convex
+hull, as Shape-In), inert_ratio_raw (inertia ratio), deform_even / deform_odd
+(Fourier shapes), volume and volume_rot [µm³], positions [µm], and more; the
+'error' column says why a contour could not be measured.
+
+Example:
+  rtdc-analysis measure --example -o example_measures.csv
+  rtdc-analysis measure cells.rtdc -o cells_measures.rtdc
+"""
+
+
+def add_arguments(p):
+    p.add_argument("input", nargs="?", help=".rtdc recording or contour file (.csv/.h5/.npz)")
+    p.add_argument("--example", action="store_true", help="use the bundled example recording")
+    p.add_argument("-o", "--output", help="output table (.csv or .rtdc); default: INPUT_measures.csv")
+    p.add_argument("--pixel-size", type=float, metavar="UM",
+                   help="pixel size in µm (for contour files in pixels, or to override the file's)")
+    p.add_argument("--columns", choices=["all", "seed", "dclab"], default="all",
+                   help="all features (default), the paper's polygon set only, or the "
+                        "Shape-In/dcnum set only")
+    p.add_argument("--modes", type=int, default=10,
+                   help="Fourier modes for deform_even/deform_odd (default 10, as the paper)")
+    p.add_argument("--chunk-size", type=int, default=5000, metavar="N",
+                   help="events read and measured at a time (memory use; default 5000)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+
+
+def run(args) -> int:
+    import pathlib
+
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from rtdc_analysis import contour, io
+    from rtdc_analysis.cli import CLIError
+
+    if args.example:
+        if args.input:
+            raise CLIError("give either INPUT or --example, not both")
+        from rtdc_analysis.examples import example_path
+
+        src = example_path()
+    elif args.input:
+        src = pathlib.Path(args.input)
+    else:
+        raise CLIError("no INPUT given (or use --example)")
+    if not src.exists():
+        raise CLIError(f"{src}: no such file")
+    out = pathlib.Path(args.output) if args.output else \
+        pathlib.Path(src.stem + "_measures.csv")
+    if out.suffix.lower() not in (".csv", ".rtdc"):
+        raise CLIError(f"{out}: output must end in .csv or .rtdc")
+    if out.exists() and not args.overwrite:
+        raise CLIError(f"{out}: exists (use --overwrite to replace it)")
+    if args.chunk_size < 1:
+        raise CLIError("--chunk-size must be at least 1")
+    kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
+
+    if src.suffix.lower() == ".rtdc":
+        f = io.read_rtdc(src)
+        with f:
+            px = args.pixel_size or f.pixel_size_um
+            parts = []
+            n = len(f)
+            has_masks = "mask" in f._events
+            if not has_masks and not f.has_contours:
+                raise CLIError(f"{src}: has neither masks nor contours to measure")
+            with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000) as bar:
+                if has_masks:
+                    for start, chunk in f.iter_chunks("mask", args.chunk_size):
+                        parts.append(contour.measure_masks(chunk, px, **kw))
+                        bar.update(len(chunk))
+                else:
+                    for start in range(0, n, args.chunk_size):
+                        stop = min(n, start + args.chunk_size)
+                        parts.append(contour.measure(f.contours(start, stop), px, **kw))
+                        bar.update(stop - start)
+            table = pd.concat(parts, ignore_index=True)
+            for keep in ("frame", "time", "index"):
+                if keep in f.features:
+                    table.insert(0, keep, f[keep])
+            if out.suffix.lower() == ".rtdc":
+                io.write_rtdc(out, table, dict(f.meta), images=f["image"][:]
+                              if "image" in f._events else None,
+                              masks=f["mask"][:] if has_masks else None,
+                              overwrite=args.overwrite)
+            else:
+                table.to_csv(out, index=False)
+    else:
+        cs = io.read_contours(src, pixel_size_um=args.pixel_size)
+        table = cs.measure(**kw)
+        if out.suffix.lower() == ".rtdc":
+            raise CLIError("contour files are measured into .csv; .rtdc output needs a recording")
+        table.to_csv(out, index=False)
+
+    bad = (table["error"] != "").sum()
+    ok = table[table["error"] == ""]
+    print(f"measured {len(table)} contours from {src.name} -> {out}")
+    if len(ok):
+        cols = [c for c in ("area_um", "deform", "inert_ratio_raw", "volume") if c in ok]
+        summary = ", ".join(f"{c} median {np.median(ok[c]):.4g}" for c in cols)
+        print(f"  {summary}")
+    if bad:
+        reasons = table.loc[table["error"] != "", "error"].value_counts()
+        print(f"  {bad} contour(s) not measurable: " +
+              "; ".join(f"{k} ({v})" for k, v in reasons.items()))
+    return 0
