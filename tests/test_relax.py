@@ -358,3 +358,30 @@ def test_fit_cli_reports_missing_settings(tmp_path):
     events.drop(columns="track_id").to_csv(tracks, index=False)
     with pytest.raises(CLIError, match="track_id"):
         _run_fit_cli(base)
+
+
+def test_fit_cli_reads_settings_from_rtdc_metadata(tmp_path):
+    """An .rtdc events file: W, Q, medium, temperature and pixel size from its metadata."""
+    from rtdc_analysis.io import make_meta, write_rtdc
+
+    rng = np.random.default_rng(8)
+    events = _track_table(rng, [8e-4], inlet_x_um=30.0)
+    events["area_um"] = rng.normal(90.0, 1.0, len(events))
+    events["deform"] = rng.normal(0.02, 0.001, len(events))
+    meta = make_meta(pixel_size_um=0.34, frame_rate_hz=4000.0, channel_width_um=20.0,
+                     flow_rate_ul_s=0.04, medium="CellCarrier", roi_shape=(80, 1200),
+                     temperature_c=24.0)
+    path = write_rtdc(tmp_path / "tracks.rtdc", events, meta)
+    out = tmp_path / "res.csv"
+    assert _run_fit_cli([str(path), "-o", str(out), "--inlet-x-px", str(30.0 / 0.34),
+                         "--no-figure"]) == 0
+    from_file = pd.read_csv(out)
+    csv = tmp_path / "tracks.csv"
+    events.to_csv(csv, index=False)
+    out2 = tmp_path / "res2.csv"
+    _run_fit_cli([str(csv), "-o", str(out2), "--inlet-x-um", "30", "--no-figure",
+                  "--channel-width-um", "20", "--flow-rate-ul-s", "0.04", "--medium",
+                  "CellCarrier", "--temperature-c", "24", "--pixel-size-um", "0.34"])
+    explicit = pd.read_csv(out2)
+    np.testing.assert_allclose(from_file["tau_s"], explicit["tau_s"], rtol=1e-9)
+    np.testing.assert_allclose(from_file["emodulus_pa"], explicit["emodulus_pa"], rtol=1e-9)
