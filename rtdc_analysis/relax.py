@@ -897,6 +897,14 @@ def fit_relaxation_curve(pos_x_um, strain, *, velocity_m_s=None, t_s=None,
     return fit_kelvin_voigt(t[keep], y[keep], w, **fit_kw)
 
 
+def _linked_only(frame):
+    """Events that belong to a track (the tracker marks unlinked sightings with −1)."""
+    ids = frame["track_id"]
+    if np.issubdtype(ids.dtype, np.number):
+        return frame[ids.to_numpy() >= 0]
+    return frame
+
+
 def fit_tracks(events, *, measure: str = "inert_ratio_sq", inlet_x_um: float = 0.0,
                window_x_um: tuple = (50.0, 300.0), method: str = "lmfit",
                confidence: float = 0.95, progress: bool = False):
@@ -907,7 +915,8 @@ def fit_tracks(events, *, measure: str = "inert_ratio_sq", inlet_x_um: float = 0
     column(s) of ``measure``. Samples with x − ``inlet_x_um`` inside
     ``window_x_um`` are fitted; the clock is the time since the cell passed the
     inlet, from a straight-line fit of x(t) in the window (constant speed in
-    the channel), so ε1 + ε2 is the strain at the inlet. ``method``: "lmfit"
+    the channel), so ε1 + ε2 is the strain at the inlet. Rows with a negative
+    ``track_id`` (unlinked sightings) are ignored. ``method``: "lmfit"
     (the reference, one fit per track) or "batch" (variable projection, all
     tracks at once). Returns a DataFrame indexed by ``track_id`` with the fit
     fields plus ``velocity_m_s`` and ``t_inlet_s``.
@@ -920,6 +929,7 @@ def fit_tracks(events, *, measure: str = "inert_ratio_sq", inlet_x_um: float = 0
     missing = [c for c in ("track_id", "time", "pos_x") if c not in frame.columns]
     if missing:
         raise ValueError(f"the events table lacks the column(s) {missing}")
+    frame = _linked_only(frame)
     strain = strain_measure(frame, measure)
     x_rel = frame["pos_x"].to_numpy(dtype=float) - inlet_x_um
     inside = (x_rel >= window_x_um[0]) & (x_rel <= window_x_um[1])
@@ -994,6 +1004,13 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
     from rtdc_analysis import emodulus as _emodulus
 
     frame = pd.DataFrame(events).reset_index(drop=True)
+    if temperature_c is not None and np.ndim(temperature_c):
+        if np.shape(temperature_c) != (len(frame),):
+            raise ValueError(f"temperature_c has {np.shape(temperature_c)} values for "
+                             f"{len(frame)} events")
+        frame = frame.assign(_temperature_c=np.asarray(temperature_c, dtype=float))
+    if "track_id" in frame.columns:
+        frame = _linked_only(frame).reset_index(drop=True)
     for col in ("area_um", "deform"):
         if col not in frame.columns:
             raise ValueError(f"the events table lacks {col!r}, needed for the Young's modulus")
@@ -1004,10 +1021,7 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
     stationary = (x_rel >= stationary_x_um[0]) & (x_rel <= stationary_x_um[1])
     temps = temperature_c
     if temps is not None and np.ndim(temps):
-        temps = np.asarray(temps, dtype=float)
-        if temps.shape != (len(frame),):
-            raise ValueError(f"temperature_c has {temps.shape} values for {len(frame)} events")
-        temps = temps[stationary]
+        temps = frame["_temperature_c"].to_numpy()[stationary]
     with warnings.catch_warnings(record=True):
         warnings.simplefilter("always", _emodulus.LUTRangeWarning)
         emod = _emodulus.get_emodulus(

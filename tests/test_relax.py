@@ -385,3 +385,29 @@ def test_fit_cli_reads_settings_from_rtdc_metadata(tmp_path):
     explicit = pd.read_csv(out2)
     np.testing.assert_allclose(from_file["tau_s"], explicit["tau_s"], rtol=1e-9)
     np.testing.assert_allclose(from_file["emodulus_pa"], explicit["emodulus_pa"], rtol=1e-9)
+
+
+def test_unlinked_events_and_time_from_frames(tmp_path):
+    rng = np.random.default_rng(12)
+    events = _track_table(rng, [8e-4], inlet_x_um=30.0, frame_rate_hz=4000.0)
+    events["area_um"] = rng.normal(90.0, 1.0, len(events))
+    events["deform"] = rng.normal(0.02, 0.001, len(events))
+    stray = events.iloc[:7].assign(track_id=-1, inert_ratio_raw=3.0)
+    with_stray = pd.concat([events, stray], ignore_index=True)
+    fits = relax.fit_tracks(with_stray, inlet_x_um=30.0)
+    assert list(fits.index) == [0]
+    np.testing.assert_allclose(fits["tau_s"], relax.fit_tracks(events, inlet_x_um=30.0)["tau_s"])
+    # a table with frames only: time = frame / frame rate
+    frames_only = events.assign(frame=np.round(events["time"] * 4000.0)).drop(columns="time")
+    csv = tmp_path / "frames.csv"
+    frames_only.to_csv(csv, index=False)
+    base = [str(csv), "-o", str(tmp_path / "r.csv"), "--inlet-x-um", "30", "--no-figure",
+            "--channel-width-um", "20", "--flow-rate-ul-s", "0.04",
+            "--viscosity-mpa-s", "6", "--pixel-size-um", "0.34"]
+    from rtdc_analysis.cli import CLIError
+
+    with pytest.raises(CLIError, match="frame-rate"):
+        _run_fit_cli(base)
+    assert _run_fit_cli(base + ["--frame-rate-hz", "4000"]) == 0
+    res = pd.read_csv(tmp_path / "r.csv")
+    assert abs(res["tau_s"].iloc[0] - 8e-4) < 4 * res["tau_stderr_s"].iloc[0]

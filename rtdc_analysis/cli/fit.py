@@ -47,6 +47,9 @@ def add_arguments(parser) -> None:
                        "coordinates of pos_x)")
     inlet.add_argument("--inlet-x-px", type=float, metavar="X",
                        help="the same in pixels (needs the pixel size)")
+    where.add_argument("--frame-rate-hz", type=float, metavar="HZ",
+                       help="camera frame rate, to compute 'time' from 'frame' when the "
+                       "table has no time column (default: the file's imaging:frame rate)")
     where.add_argument("--window-um", type=float, nargs=2, default=(50.0, 300.0),
                        metavar=("START", "END"), help="fit the relaxation between these "
                        "distances after the inlet [µm] (default: 50 300)")
@@ -107,6 +110,12 @@ def run(args) -> int:
         raise CLIError(f"{path}: no such file")
     events = read_table(path)
     meta = _metadata(path)
+    if "time" not in events.columns and "frame" in events.columns:
+        rate = args.frame_rate_hz or meta.get("imaging:frame rate")
+        if not rate:
+            raise CLIError(f"{path} has no 'time' column: give --frame-rate-hz to compute "
+                           "it from 'frame'")
+        events["time"] = events["frame"].to_numpy(dtype=float) / float(rate)
     missing = [c for c in ("track_id", "time", "pos_x", "area_um", "deform")
                if c not in events.columns]
     if missing:
