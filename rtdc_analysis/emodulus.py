@@ -25,7 +25,6 @@ Results are in Pa (dclab returns kPa).
 from __future__ import annotations
 
 import collections
-import os
 import threading
 import warnings
 

@@ -1067,7 +1067,8 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
     remaining = np.exp(-lag_s / out["tau_s"].to_numpy())
     flags = []
     for j, track_id in enumerate(ids):
-        notes = [] if out["identified"].iloc[j] else [str(out["reason"].iloc[j]) or "τ not identified"]
+        notes = [] if out["identified"].iloc[j] else [
+            str(out["reason"].iloc[j]) or "τ not identified"]
         n_s, n_ok = out["n_stationary"].iloc[j], int(e_count.get(track_id, 0))
         if n_s == 0:
             notes.append(f"no frames in the stationary region x = {stationary_x_um[0]:g}–"

@@ -184,11 +184,11 @@ def run(args) -> int:
 
     table = results.reset_index()
     out = write_table(args.output, table)
-    n = len(table)
-    n_ok = int(table["identified"].sum())
-    print(f"{n} tracks, τ identified in {n_ok}; median τ = "
-          f"{np.nanmedian(table['tau_s'][table['identified']]) * 1e3 if n_ok else float('nan'):.3g}"
-          f" ms, median η_a = {np.nanmedian(table['eta_a_pa_s'][table['identified']]) if n_ok else float('nan'):.3g} Pa s -> {out}")
+    ok = table["identified"].to_numpy(dtype=bool)
+    median_tau_ms = np.nanmedian(table["tau_s"][ok]) * 1e3 if ok.any() else float("nan")
+    median_eta = np.nanmedian(table["eta_a_pa_s"][ok]) if ok.any() else float("nan")
+    print(f"{len(table)} tracks, τ identified in {int(ok.sum())}; median τ = "
+          f"{median_tau_ms:.3g} ms, median η_a = {median_eta:.3g} Pa s -> {out}")
     if not args.no_figure:
         figure = pathlib.Path(args.figure) if args.figure else out.with_name(
             out.stem + "_fits.png")
