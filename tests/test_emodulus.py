@@ -110,6 +110,16 @@ def test_result_is_pa_not_kpa():
     assert value[0] == pytest.approx(lut.emodulus_kpa[i] * 1e3, rel=1e-9)
 
 
+def test_isoelastic_points_of_the_he_2d_table():
+    """(area, D) on the HE-2D-FEM-22 isolines at A = πr² (shared/notes/reference.md)."""
+    radius = np.repeat([5.0, 7.0], 4)
+    deform = [0.0198, 0.0083, 0.0047, 0.0020, 0.0498, 0.0212, 0.0120, 0.0051]
+    expected_kpa = np.tile([1.0, 1.5, 2.0, 3.0], 2)
+    e = emodulus.get_emodulus(np.pi * radius**2, deform, lut="HE-2D-FEM-22")
+    # the isoline moduli are rounded ("E ≈ ..."), the deformations to 2-3 digits
+    np.testing.assert_allclose(e, expected_kpa * 1e3, rtol=0.03)
+
+
 def test_outside_points_are_nan_with_count_and_warning():
     area = np.array([100.0, 100.0, 5000.0, np.nan, 80.0])
     deform = np.array([0.02, 0.5, 0.02, 0.02, np.nan])
