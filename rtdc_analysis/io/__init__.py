@@ -6,16 +6,29 @@
 * :mod:`rtdc_analysis.io.lut` — look-up tables in dclab's ``lut_*.txt`` format
 * :mod:`rtdc_analysis.io.stacks` — image stacks (.rtdc, TIFF, AVI)
 
-Only the light, always-needed names are imported here.
+The names below are imported lazily, so ``import rtdc_analysis.io.lut`` does
+not pay for h5py and pandas.
 """
-from rtdc_analysis.io.rtdc import (  # noqa: F401
-    EXTRA_GROUP,
-    REQUIRED_META,
-    RTDCFile,
-    RTDCFormatError,
-    make_meta,
-    read_rtdc,
-    write_rtdc,
-)
-from rtdc_analysis.io.contours import read_contours, write_contours  # noqa: F401
-from rtdc_analysis.io.tables import read_table, write_table  # noqa: F401
+from __future__ import annotations
+
+import importlib
+
+_LAZY = {
+    "EXTRA_GROUP": "rtdc", "REQUIRED_META": "rtdc", "RTDCFile": "rtdc",
+    "RTDCFormatError": "rtdc", "make_meta": "rtdc", "read_rtdc": "rtdc", "write_rtdc": "rtdc",
+    "ContourSet": "contours", "read_contours": "contours", "write_contours": "contours",
+    "read_table": "tables", "write_table": "tables",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        mod = importlib.import_module(f"rtdc_analysis.io.{_LAZY[name]}")
+        return getattr(mod, name)
+    raise AttributeError(f"module 'rtdc_analysis.io' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
