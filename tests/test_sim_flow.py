@@ -225,3 +225,166 @@ def test_vectorized_assembly_equals_the_forms(case):
         J, R = ns.assemble(basis, x, **kw)
         assert abs(J - J_ref).max() <= 1e-12 * abs(J_ref).max()
         assert np.max(np.abs(R - R_ref)) <= 1e-12 * np.max(np.abs(R_ref))
+
+
+# -- developed duct and pipe flow (sim.flow) -------------------------------------------------
+
+from rtdc_analysis.sim.flow import (  # noqa: E402
+    developed_flow,
+    equivalent_channel,
+    equivalent_radius_um,
+    power_law_pipe_profile,
+)
+from rtdc_analysis.sim.solvers import ConvergenceError  # noqa: E402
+
+Q_SEED_M3_S = 0.04e-9
+
+
+def rectangular_duct_series(width, height, mu, G, terms=200):
+    """Newtonian duct flow, half-widths a (y) and b (z): (u_centre, Q) from the classical series.
+
+    u(y, z) = 16a²G/(μπ³) Σ_{i odd} (−1)^((i−1)/2) [1 − cosh(iπz/2a)/cosh(iπb/2a)] cos(iπy/2a)/i³,
+    Q = 4ba³G/(3μ) [1 − 192a/(π⁵b) Σ_{i odd} tanh(iπb/2a)/i⁵]   (e.g. White, Viscous Fluid Flow).
+    """
+    a, b = width / 2, height / 2
+    i = np.arange(1, 2 * terms, 2, dtype=float)
+    x = i * np.pi * b / (2 * a)
+    sech = 2 * np.exp(-x) / (1 + np.exp(-2 * x))
+    u0 = 16 * a**2 * G / (mu * np.pi**3) * np.sum((-1) ** ((i - 1) / 2) * (1 - sech) / i**3)
+    Q = 4 * b * a**3 * G / (3 * mu) * (1 - 192 * a / (np.pi**5 * b) * np.sum(np.tanh(i * np.pi * b / (2 * a)) / i**5))
+    return u0, Q
+
+
+def herold_wall_shear_rate(flow_rate_m3_s, width_m, n):
+    """Mean wall shear rate of a power-law fluid in a square duct, Herold (2017) / Son (2007).
+
+    The shear-rate part of dclab's 'herold-2017' viscosity model (reference.md), with the
+    flow index of our fluid instead of the one of 0.49 % MC-PBS.
+    """
+    term1 = 1.1856 * 6 * flow_rate_m3_s / width_m**3 * 2 / 3
+    term2 = 0.6771 / 0.5928 + 0.2121 / (0.5928 * n)
+    return term1 * term2
+
+
+def test_seed_channel_numbers():
+    """20 × 20 µm, 0.04 µl/s, m = 0.4057 Pa sⁿ, n = 0.6039: seed §3.3.1."""
+    flow = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, m_pa_sn=0.4057, n=0.6039, shape="rectangle")
+    # "a maximum velocity magnitude of 0.184 m/s in the centre of the channel"
+    assert round(flow.u_max_m_s, 3) == 0.184
+    assert round(flow.u_max_m_s, 4) == 0.1841
+    # "the apparent viscosity ... 6 mPa s" (Herold 2017: η at the mean wall shear rate)
+    assert round(flow.apparent_viscosity_pa_s * 1e3) == 6
+    # independent estimate of the mean wall shear rate (Son's approximation, ~1 %)
+    assert flow.wall_shear_rate_s == pytest.approx(herold_wall_shear_rate(Q_SEED_M3_S, 20e-6, 0.6039), rel=0.015)
+    # force balance: mean wall shear stress G·A/P is what the wall feels on average
+    assert flow.wall_shear_stress_pa == pytest.approx(flow.dp_dx_pa_m * 400e-12 / 80e-6)
+    assert flow.u_mean_m_s == pytest.approx(Q_SEED_M3_S / 400e-12)
+    assert 0.1 < flow.reynolds_number < 1.0  # "Re ≈ 0.3"
+    # the field integrates back to the flow rate (P2 nodal values on a fine probe grid)
+    y = np.linspace(-10e-6, 10e-6, 201)
+    Y, Z = np.meshgrid(y, y)
+    U = flow.velocity_at_m(Y, Z)
+    Q_probe = np.trapezoid(np.trapezoid(U, y, axis=1), y)
+    assert Q_probe == pytest.approx(Q_SEED_M3_S, rel=2e-3)
+    assert flow.velocity_at_um(0.0, 0.0) == pytest.approx(flow.u_max_m_s)
+    assert flow.velocity_at_um(10.0, 3.0) == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("width_um, height_um", [(20.0, 20.0), (30.0, 15.0), (10.0, 25.0)])
+def test_newtonian_duct_against_series(width_um, height_um):
+    mu = 6e-3
+    flow = developed_flow(width_um, height_um, flow_rate_ul_s=0.04, m_pa_sn=mu, n=1.0)
+    u0_unit, Q_unit = rectangular_duct_series(width_um * 1e-6, height_um * 1e-6, mu, 1.0)
+    G = Q_SEED_M3_S / Q_unit
+    assert flow.dp_dx_pa_m == pytest.approx(G, rel=1e-5)
+    assert flow.u_max_m_s == pytest.approx(u0_unit * G, rel=1e-5)
+    assert flow.equivalent_newtonian_viscosity_pa_s == pytest.approx(mu, rel=1e-5)
+
+
+@pytest.mark.parametrize("n", [0.6039, 1.0, 0.35])
+def test_power_law_pipe_against_analytic_profile(n):
+    R_um, m = 10.9386, 0.4057
+    flow = developed_flow(flow_rate_ul_s=0.04, m_pa_sn=m, n=n, shape="circle", radius_um=R_um)
+    R = R_um * 1e-6
+    profile, u_mean, u_max = power_law_pipe_profile(Q_SEED_M3_S, R, n)
+    assert u_max == pytest.approx(u_mean * (3 * n + 1) / (n + 1))
+    assert flow.u_max_m_s == pytest.approx(u_max, rel=2e-4)
+    assert flow.u_mean_m_s == pytest.approx(u_mean)
+    G = 2 * m / R * ((3 * n + 1) / n * u_mean / R) ** n
+    assert flow.dp_dx_pa_m == pytest.approx(G, rel=2e-4)
+    assert flow.wall_shear_rate_s == pytest.approx((3 * n + 1) / n * u_mean / R, rel=2e-3)
+    r = np.linspace(0, R, 23)
+    assert np.allclose(flow.radial_profile(r), profile(r), rtol=0, atol=2e-3 * u_max)
+    assert flow.velocity_at_m(3e-6, 4e-6) == pytest.approx(float(profile(5e-6)), rel=2e-3)
+
+
+def test_mesh_convergence_of_duct_flow():
+    ref = developed_flow(cells=32)
+    errors = []
+    for cells in (4, 8, 16):
+        f = developed_flow(cells=cells)
+        errors.append((abs(f.u_max_m_s / ref.u_max_m_s - 1), abs(f.dp_dx_pa_m / ref.dp_dx_pa_m - 1),
+                       abs(f.wall_shear_rate_s / ref.wall_shear_rate_s - 1)))
+    errors = np.array(errors)
+    assert np.all(np.diff(errors, axis=0) < 0)  # every measure improves with the mesh
+    assert errors[1, 0] < 5e-5  # 8 cells per half-width: 4 digits of the centre velocity
+
+
+def test_equivalent_radius_newtonian_factor_is_computed():
+    eq = equivalent_channel(20.0)
+    # Mietke et al. 2015 / the seed: 1.094 on the diameter
+    assert round(eq.diameter_factor, 3) == 1.094
+    # against the series solution: R = (8 k / π)^¼ with k = Q/(G/μ)
+    _, k = rectangular_duct_series(20e-6, 20e-6, 1.0, 1.0)
+    assert eq.radius_um == pytest.approx((8 * k / np.pi) ** 0.25 * 1e6, rel=1e-5)
+    assert equivalent_radius_um(20.0) == pytest.approx(eq.radius_um)
+    # scales with the size: a 30 µm channel
+    assert equivalent_radius_um(30.0) == pytest.approx(1.5 * eq.radius_um, rel=1e-5)
+
+
+def test_equivalent_radius_power_law():
+    eq = equivalent_channel(20.0, model="power-law", flow_rate_ul_s=0.04, m_pa_sn=0.4057, n=0.6039)
+    # the pipe of that radius, solved by FE, has the duct's pressure gradient
+    pipe = developed_flow(flow_rate_ul_s=0.04, shape="circle", radius_um=eq.radius_um)
+    assert pipe.dp_dx_pa_m == pytest.approx(eq.duct_dp_dx_pa_m, rel=2e-4)
+    newt = equivalent_channel(20.0)
+    # shear thinning moves the equal-resistance radius only slightly (reference.md: 0.24 % in G)
+    assert abs(eq.radius_um / newt.radius_um - 1) < 3e-3
+    assert eq.radius_um != newt.radius_um
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(n=0.0), "flow behaviour index"),
+        (dict(n=-1.0), "flow behaviour index"),
+        (dict(flow_rate_ul_s=-0.04), "flow_rate_ul_s"),
+        (dict(flow_rate_ul_s=0.0), "flow_rate_ul_s"),
+        (dict(width_um=0.0), "width_um"),
+        (dict(height_um=-2.0), "height_um"),
+        (dict(m_pa_sn=-0.4), "consistency"),
+        (dict(mesh_size_um=25.0), "narrower than the mesh size"),
+        (dict(shape="circle"), "radius_um"),
+        (dict(shape="circle", radius_um=5.0, mesh_size_um=6.0), "narrower than the mesh size"),
+        (dict(shape="ellipse"), "shape"),
+        (dict(grading=0.5), "grading"),
+    ],
+)
+def test_bad_parameters_get_clear_errors(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        developed_flow(**kwargs)
+
+
+def test_points_outside_the_channel_are_an_error():
+    flow = developed_flow(cells=4)
+    with pytest.raises(ValueError, match="outside"):
+        flow.velocity_at_um(12.0, 0.0)
+    with pytest.raises(ValueError, match="outside"):
+        flow.velocity_at_m(5.0, 0.0)  # µm passed as m
+
+
+def test_newton_failure_is_reported_with_history():
+    with pytest.raises(ConvergenceError) as info:
+        developed_flow(max_iter=1)
+    assert len(info.value.residual_history) == 2
+    assert "developed duct flow" in str(info.value)

@@ -192,18 +192,16 @@ class SaddlePoint:
 class Factorization:
     """A factorised matrix; ``solve(b)`` reuses it. Create with :func:`factorize`."""
 
-    def __init__(self, A, method: str = "auto"):
+    def __init__(self, A, method: str = "auto", *, symmetric_structure: bool = False):
         A, _ = _check_system(A, np.zeros(A.shape[0]))
         self.method = _resolve(method, A.shape[0])
         if self.method == "amg-krylov":
             raise ValueError("amg-krylov builds a preconditioner, not a factorisation; use solve_linear")
         self.shape = A.shape
+        self.symmetric_structure = bool(symmetric_structure)
         t0 = time.perf_counter()
         if self.method == "superlu":
-            try:
-                self._lu = spla.splu(sp.csc_matrix(A))
-            except RuntimeError as exc:
-                raise np.linalg.LinAlgError(f"SuperLU: {exc} (is the matrix singular, e.g. a floating pressure?)")
+            self._lu = self._splu(A)
             self._A = None
         else:
             from pypardiso import PyPardisoSolver
@@ -214,6 +212,21 @@ class Factorization:
             self._solver.factorize(self._A)
         self.factor_time_s = time.perf_counter() - t0
         self.symbolic_reuses = 0
+
+    def _splu(self, A):
+        A = sp.csc_matrix(A)
+        try:
+            if self.symmetric_structure:
+                # symmetric ordering and diagonal pivots: several times less fill on
+                # SPD-like systems with large coefficient contrasts (power-law η)
+                try:
+                    return spla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                                     options=dict(SymmetricMode=True))
+                except RuntimeError:
+                    pass  # a zero pivot: fall back to partial pivoting
+            return spla.splu(A)
+        except RuntimeError as exc:
+            raise np.linalg.LinAlgError(f"SuperLU: {exc} (is the matrix singular, e.g. a floating pressure?)")
 
     def refactor(self, A) -> "Factorization":
         """Factorise a new matrix of the same size, reusing what can be reused.
@@ -227,10 +240,7 @@ class Factorization:
             raise ValueError(f"refactor: new matrix {A.shape} differs from the factorised {self.shape}")
         t0 = time.perf_counter()
         if self.method == "superlu":
-            try:
-                self._lu = spla.splu(sp.csc_matrix(A))
-            except RuntimeError as exc:
-                raise np.linalg.LinAlgError(f"SuperLU: {exc} (is the matrix singular, e.g. a floating pressure?)")
+            self._lu = self._splu(A)
         else:
             A = sp.csr_matrix(A)
             A.sort_indices()
@@ -278,9 +288,13 @@ class Factorization:
             pass
 
 
-def factorize(A, method: str = "auto") -> Factorization:
-    """Factorise ``A`` once for repeated solves (``method``: auto, superlu, pardiso)."""
-    return Factorization(A, method)
+def factorize(A, method: str = "auto", *, symmetric_structure: bool = False) -> Factorization:
+    """Factorise ``A`` once for repeated solves (``method``: auto, superlu, pardiso).
+
+    ``symmetric_structure=True`` tells SuperLU the matrix is SPD-like (a scalar
+    diffusion problem): symmetric ordering, diagonal pivoting first.
+    """
+    return Factorization(A, method, symmetric_structure=symmetric_structure)
 
 
 def solve_linear(
@@ -470,6 +484,7 @@ def newton(
     krylov_rtol: Optional[float] = None,
     name: str = "Newton",
     callback: Optional[Callable[[int, np.ndarray, float], None]] = None,
+    symmetric_structure: bool = False,
 ) -> NewtonResult:
     """Damped Newton for R(x) = 0 on the free DOFs.
 
@@ -480,7 +495,8 @@ def newton(
 
     Convergence: ‖R_free‖ ≤ max(atol, rtol·‖R_free(x0)‖), or the relative step
     ‖δx‖/‖x‖ ≤ step_rtol once the residual has dropped by 10³ (a solution to
-    round-off). Backtracking halves the step until ‖R‖ decreases (at most
+    round-off). ``symmetric_structure`` is passed to :func:`factorize`.
+    Backtracking halves the step until ‖R‖ decreases (at most
     ``max_halvings`` times). With a direct solver the factorisation object is
     kept across iterations, so PARDISO re-does only the numerical phase when
     the Jacobian's sparsity pattern is unchanged.
@@ -522,7 +538,8 @@ def newton(
                     kr = krylov_rtol or max(1e-12, min(1e-6, 0.1 * target / max(rnorm(R), 1e-300)))
                     dI = solve_linear(JI, -R[I], method, saddle_point=saddle_I, rtol=kr)
                 else:
-                    fac = Factorization(JI, method) if fac is None else fac.refactor(JI)
+                    fac = (Factorization(JI, method, symmetric_structure=symmetric_structure)
+                           if fac is None else fac.refactor(JI))
                     dI = fac.solve(-R[I])
             except (np.linalg.LinAlgError, ConvergenceError) as exc:
                 raise ConvergenceError(
