@@ -81,13 +81,14 @@ def test_bad_fluid_parameters_are_named(kwargs, match):
 # -- Newton linearisation ------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("geometry", ["cartesian", "axisymmetric"])
+@pytest.mark.parametrize("geometry", ["cartesian", "axisymmetric", "depth-averaged"])
 @pytest.mark.parametrize("inertia", [True, False])
 @pytest.mark.parametrize("frame", [False, True])
 def test_jacobian_is_derivative_of_residual(geometry, inertia, frame):
     mesh = skfem.MeshTri.init_tensor(np.linspace(0, 2, 5), np.linspace(0.1, 1, 4))
     basis = taylor_hood_basis(mesh)
-    ns = NavierStokesForms(PowerLawFluid(0.4, 0.6, 800.0), geometry, inertia)
+    gap = 0.3 if geometry == "depth-averaged" else None
+    ns = NavierStokesForms(PowerLawFluid(0.4, 0.6, 800.0), geometry, inertia, gap_height_m=gap)
     rng = np.random.default_rng(3)
     x, dx = rng.standard_normal(basis.N), rng.standard_normal(basis.N)
     kw = {"frame_velocity": rng.standard_normal(basis.split_bases()[0].N)} if frame else {}
@@ -199,7 +200,8 @@ def test_power_law_channel_against_analytic_profile(geometry):
     assert errors[1] < 0.6 * errors[0]  # mesh convergence
 
 
-@pytest.mark.parametrize("case", ["tri-cartesian", "tri-axisymmetric", "tet", "curved-tri2-axisymmetric"])
+@pytest.mark.parametrize("case", ["tri-cartesian", "tri-axisymmetric", "tri-depth-averaged", "tet",
+                                  "curved-tri2-axisymmetric"])
 def test_vectorized_assembly_equals_the_forms(case):
     """The fast assembler evaluates exactly the decorated scikit-fem forms (all options)."""
     if case == "tet":
@@ -208,7 +210,7 @@ def test_vectorized_assembly_equals_the_forms(case):
         mesh, geometry = skfem.MeshTri2.init_circle(1).translated((0.0, 2.0)), "axisymmetric"
     else:
         mesh = skfem.MeshTri.init_tensor(np.linspace(0, 2, 6), np.linspace(0.1, 1, 4))
-        geometry = case.split("-")[1]
+        geometry = case.split("-", 1)[1]
     basis = taylor_hood_basis(mesh)
     rng = np.random.default_rng(5)
     x = rng.standard_normal(basis.N)
@@ -220,11 +222,39 @@ def test_vectorized_assembly_equals_the_forms(case):
     if case == "tet":  # the form path costs 34² calls per element: check a spanning subset
         combos = [combos[1], combos[2], combos[7], combos[11]]
     for fluid, inertia, kw in combos:
-        ns = NavierStokesForms(fluid, geometry, inertia)
+        ns = NavierStokesForms(fluid, geometry, inertia, gap_height_m=0.2 if geometry == "depth-averaged" else None)
         J_ref, R_ref = ns.assemble(basis, x, method="forms", **kw)
         J, R = ns.assemble(basis, x, **kw)
         assert abs(J - J_ref).max() <= 1e-12 * abs(J_ref).max()
         assert np.max(np.abs(R - R_ref)) <= 1e-12 * np.max(np.abs(R_ref))
+
+
+def test_depth_averaged_wide_channel_has_the_slit_pressure_gradient():
+    """Far from the side walls of a wide chip region the depth-averaged model is Hele-Shaw flow:
+    G = K ū^n with the power-law slit law K = m((2n+1)/n)^n (2/h)^(n+1)."""
+    m, n, h = SEED_FLUID["m_pa_sn"], SEED_FLUID["n"], 20e-6
+    W, L, ubar = 400e-6, 400e-6, 0.01
+    fluid = PowerLawFluid(m, n, 1000.0)
+    mesh = channel_mesh(L, W, 16, 16)
+    basis = taylor_hood_basis(mesh)
+    ns = NavierStokesForms(fluid, "depth-averaged", gap_height_m=h)
+    # inflow: plug with thin wall layers of the depth scale
+    prof = lambda X: np.array([ubar * (1 - np.exp(-X[1] / h)) * (1 - np.exp(-(W - X[1]) / h)), 0 * X[1]])  # noqa: E731
+    x = basis.zeros()
+    D = [set_velocity(basis, x, "inlet", prof), velocity_dofs(basis, "top"), velocity_dofs(basis, "bottom"),
+         velocity_dofs(basis, "outlet", 1)]
+    out = solve_steady(ns, basis, x, np.setdiff1d(np.arange(basis.N), np.concatenate(D)))
+    ip = pressure_dofs(basis)
+    X = basis.doflocs[:, ip]
+    centre = (np.abs(X[1] - W / 2) < W / 4) & (X[0] > L / 4) & (X[0] < 3 * L / 4)
+    slope = np.polyfit(X[0, centre], out.x[ip][centre], 1)[0]
+    # the local depth-averaged speed on the centre line (the wall layers set it, not the inlet)
+    ux = velocity_dofs(basis, None, 0)
+    mid = ux[np.isclose(basis.doflocs[1, ux], W / 2) & np.isclose(basis.doflocs[0, ux], L / 2)]
+    u_centre = float(out.x[mid][0])
+    assert 0.85 * ubar < u_centre < 1.05 * ubar
+    K = m * ((2 * n + 1) / n) ** n * (2 / h) ** (n + 1)
+    assert -slope == pytest.approx(K * u_centre**n, rel=0.005)
 
 
 # -- developed duct and pipe flow (sim.flow) -------------------------------------------------

@@ -20,7 +20,8 @@ API
     DOF selection in the composite basis (by boundary name, facets or a
     predicate) and Dirichlet values from a function of the coordinates.
 :class:`NavierStokesForms`
-    ``NavierStokesForms(fluid, geometry="cartesian" | "axisymmetric", inertia=True)``
+    ``NavierStokesForms(fluid, geometry="cartesian" | "axisymmetric" |
+    "depth-averaged", inertia=True, gap_height_m=None)``
     holds the Newton-linearised steady forms: ``.jacobian`` (BilinearForm) and
     ``.residual`` (LinearForm) on the composite basis, and
     ``.coefficients(basis, x, ...)`` which evaluates the state (velocity,
@@ -52,6 +53,16 @@ physical 3D integrals (forces in N, flow rates in m³/s); the hoop strain rate
 u_r/r enters S:S and the divergence (∂_x u_x + ∂_r u_r + u_r/r). The axis
 r = 0 needs u_r = 0 as a Dirichlet condition. Quadrature points never lie on
 the axis, so u_r/r is evaluated only where r > 0.
+
+``"depth-averaged"``: a 2D model of a chip of uniform depth h
+(``gap_height_m``; Hele-Shaw with in-plane viscous terms, "2.5D"): u is the
+depth-averaged in-plane velocity ū, w = h, and two terms are added to the
+residual: the wall friction of developed power-law slit flow,
+h·K|ū|^(n−1)ū·v with K = m((2n+1)/n)ⁿ(2/h)^(n+1) (12μ/h² for n = 1), and the
+depth shear rate in the viscosity, γ̇² = 2 S̄:S̄ + (c|ū|)², c = 2(2n+1)/((n+1)h)
+(the gap-averaged |∂u/∂z| of the slit profile). Exact for wide, slowly
+varying regions (reservoirs); approximate where the width is comparable to h
+(the narrow channel) — see benchmarks/README.md for what it gets wrong.
 
 Choice of elements
 ------------------
@@ -108,7 +119,7 @@ __all__ = [
 #: the bound of (3.4): γ̇² ≥ 0.001 s⁻², i.e. γ̇ ≥ 0.0316 s⁻¹
 SHEAR_RATE_SQ_FLOOR_S2 = 1e-3
 
-GEOMETRIES = ("cartesian", "axisymmetric")
+GEOMETRIES = ("cartesian", "axisymmetric", "depth-averaged")
 
 
 @dataclass(frozen=True)
@@ -345,8 +356,10 @@ def _grad_dot(g, c, v):
     return out
 
 
-def _weight(x, axisymmetric):
-    return 2.0 * np.pi * x[1] if axisymmetric else 1.0
+def _weight(x, axisymmetric, gap=None):
+    if axisymmetric:
+        return 2.0 * np.pi * x[1]
+    return 1.0 if gap is None else gap
 
 
 class NavierStokesForms:
@@ -375,15 +388,30 @@ class NavierStokesForms:
     ``u_previous`` and ``dt_s`` (backward-Euler time derivative ρ(u − u_prev)/Δt).
     """
 
-    def __init__(self, fluid: PowerLawFluid, geometry: str = "cartesian", inertia: bool = True):
+    def __init__(self, fluid: PowerLawFluid, geometry: str = "cartesian", inertia: bool = True,
+                 gap_height_m: Optional[float] = None):
         if geometry not in GEOMETRIES:
             raise ValueError(f"geometry must be one of {GEOMETRIES}, got {geometry!r}")
+        if (geometry == "depth-averaged") != (gap_height_m is not None):
+            raise ValueError("geometry='depth-averaged' needs gap_height_m (and only it takes one)")
+        if gap_height_m is not None and not (math.isfinite(gap_height_m) and gap_height_m > 0):
+            raise ValueError(f"gap_height_m must be positive, got {gap_height_m!r}")
+        self.gap_height_m = None if gap_height_m is None else float(gap_height_m)
         if not isinstance(fluid, PowerLawFluid):
             raise TypeError("fluid must be a PowerLawFluid")
         self.fluid = fluid
         self.geometry = geometry
         self.inertia = bool(inertia) and fluid.density_kg_m3 > 0
         self.axisymmetric = geometry == "axisymmetric"
+        self.depth_averaged = geometry == "depth-averaged"
+        if self.depth_averaged:
+            n, h = fluid.n, self.gap_height_m
+            # mean |∂u/∂z| of the power-law slit profile per unit depth-averaged speed
+            self.gap_shear_per_speed = 2.0 * (2.0 * n + 1.0) / ((n + 1.0) * h)
+            # wall friction of developed power-law slit flow: G h = K |ū|^(n−1) ū · h
+            self.friction_k = fluid.m_pa_sn * ((2.0 * n + 1.0) / n) ** n * (2.0 / h) ** (n + 1.0)
+            # the speed at which the wall shear rate reaches the bound of (3.4)
+            self.friction_speed_floor = math.sqrt(fluid.shear_rate_sq_floor_s2) * n * h / (2.0 * (2.0 * n + 1.0))
         self.jacobian, self.residual, self.pressure_schur_form = self._build_forms()
 
     # -- state evaluation, once per assembly ---------------------------------------
@@ -415,6 +443,11 @@ class NavierStokesForms:
         g = 2.0 * _sym_inner(grad_u, grad_u)
         if axi:
             g = g + 2.0 * hoop_u**2
+        speed_sq = _dot(np.asarray(u), np.asarray(u))
+        fric, dfric = 0.0 * speed_sq, 0.0 * speed_sq
+        if self.depth_averaged:
+            g = g + self.gap_shear_per_speed**2 * speed_sq
+            fric, dfric = self._friction(speed_sq)
         eta, deta = self.fluid.viscosity_and_derivative(g)
 
         def field(arr, what):
@@ -463,7 +496,19 @@ class NavierStokesForms:
             "force": f,
             "inv_dt": inv_dt,
             "newton_conv": float(flags[0]),
+            "fric": fric,
+            "dfric": dfric,
         }
+
+    def _friction(self, speed_sq):
+        """(α, dα/d|ū|²) of the depth-averaged wall friction α(|ū|) ū (power-law slit law)."""
+        n = self.fluid.n
+        floor_sq = self.friction_speed_floor**2
+        active = speed_sq > floor_sq
+        sb = np.where(active, speed_sq, floor_sq)
+        alpha = self.friction_k * sb ** (0.5 * (n - 1.0))
+        dalpha = np.where(active, 0.5 * (n - 1.0) * alpha / sb, 0.0) if n != 1.0 else 0.0 * sb
+        return alpha, dalpha
 
     def assemble(self, basis, x, *, method: str = "vectorized", **kwargs):
         """(Jacobian CSR matrix, residual vector) at state ``x``.
@@ -510,6 +555,8 @@ class NavierStokesForms:
         rho = self.fluid.density_kg_m3
         inertia = self.inertia
         newtonian = self.fluid.is_newtonian
+        gap = self.gap_height_m
+        c2half = 0.5 * self.gap_shear_per_speed**2 if self.depth_averaged else 0.0
 
         @BilinearForm
         def jacobian(du, dp, v, q, w):
@@ -532,7 +579,13 @@ class NavierStokesForms:
                     hoop = np.asarray(w["hoop"])
                     su_du = su_du + hoop * du_v[1] / r
                     su_v = su_v + hoop * v_v[1] / r
+                if gap is not None:
+                    su_du = su_du + c2half * _dot(np.asarray(w["u"]), du_v)
                 out = out + 8.0 * np.asarray(w["deta"]) * su_du * su_v
+            if gap is not None:
+                u_v = np.asarray(w["u"])
+                out = out + np.asarray(w["fric"]) * _dot(du_v, v_v)
+                out = out + 2.0 * np.asarray(w["dfric"]) * _dot(u_v, du_v) * _dot(u_v, v_v)
             out = out - dp * div_v - q * div_du
             if inertia:
                 adv = _grad_dot(gdu, np.asarray(w["conv"]), v_v)
@@ -541,7 +594,7 @@ class NavierStokesForms:
                 out = out + rho * adv
             if w["inv_dt"]:
                 out = out + rho * w["inv_dt"] * _dot(du_v, v_v)
-            return out * _weight(w.x, axi)
+            return out * _weight(w.x, axi, gap)
 
         @LinearForm
         def residual(v, q, w):
@@ -561,11 +614,13 @@ class NavierStokesForms:
             if w["inv_dt"]:
                 out = out + rho * w["inv_dt"] * _dot(u_v - np.asarray(w["u_prev"]), v_v)
             out = out - _dot(np.asarray(w["force"]), v_v)
-            return out * _weight(w.x, axi)
+            if gap is not None:
+                out = out + np.asarray(w["fric"]) * _dot(u_v, v_v)
+            return out * _weight(w.x, axi, gap)
 
         @BilinearForm
         def pressure_schur(p, q, w):
-            return p * q / np.asarray(w["eta"]) * _weight(w.x, axi)
+            return p * q / np.asarray(w["eta"]) * _weight(w.x, axi, gap)
 
         return jacobian, residual, pressure_schur
 
@@ -647,7 +702,8 @@ def solve_steady(
         return result
     gamma = shear_rate_s if shear_rate_s is not None else reference_shear_rate_s(basis, x)
     eta_ref = float(fluid.viscosity_at_shear_rate_pa_s(gamma))
-    newtonian = NavierStokesForms(PowerLawFluid.newtonian(eta_ref, fluid.density_kg_m3), ns.geometry, ns.inertia)
+    newtonian = NavierStokesForms(PowerLawFluid.newtonian(eta_ref, fluid.density_kg_m3), ns.geometry, ns.inertia,
+                                  gap_height_m=ns.gap_height_m)
     x = run(newtonian, x, f"Newtonian warm start, η = {eta_ref:.3g} Pa s").x
     try:
         result = run(ns, x, f"n = {fluid.n:g}")
@@ -660,7 +716,8 @@ def solve_steady(
             fk = PowerLawFluid(m_k, float(n_k), fluid.density_kg_m3, fluid.shear_rate_sq_floor_s2)
             if n_k == fluid.n:
                 fk = fluid
-            result = run(NavierStokesForms(fk, ns.geometry, ns.inertia), x, f"continuation n = {n_k:.3g}")
+            result = run(NavierStokesForms(fk, ns.geometry, ns.inertia, gap_height_m=ns.gap_height_m), x,
+                         f"continuation n = {n_k:.3g}")
             x = result.x
     result.stages = stages
     return result
@@ -791,7 +848,7 @@ def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
         sl = slice(e0, min(E, e0 + step))
         phi, G, psi = A["phi"][:, sl], A["grad"][:, :, sl], A["psi"][:, sl]
         X = A["x"][:, sl]
-        dxw = A["dx"][sl] * (2.0 * np.pi * X[1] if axi else 1.0)
+        dxw = A["dx"][sl] * _weight(X, axi, ns_forms.gap_height_m)
         eta = np.asarray(w["eta"])[sl]
         S_u = np.asarray(w["strain"])[:, :, sl]
         uv, ug = u_val[:, sl], u_grad[:, :, sl]
@@ -817,6 +874,8 @@ def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
         if w["inv_dt"]:
             acc = acc + w["inv_dt"] * (uv - np.asarray(w["u_prev"])[:, sl])
         force = rho * acc - np.asarray(w["force"])[:, sl]
+        if ns_forms.depth_averaged:
+            force = force + np.asarray(w["fric"])[sl] * uv
         ru = ru + np.einsum("aeq,keq,eq->eak", phi, force, dxw)
         rp = -np.einsum("ceq,eq->ec", psi, div_u * dxw)
         R += np.bincount(A["udofs"][:, sl].T.ravel(), weights=ru.reshape(-1), minlength=N)
@@ -841,7 +900,18 @@ def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
             Kuu[:, :, 1, :, 1] += pairs(phi, phi, 2.0 * ew * inv_r**2)
         if not newtonian:
             Tflat = T.reshape(nsc * d, Ec, Q)
-            Kuu += pairs(Tflat, Tflat, 8.0 * np.asarray(w["deta"])[sl] * dxw).reshape(Ec, nsc, d, nsc, d)
+            T_trial = Tflat
+            if ns_forms.depth_averaged:
+                # g also depends on |ū|² through the gap shear rate
+                c2half = 0.5 * ns_forms.gap_shear_per_speed**2
+                T_trial = (T + c2half * uv[None, :, :, :] * phi[:, None]).reshape(nsc * d, Ec, Q)
+            Kuu += pairs(Tflat, T_trial, 8.0 * np.asarray(w["deta"])[sl] * dxw).reshape(Ec, nsc, d, nsc, d)
+        if ns_forms.depth_averaged:
+            diag = diag + pairs(phi, phi, np.asarray(w["fric"])[sl] * dxw)
+            dfr = 2.0 * np.asarray(w["dfric"])[sl] * dxw
+            for k in range(d):
+                for l in range(d):
+                    Kuu[:, :, k, :, l] += pairs(phi, phi, dfr * uv[k] * uv[l])
         if inertia:
             c = np.asarray(w["conv"])[:, sl]
             c_grad = np.einsum("jeq,bjeq->beq", c, G)  # c·∇φ_b
