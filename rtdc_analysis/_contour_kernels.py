@@ -60,11 +60,12 @@ def _compact(px, py, x, y):
 
 
 @njit(cache=True, nogil=True)
-def _polygon_moments(x, y, m):
+def _polygon_moments(x, y, m, opencv_arc=True):
     """Signed area, barycentre and central second moments of a closed polygon.
 
     Returns (a, bx, by, mu20, mu02, mu11, perim_exact, perim_opencv); the
     second moments are made orientation-free (positive for any orientation).
+    ``perim_opencv`` (single-precision edge lengths) only with ``opencv_arc``.
     """
     a = 0.0
     ix = 0.0
@@ -80,9 +81,10 @@ def _polygon_moments(x, y, m):
         dx = x[j] - x[i]
         dy = y[j] - y[i]
         per += np.sqrt(dx * dx + dy * dy)
-        fx = np.float32(dx)
-        fy = np.float32(dy)
-        arc += np.float64(np.sqrt(np.float32(fx * fx + fy * fy)))
+        if opencv_arc:
+            fx = np.float32(dx)
+            fy = np.float32(dy)
+            arc += np.float64(np.sqrt(np.float32(fx * fx + fy * fy)))
     a *= 0.5
     if a == 0.0:
         return a, np.nan, np.nan, np.nan, np.nan, np.nan, per, arc
@@ -393,7 +395,7 @@ def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, 
     for i in range(m):
         x[i] -= x0
         y[i] -= y0
-    area, bx, by, mu20, mu02, mu11, per, arc = _polygon_moments(x, y, m)
+    area, bx, by, mu20, mu02, mu11, per, arc = _polygon_moments(x, y, m, integer)
     s = 1.0 if area >= 0 else -1.0
     # before the area test: a symmetric figure-eight has zero area too
     turning = _turning_number(x, y, m, s)
@@ -442,7 +444,7 @@ def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, 
         out[C_D_ODD] = _reconstruction_deform(a, b, 1, quad_cos, quad_sin, n_modes)
     if want_hull:
         k = _convex_hull(x, y, m, hx, hy)
-        ha, hbx, hby, hmu20, hmu02, _, hper, harc = _polygon_moments(hx, hy, k)
+        ha, hbx, hby, hmu20, hmu02, _, hper, harc = _polygon_moments(hx, hy, k, integer)
         out[C_H_AREA] = abs(ha)
         out[C_H_PERIM] = hper
         out[C_H_ARC_CV] = harc if integer else hper
@@ -509,7 +511,7 @@ def fourier_single(px, py, n_res, grid_cos, grid_sin):
     for i in range(m):
         x[i] -= x0
         y[i] -= y0
-    area, bx, by, _, _, _, _, _ = _polygon_moments(x, y, m)
+    area, bx, by, _, _, _, _, _ = _polygon_moments(x, y, m, False)
     s = 1.0 if area >= 0 else -1.0
     if abs(np.round(_turning_number(x, y, m, s))) != 1.0:
         return SELF_INTERSECTING, a, b, rbar, np.nan, np.nan
