@@ -381,15 +381,18 @@ def _reconstruction_deform(a, b, parity, quad_cos, quad_sin, n_modes):
 
 
 @njit(cache=True, nogil=True)
-def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, quad_cos,
-         quad_sin, out, x, y, hx, hy, theta, rad, rbar, a, b):
-    n_modes = grid_cos.shape[1]
+def _validated(px, py, check_simple, x, y):
+    """Compact, shift to the first point, take the moments and run the checks.
+
+    Returns (code, m, integer, x0, y0, area, bx, by, mu20, mu02, mu11, per, arc,
+    turning, orientation); x, y then hold the m shifted points.
+    """
     m, finite, integer = _compact(px, py, x, y)
-    out[C_NPTS] = m
+    nan = np.nan
     if not finite:
-        return NON_FINITE
+        return NON_FINITE, m, integer, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, 1.0
     if m < 3:
-        return FEW_POINTS
+        return FEW_POINTS, m, integer, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, nan, 1.0
     x0 = x[0]
     y0 = y[0]
     for i in range(m):
@@ -399,13 +402,42 @@ def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, 
     s = 1.0 if area >= 0 else -1.0
     # before the area test: a symmetric figure-eight has zero area too
     turning = _turning_number(x, y, m, s)
-    out[C_TURNING] = turning
+    code = OK
     if abs(np.round(turning)) != 1.0:
-        return SELF_INTERSECTING
-    if area == 0.0:
-        return ZERO_AREA
-    if check_simple and not _star_shaped(x, y, m, bx, by, s) and _has_proper_crossing(x, y, m):
-        return CROSSING
+        code = SELF_INTERSECTING
+    elif area == 0.0:
+        code = ZERO_AREA
+    elif check_simple and not _star_shaped(x, y, m, bx, by, s) and \
+            _has_proper_crossing(x, y, m):
+        code = CROSSING
+    return code, m, integer, x0, y0, area, bx, by, mu20, mu02, mu11, per, arc, turning, s
+
+
+@njit(cache=True, nogil=True)
+def _dft(rbar, grid_cos, grid_sin, a, b):
+    """a_k, b_k (3A.7–3A.8) as discrete Fourier sums on the periodic grid."""
+    n_res = rbar.shape[0]
+    scale = TWO_PI / n_res / np.pi
+    for k in range(grid_cos.shape[1]):
+        ak = 0.0
+        bk = 0.0
+        for j in range(n_res):
+            ak += rbar[j] * grid_cos[j, k]
+            bk += rbar[j] * grid_sin[j, k]
+        a[k] = ak * scale
+        b[k] = bk * scale
+
+
+@njit(cache=True, nogil=True)
+def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, quad_cos,
+         quad_sin, out, x, y, hx, hy, theta, rad, rbar, a, b):
+    n_modes = grid_cos.shape[1]
+    (code, m, integer, x0, y0, area, bx, by, mu20, mu02, mu11, per, arc, turning,
+     s) = _validated(px, py, check_simple, x, y)
+    out[C_NPTS] = m
+    out[C_TURNING] = turning
+    if code != OK:
+        return code
     out[C_AREA] = abs(area)
     out[C_PERIM] = per
     out[C_ARC_CV] = arc if integer else per
@@ -431,15 +463,7 @@ def _one(px, py, want_seed, want_hull, check_simple, n_res, grid_cos, grid_sin, 
     if want_seed:
         out[C_VOL_ROT] = _volume_rotation_upper(x, y, m, bx, by, s)
         _resample_radius(x, y, m, bx, by, s, n_res, rbar, theta, rad)
-        dphi = TWO_PI / n_res
-        for k in range(n_modes):
-            ak = 0.0
-            bk = 0.0
-            for j in range(n_res):
-                ak += rbar[j] * grid_cos[j, k]
-                bk += rbar[j] * grid_sin[j, k]
-            a[k] = ak * dphi / np.pi
-            b[k] = bk * dphi / np.pi
+        _dft(rbar, grid_cos, grid_sin, a, b)
         out[C_D_EVEN] = _reconstruction_deform(a, b, 0, quad_cos, quad_sin, n_modes)
         out[C_D_ODD] = _reconstruction_deform(a, b, 1, quad_cos, quad_sin, n_modes)
     if want_hull:
@@ -495,42 +519,18 @@ def fourier_single(px, py, n_res, grid_cos, grid_sin):
     Returns (err, a, b, rbar, cx, cy).
     """
     n = px.shape[0]
-    n_modes = grid_cos.shape[1]
     x = np.empty(n + 2)
     y = np.empty(n + 2)
-    a = np.full(n_modes, np.nan)
-    b = np.full(n_modes, np.nan)
+    a = np.full(grid_cos.shape[1], np.nan)
+    b = np.full(grid_cos.shape[1], np.nan)
     rbar = np.full(n_res, np.nan)
-    m, finite, _ = _compact(px, py, x, y)
-    if not finite:
-        return NON_FINITE, a, b, rbar, np.nan, np.nan
-    if m < 3:
-        return FEW_POINTS, a, b, rbar, np.nan, np.nan
-    x0 = x[0]
-    y0 = y[0]
-    for i in range(m):
-        x[i] -= x0
-        y[i] -= y0
-    area, bx, by, _, _, _, _, _ = _polygon_moments(x, y, m, False)
-    s = 1.0 if area >= 0 else -1.0
-    if abs(np.round(_turning_number(x, y, m, s))) != 1.0:
-        return SELF_INTERSECTING, a, b, rbar, np.nan, np.nan
-    if area == 0.0:
-        return ZERO_AREA, a, b, rbar, np.nan, np.nan
-    if not _star_shaped(x, y, m, bx, by, s) and _has_proper_crossing(x, y, m):
-        return CROSSING, a, b, rbar, np.nan, np.nan
+    (code, m, _, x0, y0, _, bx, by, _, _, _, _, _, _, s) = _validated(px, py, True, x, y)
+    if code != OK:
+        return code, a, b, rbar, np.nan, np.nan
     theta = np.empty(n + 2)
     rad = np.empty(n + 2)
     _resample_radius(x, y, m, bx, by, s, n_res, rbar, theta, rad)
-    dphi = TWO_PI / n_res
-    for k in range(n_modes):
-        ak = 0.0
-        bk = 0.0
-        for j in range(n_res):
-            ak += rbar[j] * grid_cos[j, k]
-            bk += rbar[j] * grid_sin[j, k]
-        a[k] = ak * dphi / np.pi
-        b[k] = bk * dphi / np.pi
+    _dft(rbar, grid_cos, grid_sin, a, b)
     return OK, a, b, rbar, bx + x0, by + y0
 
 
