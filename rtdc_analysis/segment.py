@@ -124,11 +124,14 @@ class SegmentParams:
 
 #: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate,
 #: ``"dcnum"`` = exactly dcnum (no debris gate), ``"shapein"`` = Shape-In's online
-#: segmentation (closing with a 5 × 5 ellipse)
+#: segmentation (closing with a 5 × 5 ellipse), ``"dcevent"`` = the mask
+#: post-processing of dcevent's watershed segmenter (closing with a disk of radius 5;
+#: its watershed split of touching cells is not reproduced)
 PRESETS = {
     "default": SegmentParams(),
     "dcnum": SegmentParams(min_area_um=0.0),
     "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0),
+    "dcevent": SegmentParams(morphology="close", kernel_radius_px=5, min_area_um=0.0),
 }
 
 

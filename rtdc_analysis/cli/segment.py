@@ -60,9 +60,11 @@ def add_arguments(parser) -> None:
     bg.add_argument("--no-offset-correction", action="store_true",
                     help="do not follow frame-to-frame brightness changes (bg_off)")
     seg = parser.add_argument_group("segmentation")
-    seg.add_argument("--preset", choices=("default", "dcnum", "shapein"), default="default",
+    seg.add_argument("--preset", choices=("default", "dcnum", "shapein", "dcevent"),
+                     default="default",
                      help="default: dcnum's threshold segmenter plus the 2 µm² debris gate; "
-                     "dcnum: exactly dcnum; shapein: Shape-In's online segmentation")
+                     "dcnum: exactly dcnum; shapein: Shape-In's online segmentation; "
+                     "dcevent: closing with a 5 px disk as dcevent (older CytoShot files)")
     seg.add_argument("--threshold", type=float,
                      help="grey levels below the background that count as cell (default -6)")
     seg.add_argument("--kernel-radius-px", type=int,
