@@ -122,9 +122,10 @@ def estimate_velocity_um_s(frame, t, x, y, area, *, sigma_y_um=1.0, max_log_area
         s = np.log(v[v * sign > 0] * sign)
         if s.size == 0:
             continue
-        edges = np.arange(s.min() - 0.02, s.max() + 0.04, 0.02)
-        counts, _ = np.histogram(s, edges)
-        smooth = np.convolve(counts, [1, 2, 1], mode="same")
+        n_bins = int(np.ceil((s.max() - s.min()) / 0.02)) + 2
+        lo = s.min() - 0.02
+        counts, edges = np.histogram(s, n_bins, range=(lo, lo + 0.02 * n_bins))
+        smooth = 2 * counts + np.r_[0, counts[:-1]] + np.r_[counts[1:], 0]
         k = int(np.argmax(smooth))
         centre = 0.5 * (edges[k] + edges[k + 1])
         near = np.abs(s - centre) < 0.1
