@@ -743,11 +743,15 @@ def _interpolate(basis, x):
 
     A = _assembly_data(basis)
     d, nsc = A["d"], A["ns"]
-    coef = x[A["udofs"]].reshape(nsc, d, -1)  # [a, k, e]
-    uval = np.einsum("ake,aeq->keq", coef, A["phi"])
-    ugrad = np.einsum("ake,ajeq->kjeq", coef, A["grad"])
-    pval = np.einsum("ce,ceq->eq", x[A["pdofs"]], A["psi"])
-    return DiscreteField(uval, ugrad), DiscreteField(pval)
+    E, Q = A["dx"].shape
+    coef = x[A["udofs"]].reshape(nsc, d, E).transpose(2, 1, 0)  # [e, k, a]
+    # batched matrix products over the elements (BLAS) instead of einsum
+    uval = np.matmul(coef, A["phi"].transpose(1, 0, 2)).transpose(1, 0, 2)  # [k, e, q]
+    G = A["grad"].transpose(2, 0, 1, 3).reshape(E, nsc, d * Q)  # [e, a, (j, q)]
+    ugrad = np.matmul(coef, G).reshape(E, d, d, Q).transpose(1, 2, 0, 3)  # [k, j, e, q]
+    pc = x[A["pdofs"]].T[:, None, :]  # [e, 1, c]
+    pval = np.matmul(pc, A["psi"].transpose(1, 0, 2))[:, 0, :]
+    return DiscreteField(np.ascontiguousarray(uval), np.ascontiguousarray(ugrad)), DiscreteField(pval)
 
 
 def _chunk_rows_cols(A, sl):

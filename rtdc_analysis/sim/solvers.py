@@ -4,8 +4,8 @@ API
 ---
 :func:`solve_linear` ``(A, b, method="auto", *, saddle_point=None, ...) -> x``
     ``"auto"``: pypardiso (MKL PARDISO) when importable, else SuperLU; systems
-    under ``AUTO_PARDISO_MIN_DOFS`` (20 000) unknowns use SuperLU, which is
-    faster there.
+    under ``AUTO_PARDISO_MIN_DOFS`` (20 000) unknowns and ``AUTO_PARDISO_MIN_NNZ``
+    (200 000) entries use SuperLU, which is faster there.
     ``"superlu"``: scipy's SuperLU (always available).
     ``"pardiso"``: pypardiso; an ImportError names the ``fast`` extra if missing.
     ``"amg-krylov"``: pyamg-preconditioned Krylov. For a Stokes/Navier–Stokes
@@ -73,8 +73,10 @@ class ConvergenceError(RuntimeError):
         super().__init__(f"{message}; residual history: [{hist}]")
 
 
-#: below this many unknowns "auto" uses SuperLU: PARDISO's set-up costs more than it saves
+#: "auto" uses SuperLU below this many unknowns *and* matrix entries: PARDISO's set-up
+#: costs more than it saves on small 2D systems, while 3D systems fill in quickly
 AUTO_PARDISO_MIN_DOFS = 20_000
+AUTO_PARDISO_MIN_NNZ = 200_000
 
 
 def _point_pypardiso_at_mkl():
@@ -122,11 +124,13 @@ def available_methods() -> list[str]:
     return out
 
 
-def _resolve(method: str, n_dofs: Optional[int] = None) -> str:
+def _resolve(method: str, n_dofs: Optional[int] = None, nnz: Optional[int] = None) -> str:
     if method not in METHODS:
         raise ValueError(f"unknown linear-solver method {method!r}; choose one of {METHODS}")
     if method == "auto":
-        if n_dofs is not None and n_dofs < AUTO_PARDISO_MIN_DOFS:
+        small = n_dofs is not None and n_dofs < AUTO_PARDISO_MIN_DOFS
+        sparse = nnz is None or nnz < AUTO_PARDISO_MIN_NNZ
+        if small and sparse:
             return "superlu"
         return "pardiso" if _have("pypardiso") else "superlu"
     if method == "pardiso" and not _have("pypardiso"):
@@ -194,7 +198,7 @@ class Factorization:
 
     def __init__(self, A, method: str = "auto", *, symmetric_structure: bool = False):
         A, _ = _check_system(A, np.zeros(A.shape[0]))
-        self.method = _resolve(method, A.shape[0])
+        self.method = _resolve(method, A.shape[0], A.nnz)
         if self.method == "amg-krylov":
             raise ValueError("amg-krylov builds a preconditioner, not a factorisation; use solve_linear")
         self.shape = A.shape
@@ -316,7 +320,7 @@ def solve_linear(
     is filled with ``method``, ``time_s`` and (Krylov) ``iterations``.
     """
     A, b = _check_system(A, b)
-    method = _resolve(method, A.shape[0])
+    method = _resolve(method, A.shape[0], A.nnz)
     t0 = time.perf_counter()
     if method == "amg-krylov":
         x, it = _amg_krylov(A, b, saddle_point, rtol=rtol, maxiter=maxiter, x0=x0)
@@ -510,6 +514,7 @@ def newton(
     I = np.arange(n) if free_dofs is None else np.asarray(free_dofs, dtype=np.int64)
     if len(I) == 0:
         raise ValueError(f"{name}: no free DOFs")
+    requested_method = linear_method
     method = _resolve(linear_method, len(I))
     saddle_I = None
     if saddle_point is not None:
@@ -533,6 +538,8 @@ def newton(
     try:
         for it in range(1, max_iter + 1):
             JI = sp.csr_matrix(jacobian(x))[I][:, I]
+            if it == 1 and requested_method == "auto":
+                method = _resolve("auto", len(I), JI.nnz)
             try:
                 if method == "amg-krylov":
                     kr = krylov_rtol or max(1e-12, min(1e-6, 0.1 * target / max(rnorm(R), 1e-300)))
