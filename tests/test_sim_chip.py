@@ -218,3 +218,16 @@ def test_production_chip_3d_against_developed_flow(developed):
     f = solve_chip_flow(ChipGeometry(), "3d", channel_cells=3, krylov=False)
     assert f.centreline_velocity_m_s(150.0)[0] == pytest.approx(developed.u_max_m_s, rel=0.01)
     assert f.outlet_flow_ul_s == pytest.approx(0.04, rel=0.005)
+
+
+def test_cli_flow_chip_writes_the_files(tmp_path, capsys):
+    from rtdc_analysis.cli import main
+
+    prefix = tmp_path / "chip"
+    args = ["flow", "chip", "--model", "axisymmetric", "--channel-length", "60", "--cells", "3", "-o", str(prefix)]
+    assert main(args) == 0
+    for name in ("chip.vtu", "chip.xdmf", "chip_roi.npz", "chip.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert "centre velocity" in capsys.readouterr().out
+    assert main(args) == 2  # exists, no --overwrite
+    assert "--overwrite" in capsys.readouterr().err

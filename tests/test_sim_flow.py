@@ -418,3 +418,18 @@ def test_newton_failure_is_reported_with_history():
         developed_flow(max_iter=1)
     assert len(info.value.residual_history) == 2
     assert "developed duct flow" in str(info.value)
+
+
+def test_cli_flow_developed(capsys):
+    import json
+
+    from rtdc_analysis.cli import main
+
+    assert main(["flow", "developed", "--json", "--cells", "8"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert round(out["u_max_m_s"], 4) == 0.1841
+    assert round(out["apparent_viscosity_pa_s"] * 1e3) == 6
+    assert round(2 * out["equivalent_radius_newtonian_um"] / 20.0, 3) == 1.094
+    assert main(["flow", "developed", "--flow-rate", "-1"]) == 2
+    assert "flow_rate_ul_s" in capsys.readouterr().err
+    assert main(["flow"]) == 2

@@ -185,7 +185,11 @@ class DevelopedFlow:
             "apparent_viscosity_pa_s", "equivalent_newtonian_viscosity_pa_s", "reynolds_number",
             "n_dofs", "newton_iterations",
         ]
-        return {k: getattr(self, k) for k in keys}
+        out = {}
+        for k in keys:
+            v = getattr(self, k)
+            out[k] = v.item() if isinstance(v, np.generic) else v  # plain Python numbers (JSON)
+        return out
 
 
 def _graded(length, n_cells, grading):

@@ -542,7 +542,9 @@ def newton(
                 method = _resolve("auto", len(I), JI.nnz)
             try:
                 if method == "amg-krylov":
-                    kr = krylov_rtol or max(1e-12, min(1e-6, 0.1 * target / max(rnorm(R), 1e-300)))
+                    # inexact Newton: a loose linear tolerance far from the solution, tight
+                    # enough near it that the linear error stays below the Newton target
+                    kr = krylov_rtol or min(1e-3, max(0.1 * target / max(rnorm(R), 1e-300), 1e-12))
                     dI = solve_linear(JI, -R[I], method, saddle_point=saddle_I, rtol=kr)
                 else:
                     fac = (Factorization(JI, method, symmetric_structure=symmetric_structure)
