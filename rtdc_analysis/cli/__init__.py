@@ -17,6 +17,8 @@ SUBCOMMANDS = {
     "fit": "fit",
     "segment": "segment",
     "track": "track",
+    "sweep": "sweep",
+    "flow": "flow",
 }
 
 _DESCRIPTION = """\
