@@ -17,7 +17,6 @@ SUBCOMMANDS = {
     "fit": "fit",
     "segment": "segment",
     "track": "track",
-    "sweep": "sweep",
     "flow": "flow",
 }
 
