@@ -283,8 +283,8 @@ def default_lut():
 
 def kelvin_voigt_passage(radius_um: float = 5.0, tau_s: float = 2e-4, *,
                          emodulus_pa: float | None = None, lut=None,
-                         eps1: float | None = None, eps2: float = 0.06,
-                         asymmetry: float = 0.06, velocity_m_s: float = 0.17,
+                         eps1: float | None = None, eps2: float = 0.3,
+                         asymmetry: float = 0.04, velocity_m_s: float = 0.17,
                          x_start_um: float = -40.0, x_end_um: float = 340.0,
                          y_um: float = 0.0, inlet_rise_um: float = 10.0,
                          n_points: int = 256, n_states: int = 400) -> Passage:
@@ -429,15 +429,21 @@ def _eps1_for_emodulus(radius_um, emodulus_pa, asymmetry, n_points, lut, table):
                          f"E = {emodulus_pa:g} Pa in LUT {lut.identifier!r} (reachable: "
                          f"{rng[0]:.0f}–{rng[1]:.0f} Pa)")
     a, b = grid[idx[0]], grid[idx[0] + 1]
-    fa = vals[idx[0]] - emodulus_pa
-    while b - a > 1e-9:
-        mid = 0.5 * (a + b)
-        fm = float(e_of(mid)[0]) - emodulus_pa
-        if fa * fm <= 0:
-            b = mid
+    fa, fb = vals[idx[0]] - emodulus_pa, vals[idx[0] + 1] - emodulus_pa
+    # Illinois regula falsi: E is piecewise linear in the LUT, a few steps suffice
+    for _ in range(40):
+        if fb == fa:
+            break
+        c = b - fb * (b - a) / (fb - fa)
+        fc = float(e_of(c)[0]) - emodulus_pa
+        if abs(fc) <= 1e-7 * emodulus_pa or abs(b - a) < 1e-12:
+            return float(c)
+        if fc * fb < 0:
+            a, fa = b, fb
         else:
-            a, fa = mid, fm
-    return 0.5 * (a + b)
+            fa *= 0.5
+        b, fb = c, fc
+    return float(b)
 
 
 # ----------------------------------------------------------------------------
@@ -846,7 +852,7 @@ def run_closed_loop(*, source: str = "analytic", store: str | None = None,
                     run_id: str | None = None, inlet_x_um: float = 0.0,
                     radius_um: float = 5.0, tau_s: float | None = None,
                     emodulus_pa: float | None = None, viscosity_pa_s: float | None = None,
-                    eps1: float | None = None, eps2: float = 0.3, asymmetry: float = 0.02,
+                    eps1: float | None = None, eps2: float = 0.3, asymmetry: float = 0.04,
                     velocity_m_s: float = 0.17, lut: str | None = "default",
                     **settings) -> dict:
     """Sweep runner ``"closedloop"``: one closed loop, as a dict for the store.

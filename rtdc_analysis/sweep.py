@@ -346,7 +346,7 @@ def _attempt_number(log_path: pathlib.Path) -> int:
     if not log_path.exists():
         return 1
     return 1 + sum(1 for line in log_path.read_text(errors="replace").splitlines()
-                   if line.startswith("=== attempt "))
+                   if line.startswith("=== attempt ") and " started " in line)
 
 
 class _Tee(io.TextIOBase):

@@ -17,6 +17,7 @@ SUBCOMMANDS = {
     "fit": "fit",
     "segment": "segment",
     "track": "track",
+    "sweep": "sweep",
     "flow": "flow",
 }
 

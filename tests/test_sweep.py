@@ -1,0 +1,232 @@
+"""Sweeps: grid parsing, failures recorded, resume after a real kill, results intact.
+
+The runs are real computations — developed power-law and Newtonian flow
+(:func:`rtdc_analysis.sim.flow.developed_flow`, about a second each) — so the
+stored values are checked against the analytic pipe flow and against direct
+calls of the solver made in the test.
+"""
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from rtdc_analysis import store, sweep
+
+pytest.importorskip("distributed")
+
+
+# ----------------------------------------------------------------------------
+# configuration
+# ----------------------------------------------------------------------------
+def test_expand_grid_products_unions_and_list_values():
+    runs = sweep.expand_grid({"a": 1, "w": [[50, 300]]},
+                             [{"b": [1, 2, 3], "c": ["x", "y"]}, {"b": 1, "c": "x"},
+                              {"a": [1, 2], "b": 9}])
+    # 3 × 2 products, the duplicate (b=1, c=x) once, then two more
+    assert len(runs) == 6 + 2
+    assert all(r["w"] == [50, 300] for r in runs)
+    assert {(r["a"], r["b"]) for r in runs[-2:]} == {(1, 9), (2, 9)}
+    with pytest.raises(ValueError, match="empty list"):
+        sweep.expand_grid({}, [{"b": []}])
+
+
+def test_run_ids_are_stable_and_distinct():
+    a = sweep.run_id_for("simulate", {"radius_um": 5, "emodulus_pa": 1500.0})
+    assert a == sweep.run_id_for("simulate", {"emodulus_pa": 1500, "radius_um": 5.0})
+    assert a != sweep.run_id_for("simulate", {"radius_um": 5, "emodulus_pa": 1500.1})
+    assert a != sweep.run_id_for("closedloop", {"radius_um": 5, "emodulus_pa": 1500.0})
+    assert len(a) == 16 and int(a, 16) >= 0
+
+
+def test_seed_grid_config_is_the_papers_grid():
+    cfg = sweep.load_config(sweep.pathlib.Path(sweep.__file__).parent / "configs"
+                            / "seed_grid.toml")
+    t = cfg.table()
+    inflow, outflow = t[t["scene"] == "inflow"], t[t["scene"] == "outflow"]
+    etas = [0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0]
+    assert len(inflow) == 3 * 3 * 6 and len(outflow) == 3 * 3 * 6 + 2
+    assert sorted(inflow["radius_um"].unique()) == [3, 5, 7]
+    assert sorted(inflow["emodulus_pa"].unique()) == [1000, 1500, 3000]
+    assert sorted(inflow["viscosity_pa_s"].unique()) == etas
+    assert sorted(outflow["viscosity_pa_s"].unique()) == etas + [2.0, 4.0]
+    high = outflow[outflow["viscosity_pa_s"] > 1]
+    assert set(high["radius_um"]) == {5} and set(high["emodulus_pa"]) == {1000}
+    assert t["run_id"].is_unique
+
+
+def test_config_errors_are_clear(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[sweep\nname=1")
+    with pytest.raises(ValueError, match="not valid TOML"):
+        sweep.load_config(bad)
+    bad.write_text("[sweep]\nrunner='developed_flow'\n[grids]\na=1\n")
+    with pytest.raises(ValueError, match="unknown table"):
+        sweep.load_config(bad)
+    with pytest.raises(FileNotFoundError):
+        sweep.load_config(tmp_path / "missing.toml")
+    bad.write_text("[sweep]\nrunner='no_such_runner'\n[[grid]]\na=[1,2]\n")
+    cfg = sweep.load_config(bad)
+    with pytest.raises(ValueError, match="neither one of"):
+        sweep.run_sweep(cfg, tmp_path / "out", scheduler="sync", progress=False)
+
+
+# ----------------------------------------------------------------------------
+# in-process runs: values, failures, skipping
+# ----------------------------------------------------------------------------
+PIPE_CONFIG = """
+[sweep]
+name = "pipe"
+runner = "developed_flow"
+[defaults]
+shape = "circle"
+radius_um = 10.0
+n = 1.0
+m_pa_sn = 0.001
+cells = 24
+[[grid]]
+flow_rate_ul_s = [0.01, 0.04, 0.16]
+[[grid]]
+flow_rate_ul_s = -0.04
+"""
+
+
+def test_sync_sweep_stores_true_values_and_records_failures(tmp_path):
+    (tmp_path / "pipe.toml").write_text(PIPE_CONFIG)
+    cfg = sweep.load_config(tmp_path / "pipe.toml")
+    out = tmp_path / "out"
+    rep = sweep.run_sweep(cfg, out, scheduler="sync", progress=False)
+    assert (rep.n_runs, rep.n_done, rep.n_failed, rep.n_skipped) == (4, 3, 1, 0)
+    s = store.ReferenceStore(rep.store_path)
+    runs = s.runs().set_index("flow_rate_ul_s")
+    # Newtonian pipe (Hagen-Poiseuille): u_max = 2 Q / (π R²)
+    for q in (0.01, 0.04, 0.16):
+        u_max = 2 * q * 1e-9 / (math.pi * (10e-6) ** 2)
+        assert runs.loc[q, "u_max_m_s"] == pytest.approx(u_max, rel=1e-6)
+        prof = s.measures(runs.loc[q, "run_id"])
+        r = prof["y_um"].to_numpy() * 1e-6
+        np.testing.assert_allclose(prof["u_m_s"], u_max * (1 - (r / 10e-6) ** 2),
+                                   atol=1e-6 * u_max)
+    failed = runs.loc[-0.04]
+    assert failed["status"] == "failed"
+    assert "flow_rate_ul_s must be positive" in failed["reason"]
+    log = (out / "logs" / f"{failed['run_id']}.log").read_text()
+    assert "Traceback" in log and "status failed" in log
+    # the same command again: nothing is redone, failures are kept
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    rep2 = sweep.run_sweep(cfg, out, scheduler="sync", progress=False)
+    assert (rep2.n_skipped, rep2.n_done, rep2.n_failed) == (4, 0, 0)
+    assert stamps == {p.name: p.stat().st_mtime_ns for p in (out / "runs").iterdir()}
+    # --retry-failed redoes only the failed run (it fails again, with a second attempt)
+    rep3 = sweep.run_sweep(cfg, out, scheduler="sync", progress=False, retry_failed=True)
+    assert (rep3.n_skipped, rep3.n_failed) == (3, 1)
+    assert rep3.status.set_index("run_id").loc[failed["run_id"], "attempts"] == 2
+
+
+def test_damaged_result_is_redone(tmp_path):
+    (tmp_path / "pipe.toml").write_text(PIPE_CONFIG)
+    cfg = sweep.load_config(tmp_path / "pipe.toml")
+    out = tmp_path / "out"
+    sweep.run_sweep(cfg, out, scheduler="sync", progress=False)
+    victim = out / "runs" / f"{cfg.runs[1].run_id}.h5"
+    victim.write_bytes(victim.read_bytes()[:2000])  # truncated by a disk problem
+    (out / "runs" / f".{cfg.runs[0].run_id}.h5.123.tmp").write_bytes(b"half a write")
+    rep = sweep.run_sweep(cfg, out, scheduler="sync", progress=False)
+    assert (rep.n_skipped, rep.n_done) == (3, 1)
+    assert store.verify_run_file(victim, cfg.runs[1].run_id) == ""
+    assert list((out / "runs").glob("*.damaged-*"))
+    assert not list((out / "runs").glob(".*.tmp"))
+
+
+# ----------------------------------------------------------------------------
+# the real thing: a local dask cluster, killed mid-way, resumed
+# ----------------------------------------------------------------------------
+DUCT_CONFIG = """
+[sweep]
+name = "duct"
+runner = "developed_flow"
+[defaults]
+width_um = 20.0
+cells = 40
+[[grid]]
+flow_rate_ul_s = [0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07, 0.08]
+"""
+
+
+def _digest(path):
+    return hashlib.blake2b(path.read_bytes(), digest_size=16).hexdigest()
+
+
+def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
+    (tmp_path / "duct.toml").write_text(DUCT_CONFIG)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "duct.toml"),
+           "-o", str(out), "--workers", "2", "--no-progress"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    runs_dir = out / "runs"
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            done = list(runs_dir.glob("*.h5")) if runs_dir.exists() else []
+            if len(done) >= 2 or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        # kill the driver, its scheduler and both workers at once (their process group)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    first = {p.name: (_digest(p), p.stat().st_mtime_ns) for p in runs_dir.glob("*.h5")}
+    assert 2 <= len(first) < 8, f"the kill came too late or too early: {sorted(first)}"
+    assert (out / ".sweep.lock").exists()  # the killed driver never cleaned up
+
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{len(first)} already finished (skipped)" in res.stdout
+    assert "in total 8 done, 0 failed, 0 pending" in res.stdout
+    cfg = sweep.load_config(tmp_path / "duct.toml")
+    # finished runs are untouched: same bytes, same time stamp, one attempt in their log
+    for name, (digest, mtime) in first.items():
+        path = runs_dir / name
+        assert (_digest(path), path.stat().st_mtime_ns) == (digest, mtime)
+        log = (out / "logs" / name.replace(".h5", ".log")).read_text()
+        assert log.count("=== attempt ") == 2  # started + finished lines of attempt 1
+        assert "=== attempt 2" not in log
+    # every run complete and intact, none done twice after it had finished
+    s = store.ReferenceStore(out / "store.h5")
+    assert len(s) == 8 and set(s.runs()["status"]) == {"done"}
+    for spec in cfg.runs:
+        assert store.verify_run_file(runs_dir / f"{spec.run_id}.h5", spec.run_id) == ""
+        log = (out / "logs" / f"{spec.run_id}.log").read_text()
+        assert log.count("status done") == 1
+    assert not list(runs_dir.glob(".*.tmp")) and not (out / ".sweep.lock").exists()
+    # the stored numbers are the solver's: compare two runs with direct calls
+    from rtdc_analysis.sim.flow import developed_flow
+
+    runs = s.runs().set_index("flow_rate_ul_s")
+    for q in (0.01, 0.08):
+        direct = developed_flow(width_um=20.0, cells=40, flow_rate_ul_s=q)
+        assert runs.loc[q, "u_max_m_s"] == direct.u_max_m_s
+        assert runs.loc[q, "dp_dx_pa_m"] == direct.dp_dx_pa_m
+    # the seed's centre velocity at 0.04 µl/s (0.184 m/s), within 0.1 %
+    assert runs.loc[0.04, "u_max_m_s"] == pytest.approx(0.184, rel=1e-3)
+
+
+def test_cli_dry_run_lists_runs(tmp_path, capsys):
+    from rtdc_analysis.cli import main
+
+    (tmp_path / "pipe.toml").write_text(PIPE_CONFIG)
+    assert main(["sweep", str(tmp_path / "pipe.toml"), "-o", str(tmp_path / "o"),
+                 "--dry-run"]) == 0
+    text = capsys.readouterr().out
+    assert "4 runs" in text and "4 pending" in text
+    assert main(["sweep", "no_such_grid", "-o", str(tmp_path / "o")]) == 2
