@@ -160,18 +160,40 @@ class NeoHookeanKelvinVoigt:
         J = _det3(F)
         return self.shear_modulus_pa * J ** (-2.0 / 3.0) * (_eye(J.shape) - _tr(C) / 3.0 * Cinv)
 
+    def _split(self, basis):
+        # split_bases() builds new bases on every call; cache them per composite basis
+        cache = getattr(self, "_split_cache", None)
+        if cache is None or cache[0] is not basis:
+            iu, ip = basis.split_indices()
+            ub, pb = basis.split_bases()
+            cache = (basis, iu, ip, ub, pb)
+            object.__setattr__(self, "_split_cache", cache)
+        return cache[1:]
+
     def kinematics(self, basis, x_state):
         """(F, p, coordinates) at the quadrature points of the composite basis."""
-        w, p = basis.interpolate(x_state)
+        iu, ip, ub, pb = self._split(basis)
+        w = ub.interpolate(np.asarray(x_state)[iu])
+        p = pb.interpolate(np.asarray(x_state)[ip])
         X = basis.global_coordinates().value
         F = full_gradient(np.asarray(w), w.grad, X, self.geometry) + _eye(np.asarray(p).shape)
         return F, np.asarray(p), X
 
-    def coefficients(self, basis, x_state, *, stress_iso_previous=None, dt_s=None) -> dict:
-        """State tensors for :attr:`jacobian` / :attr:`residual` at the DOF vector ``x_state``.
+    def components(self):
+        """Index pairs (i, j) of the 3×3 gradient entries that can be non-zero."""
+        if self.geometry == "axisymmetric":
+            return [(0, 0), (0, 1), (1, 0), (1, 1), (2, 2)]
+        if self.geometry == "plane":
+            return [(0, 0), (0, 1), (1, 0), (1, 1)]
+        return [(i, j) for i in range(3) for j in range(3)]
 
-        ``stress_iso_previous`` (3, 3, nelems, nqp) and ``dt_s`` switch on the
-        Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
+    def coefficients(self, basis, x_state, *, stress_iso_previous=None, dt_s=None) -> dict:
+        """State arrays for :attr:`jacobian` / :attr:`residual` at the DOF vector ``x_state``.
+
+        The tangent dP/dF (P = F S_tot) is evaluated here once, as a matrix
+        over the non-zero gradient components, so each basis-function pair
+        costs one contraction. ``stress_iso_previous`` (3, 3, nelems, nqp) and
+        ``dt_s`` switch on the Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
         """
         F, p, X = self.kinematics(basis, x_state)
         J = _det3(F)
@@ -184,7 +206,8 @@ class NeoHookeanKelvinVoigt:
         I1 = _tr(C)
         a = J ** (-2.0 / 3.0)
         mu = self.shear_modulus_pa
-        S_iso = mu * a * (_eye(J.shape) - I1 / 3.0 * Cinv)
+        eye = _eye(J.shape)
+        S_iso = mu * a * (eye - I1 / 3.0 * Cinv)
         kv = 1.0
         S_tot = S_iso + p * J * Cinv
         if (stress_iso_previous is None) != (dt_s is None):
@@ -195,44 +218,57 @@ class NeoHookeanKelvinVoigt:
             rate_factor = self.relaxation_time_s / dt_s
             S_tot = S_tot + rate_factor * (S_iso - np.asarray(stress_iso_previous))
             kv = 1.0 + rate_factor
+        comps = self.components()
+        P = _mm(F, S_tot)
+        n = len(comps)
+        A = np.empty((n, n) + J.shape)
+        for b, (k, l) in enumerate(comps):
+            dF = np.zeros_like(F)
+            dF[k, l] = 1.0
+            dC = _mm(_t(dF), F) + _mm(_t(F), dF)
+            Cinv_dC = _ddot(Cinv, dC)
+            CdCC = _mm(_mm(Cinv, dC), Cinv)
+            dS_iso = mu * a * (-Cinv_dC / 3.0 * (eye - I1 / 3.0 * Cinv) - _tr(dC) / 3.0 * Cinv + I1 / 3.0 * CdCC)
+            dS_vol = p * J * (0.5 * Cinv_dC * Cinv - CdCC)
+            dP = _mm(dF, S_tot) + _mm(F, kv * dS_iso + dS_vol)
+            for c, (i, j) in enumerate(comps):
+                A[c, b] = dP[i, j]
+        JFit = J * _t(_inv3(F))
         return {
-            "F": F,
-            "S": S_tot,
-            "Cinv": Cinv,
+            "P": np.stack([P[i, j] for i, j in comps]),
+            "A": A,
+            "B": np.stack([JFit[i, j] for i, j in comps]),
             "J": J,
-            "a": a,
-            "I1": I1,
             "p": p,
-            "kv": kv,
-            "mu": mu,
             "inv_kappa": self.inverse_bulk_modulus,
         }
+
+    def _gradient_components(self, v, X):
+        g = v.grad
+        if self.geometry == "cartesian":
+            return np.stack([g[i, j] for i, j in self.components()])
+        out = [g[0, 0], g[0, 1], g[1, 0], g[1, 1]]
+        if self.geometry == "axisymmetric":
+            out.append(np.asarray(v)[1] / X[1])
+        return np.stack(out)
 
     # -- forms ------------------------------------------------------------------------
     @property
     def jacobian(self):
         """Bilinear form (dw, dp; v, q) of the Newton tangent."""
         geometry = self.geometry
+        gc = self._gradient_components
         from skfem import BilinearForm
 
         @BilinearForm
         def jacobian(dw, dp, v, q, w):
             X = w.x
-            F, S, Cinv = w["F"].value, w["S"].value, w["Cinv"].value
-            J, a, I1 = w["J"].value, w["a"].value, w["I1"].value
-            p, mu = w["p"].value, w["mu"]
-            Gdu = full_gradient(np.asarray(dw), dw.grad, X, geometry)
-            Gv = full_gradient(np.asarray(v), v.grad, X, geometry)
-            dC = _mm(_t(Gdu), F) + _mm(_t(F), Gdu)
-            dEv = 0.5 * (_mm(_t(Gv), F) + _mm(_t(F), Gv))
-            Cinv_dC = _ddot(Cinv, dC)
-            CdCC = _mm(_mm(Cinv, dC), Cinv)
-            dS_iso = mu * a * (
-                -Cinv_dC / 3.0 * (_eye(J.shape) - I1 / 3.0 * Cinv) - _tr(dC) / 3.0 * Cinv + I1 / 3.0 * CdCC
-            )
-            dS_vol = p * J * (0.5 * Cinv_dC * Cinv - CdCC)
-            out = _ddot(S, _mm(_t(Gdu), Gv)) + _ddot(w["kv"] * dS_iso + dS_vol, dEv)
-            out = out + dp * J * _ddot(Cinv, dEv) + q * J * 0.5 * Cinv_dC - w["inv_kappa"] * dp * q
+            Gdu = gc(dw, X)
+            Gv = gc(v, X)
+            B = w["B"].value
+            out = np.einsum("a...,ab...,b...->...", Gv, w["A"].value, Gdu)
+            out = out + dp * np.einsum("a...,a...->...", B, Gv) + q * np.einsum("a...,a...->...", B, Gdu)
+            out = out - w["inv_kappa"] * dp * q
             return out * _weight(X, geometry)
 
         return jacobian
@@ -241,15 +277,14 @@ class NeoHookeanKelvinVoigt:
     def residual(self):
         """Linear form (v, q) of the internal virtual work and the volume constraint."""
         geometry = self.geometry
+        gc = self._gradient_components
         from skfem import LinearForm
 
         @LinearForm
         def residual(v, q, w):
             X = w.x
-            F, S = w["F"].value, w["S"].value
-            Gv = full_gradient(np.asarray(v), v.grad, X, geometry)
-            dEv = 0.5 * (_mm(_t(Gv), F) + _mm(_t(F), Gv))
-            out = _ddot(S, dEv) + q * (w["J"].value - 1.0 - w["inv_kappa"] * w["p"].value)
+            out = np.einsum("a...,a...->...", w["P"].value, gc(v, X))
+            out = out + q * (w["J"].value - 1.0 - w["inv_kappa"] * w["p"].value)
             return out * _weight(X, geometry)
 
         return residual
