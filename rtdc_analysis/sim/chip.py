@@ -41,7 +41,9 @@ API
 :func:`plot_chip_flow` Fig. 3.3-like picture (speed and streamlines of the
     whole chip; ROI close-up with speed above and pressure/isobars below y = 0).
 :func:`compare_models` what each cheaper model gets wrong against the 3D
-    reference: ROI inflow profiles, centreline velocity, pressure drops.
+    reference: ROI inflow profiles, centreline velocity, pressure drops
+    (:func:`comparison_samples` + :func:`compare_samples` for runs in separate
+    processes, as in benchmarks/bench_flow.py).
 """
 from __future__ import annotations
 
@@ -55,7 +57,8 @@ import numpy as np
 
 from rtdc_analysis.sim.geometry import UM, ChipGeometry
 
-__all__ = ["MODELS", "ChipFlow", "RoiBoundary", "solve_chip_flow", "plot_chip_flow", "compare_models"]
+__all__ = ["MODELS", "ChipFlow", "RoiBoundary", "solve_chip_flow", "plot_chip_flow", "compare_models",
+           "comparison_samples", "compare_samples"]
 
 MODELS = ("3d", "depth-averaged", "axisymmetric")
 UL_S = 1e-9
@@ -495,54 +498,83 @@ def _outlet_flow(flow: ChipFlow) -> float:
     return float(np.sum(np.asarray(ux) * weight * fb.dx))
 
 
-def compare_models(results: dict, reference: str = "3d", n_axis: int = 241, n_profile: int = 41) -> dict:
-    """What each model gets wrong against ``reference`` on the quantities the FSI sub-model uses.
+def comparison_samples(flow: ChipFlow, n_axis: int = 241, n_profile: int = 41) -> dict:
+    """The quantities :func:`compare_models` compares, sampled from one solved flow (JSON-able).
 
-    Returns per model: the centreline velocity u(x) and its max relative error,
-    the ROI inflow-plane profiles across y (z = 0) and z (y = 0) with their
-    errors relative to the reference's maximum, the pressure drop between the
-    ROI planes and over the channel and their relative errors, and the cost.
+    Centreline u_x(x) from the reservoir start to the outlet, the ROI inflow-plane
+    profiles of u_x across y (z = 0) and across z (y = 0) — for the axisymmetric
+    funnel across its own diameter, mapped onto the width and depth — the
+    pressure drops between the ROI planes and over the channel, and the cost.
     """
-    ref = results[reference]
-    g = ref.geometry
+    g = flow.geometry
     x_axis = np.linspace(g.x_reservoir_start_um + 1.0, g.x_outlet_um - 1.0, n_axis)
     x_in, x_out = g.roi_x_um
     w_in = float(g.width_at_um(x_in))
     y_prof = np.linspace(-0.5 * w_in, 0.5 * w_in, n_profile) * (1 - 1e-6)
     z_prof = np.linspace(-0.5 * g.height_um, 0.5 * g.height_um, n_profile) * (1 - 1e-6)
     eps = 1e-4 * g.channel_width_um
-    out = {"x_axis_um": x_axis, "y_profile_um": y_prof, "z_profile_um": z_prof, "models": {}}
-    for name, res in results.items():
-        u_axis = res.centreline_velocity_m_s(x_axis)
-        py = np.vstack([np.full_like(y_prof, x_in), y_prof, np.full_like(y_prof, eps)]) * UM
-        pz = np.vstack([np.full_like(z_prof, x_in), np.full_like(z_prof, eps), z_prof]) * UM
-        if res.model == "axisymmetric":
-            # a round funnel: its profile across the (equivalent) radius, mapped onto the width/depth
-            from rtdc_analysis.sim.geometry import funnel_radius_um
+    py = np.vstack([np.full_like(y_prof, x_in), y_prof, np.full_like(y_prof, eps)]) * UM
+    pz = np.vstack([np.full_like(z_prof, x_in), np.full_like(z_prof, eps), z_prof]) * UM
+    if flow.model == "axisymmetric":
+        from rtdc_analysis.sim.geometry import funnel_radius_um
 
-            R = float(funnel_radius_um(g, x_in))
-            py = py * np.array([[1.0], [2 * R / w_in], [1.0]])
-            pz = pz * np.array([[1.0], [1.0], [2 * R / g.height_um]])
-        uy = res.velocity_at_m(py)[0]
-        uz = res.velocity_at_m(pz)[0]
-        out["models"][name] = {
-            "u_axis_m_s": u_axis, "u_roi_y_m_s": uy, "u_roi_z_m_s": uz,
-            "dp_roi_pa": res.pressure_drop_pa(x_in, x_out),
-            "dp_channel_pa": res.pressure_drop_pa(0.0, g.channel_length_um),
-            "u_max_channel_m_s": float(res.centreline_velocity_m_s(0.5 * g.channel_length_um)[0]),
-            "cost": res.cost,
-        }
-    r = out["models"][reference]
-    scale_axis = np.max(np.abs(r["u_axis_m_s"]))
+        R = float(funnel_radius_um(g, x_in))
+        py = py * np.array([[1.0], [2 * R / w_in], [1.0]])
+        pz = pz * np.array([[1.0], [1.0], [2 * R / g.height_um]])
+    return {
+        "model": flow.model,
+        "x_axis_um": x_axis.tolist(), "y_profile_um": y_prof.tolist(), "z_profile_um": z_prof.tolist(),
+        "u_axis_m_s": flow.centreline_velocity_m_s(x_axis).tolist(),
+        "u_roi_y_m_s": flow.velocity_at_m(py)[0].tolist(),
+        "u_roi_z_m_s": flow.velocity_at_m(pz)[0].tolist(),
+        "dp_roi_pa": flow.pressure_drop_pa(x_in, x_out),
+        "dp_channel_pa": flow.pressure_drop_pa(0.0, g.channel_length_um),
+        "u_max_channel_m_s": float(flow.centreline_velocity_m_s(0.5 * g.channel_length_um)[0]),
+        "outlet_flow_ul_s": flow.outlet_flow_ul_s,
+        "cost": flow.cost,
+    }
+
+
+def compare_samples(samples: dict, reference: str) -> dict:
+    """Errors of each entry of ``samples`` (name -> :func:`comparison_samples`) against ``reference``.
+
+    Adds to each entry: ``err_axis`` (max |Δu| on the centreline / max u),
+    ``err_roi_y`` and ``err_roi_z`` (max |Δu| on the ROI inflow profiles / the
+    reference's max there), ``err_dp_roi``, ``err_dp_channel`` and
+    ``err_u_max_channel`` (relative, signed).
+    """
+    r = samples[reference]
+    ra = np.asarray(r["u_axis_m_s"])
+    scale_axis = np.max(np.abs(ra))
     scale_roi = max(np.max(np.abs(r["u_roi_y_m_s"])), 1e-300)
-    for name, m in out["models"].items():
-        m["err_axis"] = float(np.max(np.abs(m["u_axis_m_s"] - r["u_axis_m_s"])) / scale_axis)
-        m["err_roi_y"] = float(np.max(np.abs(m["u_roi_y_m_s"] - r["u_roi_y_m_s"])) / scale_roi)
-        m["err_roi_z"] = float(np.max(np.abs(m["u_roi_z_m_s"] - r["u_roi_z_m_s"])) / scale_roi)
+    out = {}
+    for name, m in samples.items():
+        m = dict(m)
+        m["err_axis"] = float(np.max(np.abs(np.asarray(m["u_axis_m_s"]) - ra)) / scale_axis)
+        m["err_roi_y"] = float(np.max(np.abs(np.subtract(m["u_roi_y_m_s"], r["u_roi_y_m_s"]))) / scale_roi)
+        m["err_roi_z"] = float(np.max(np.abs(np.subtract(m["u_roi_z_m_s"], r["u_roi_z_m_s"]))) / scale_roi)
         m["err_dp_roi"] = float(m["dp_roi_pa"] / r["dp_roi_pa"] - 1.0)
         m["err_dp_channel"] = float(m["dp_channel_pa"] / r["dp_channel_pa"] - 1.0)
         m["err_u_max_channel"] = float(m["u_max_channel_m_s"] / r["u_max_channel_m_s"] - 1.0)
+        out[name] = m
     return out
+
+
+def compare_models(results: dict, reference: str = "3d", n_axis: int = 241, n_profile: int = 41) -> dict:
+    """What each model gets wrong against ``reference`` (name -> :class:`ChipFlow`).
+
+    Returns ``{"models": name -> samples with errors}`` (see :func:`comparison_samples`
+    and :func:`compare_samples`); all flows must share one geometry.
+    """
+    geoms = {res.geometry for res in results.values()}
+    if len(geoms) != 1:
+        raise ValueError("compare_models needs flows of one ChipGeometry")
+    samples = {name: comparison_samples(res, n_axis, n_profile) for name, res in results.items()}
+    models = compare_samples(samples, reference)
+    for m in models.values():
+        for key in ("u_axis_m_s", "u_roi_y_m_s", "u_roi_z_m_s"):
+            m[key] = np.asarray(m[key])
+    return {"models": models, "x_axis_um": np.asarray(samples[reference]["x_axis_um"])}
 
 
 def plot_chip_flow(flow: ChipFlow, path=None, *, roi_x_um: Optional[tuple] = None, grid: int = 400):
