@@ -49,6 +49,7 @@ rotational-volume error over the channel against the true volume).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -240,8 +241,9 @@ def _crossing_time(t, x, x0) -> float:
     return float(t[i - 1] + (x0 - x[i - 1]) * (t[i] - t[i - 1]) / (x[i] - x[i - 1]))
 
 
+@functools.lru_cache(maxsize=32)
 def _i2_of_elongation(asymmetry: float, n_points: int):
-    """The map elongation → I² of the cell outline (tabulated, monotonic)."""
+    """The map elongation → I² of the cell outline (tabulated, monotonic; read-only)."""
     from rtdc_analysis.contour import measure
     from rtdc_analysis.synth import cell_contour
 
@@ -250,6 +252,8 @@ def _i2_of_elongation(asymmetry: float, n_points: int):
     i2 = measure(conts, 1.0, columns="seed")["inert_ratio_raw"].to_numpy() ** 2
     if not np.all(np.diff(i2) > 0):
         raise ValueError(f"asymmetry {asymmetry} makes I² non-monotonic in the elongation")
+    e.setflags(write=False)
+    i2.setflags(write=False)
     return e, i2
 
 
@@ -321,7 +325,7 @@ def kelvin_voigt_passage(radius_um: float = 5.0, tau_s: float = 2e-4, *,
                          f"{x_start_um}, {x_end_um}")
     if not eps2 >= 0:
         raise ValueError(f"eps2 (the extra strain at the inlet) must be ≥ 0, got {eps2}")
-    table = _i2_of_elongation(asymmetry, n_points)
+    table = _i2_of_elongation(float(asymmetry), int(n_points))
     lut_obj = None
     if lut is not None:
         from rtdc_analysis.io.lut import resolve_lut
@@ -637,6 +641,7 @@ class ClosedLoopResult:
     lut: str = ""
     notes: list = field(default_factory=list)
     stack: object = None
+    segmentation: object = None
     seconds: dict = field(default_factory=dict)
 
     def summary(self) -> str:
@@ -776,7 +781,8 @@ def closed_loop(passages, settings: ClosedLoopSettings | None = None, *, lut="de
     return ClosedLoopResult(tracks=tracks, pooled=pooled, events=events, link_scores=scores,
                             settings=s, truth=[dict(p.truth) for p in passages],
                             lut=lut_obj.identifier if lut_obj is not None else "",
-                            notes=notes, stack=stack if keep_stack else None, seconds=seconds)
+                            notes=notes, stack=stack if keep_stack else None,
+                            segmentation=seg if keep_stack else None, seconds=seconds)
 
 
 def _nanmedian(values) -> float:

@@ -555,7 +555,7 @@ def _start_client(scheduler, workers):
 
     if scheduler is None:
         cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
-                               processes=True, dashboard_address=None,
+                               processes=True, dashboard_address=":0",
                                silence_logs=logging.ERROR)
         return Client(cluster), cluster
     return Client(scheduler), None

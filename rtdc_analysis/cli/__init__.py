@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "segment": "segment",
     "track": "track",
     "sweep": "sweep",
+    "demo": "demo",
     "flow": "flow",
 }
 
