@@ -154,9 +154,12 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
     return "\n".join(lines)
 
 
-def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
+def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0, copies: int = 2,
              progress: bool = False, log=print) -> DemoReport:
-    """Render, analyse and report the demo recording into ``out_dir`` (created)."""
+    """Render, analyse and report the demo recording into ``out_dir`` (created).
+
+    ``copies``: cells of each of the 12 kinds (2: 24 cells).
+    """
     from rtdc_analysis import closedloop, plots
 
     t0 = time.perf_counter()
@@ -165,8 +168,8 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
     lut, lut_note = closedloop.default_lut()
     if log:
         log(f"look-up table: {lut_note}")
-        log("making 24 cells of known size, stiffness and viscosity …")
-    passages = demo_population(lut)
+        log(f"making {12 * copies} cells of known size, stiffness and viscosity …")
+    passages = demo_population(lut, copies=copies)
     settings = closedloop.ClosedLoopSettings(frame_rate_hz=frame_rate_hz, n_cells=len(passages),
                                              seed=seed)
     if log:
