@@ -1,0 +1,153 @@
+"""Figures: the isoelastic lines are checked against dclab's look-up; charts draw what they get."""
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rtdc_analysis import plots
+
+
+@pytest.fixture(scope="module")
+def lut():
+    from rtdc_analysis.io.lut import read_lut
+
+    pytest.importorskip("dclab")
+    return read_lut("HE-2D-FEM-22")
+
+
+def _dclab_kpa(area, deform, **kw):
+    from dclab.features.emodulus import get_emodulus
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return get_emodulus(area_um=area, deform=deform, lut_data="HE-2D-FEM-22",
+                            temperature=None, **kw)
+
+
+@pytest.mark.parametrize("conditions", [
+    dict(),
+    dict(channel_width_um=30.0, flow_rate_ul_s=0.16, viscosity_mpa_s=4.5, pixel_size_um=0.34),
+])
+def test_isoelastic_lines_have_their_modulus_in_dclab(lut, conditions):
+    levels = (1.0, 1.5, 3.0)
+    segs = plots.isoelastic_segments(lut, levels, **conditions)
+    w = conditions.get("channel_width_um", 20.0)
+    kw = dict(medium=conditions.get("viscosity_mpa_s", 6.0), channel_width=w,
+              flow_rate=conditions.get("flow_rate_ul_s", 0.04),
+              px_um=conditions.get("pixel_size_um", 0))
+    for level in levels:
+        pts = segs[level].reshape(-1, 2)
+        assert len(pts) > 20
+        # points on the table's hull edge may fall outside dclab's hull by rounding
+        inner = pts[::7]
+        e = _dclab_kpa(inner[:, 0], inner[:, 1], **kw)
+        ok = np.isfinite(e)
+        assert ok.mean() > 0.9
+        np.testing.assert_allclose(e[ok], level, rtol=1e-6)
+
+
+def test_isolines_match_the_reference_deformations(lut):
+    # reference notes: HE-2D-FEM-22 at the undeformed area πr², E = 1.0 / 1.5 / 3.0 kPa
+    ref = {5.0: (0.0198, 0.0083, 0.0020), 7.0: (0.0498, 0.0212, 0.0051)}
+    segs = plots.isoelastic_segments(lut, (1.0, 1.5, 3.0))
+    for r, ds in ref.items():
+        a0 = math.pi * r * r
+        for level, d_ref in zip((1.0, 1.5, 3.0), ds):
+            s = segs[level]
+            # the segment that spans A = πr²: interpolate D there
+            lo, hi = s[:, :, 0].min(axis=1), s[:, :, 0].max(axis=1)
+            k = np.flatnonzero((lo <= a0) & (hi >= a0))[0]
+            (a1, d1), (a2, d2) = s[k]
+            d = d1 + (a0 - a1) * (d2 - d1) / (a2 - a1)
+            # the notes give the moduli as "E ≈": a few per cent
+            assert d == pytest.approx(d_ref, rel=0.03, abs=2e-4)
+
+
+def test_scaling_needs_a_viscosity(lut):
+    with pytest.raises(ValueError, match="viscosity_mpa_s"):
+        plots.isoelastic_segments(lut, (1.0,), channel_width_um=30.0)
+
+
+def test_area_deform_scatter(lut):
+    rng = np.random.default_rng(0)
+    ev = pd.DataFrame({"area_um": rng.uniform(60, 120, 40), "deform": rng.uniform(0.005, 0.03, 40),
+                       "emodulus_pa": rng.uniform(1000, 3000, 40)})
+    fig = plots.area_deform_scatter(ev, lut, color="emodulus_pa")
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "area [µm²]" and "deformation" in ax.get_ylabel()
+    labels = [c.get_label() for c in ax.collections]
+    assert "E = 1.5 kPa" in labels and "E = 3 kPa" in labels
+    assert ax.collections[0].get_offsets().shape == (40, 2)
+    fig = plots.area_deform_scatter(ev, None, lut_note="no table")
+    assert any(t.get_text() == "no table" for t in fig.axes[0].texts)
+
+
+def test_curves_with_fits_draws_the_fitted_curve_through_the_data():
+    from rtdc_analysis import relax
+
+    v, tau, eps1, eps2 = 0.17, 2e-4, 1.4, 0.3
+    x = np.arange(-20, 330, 17.0)
+    t = x * 1e-6 / v
+    i2 = np.where(x >= 0, eps1 + eps2 * np.exp(-np.maximum(t, 0) / tau), 1.0)
+    ev = pd.DataFrame({"track_id": 0, "time": t + 0.01, "pos_x": x + 30.0,
+                       "inert_ratio_raw": np.sqrt(i2), "deform": 0.01})
+    fits = relax.fit_tracks(ev, inlet_x_um=30.0)
+    fig = plots.curves_with_fits(ev, inlet_x_um=30.0, fits={"inert_ratio_sq": fits})
+    ax = fig.axes[1]
+    line = [ln for ln in ax.lines if ln.get_linestyle() == "-" and len(ln.get_xdata()) == 100][0]
+    xs, ys = line.get_xdata(), line.get_ydata()
+    np.testing.assert_allclose(ys, eps1 + eps2 * np.exp(-xs * 1e-6 / v / tau), rtol=1e-6)
+    assert "[µm]" in ax.get_xlabel()
+
+
+def test_charts_draw_every_row():
+    rng = np.random.default_rng(1)
+    tab = pd.DataFrame({"frame_rate_hz": np.repeat([2000, 4000, 10000], 5),
+                        "err_a": rng.normal(0.1, 0.05, 15), "err_b": rng.normal(-0.2, 0.1, 15),
+                        "seconds": rng.uniform(5, 10, 15)})
+    fig = plots.error_cost_chart(tab, "frame_rate_hz", {"err_a": "I²", "err_b": "D_odd"},
+                                 cost="seconds", logx=True, xlabel="frame rate [Hz]")
+    ax = fig.axes[0]
+    med = ax.lines[0].get_ydata()
+    expected = tab.groupby("frame_rate_hz")["err_a"].apply(lambda s: np.median(np.abs(s)))
+    np.testing.assert_allclose(med, 100 * expected.to_numpy())
+    assert ax.get_ylabel() == "relative error [%]"
+
+    runs = pd.DataFrame({"radius_um": [3, 3, 5, 5, 7, 7], "emodulus_pa": [1e3, 3e3] * 3,
+                         "status": ["done", "done", "failed", "done", "failed", "done"],
+                         "reason": ["", "", "ConvergenceError: x", "", "NotImplementedError: y",
+                                    ""]})
+    runs["category"] = runs.apply(plots.stability_category, axis=1)
+    assert runs["category"].tolist() == ["ok", "ok", "failed", "ok", "not implemented", "ok"]
+    fig = plots.stability_map(runs, "radius_um", "emodulus_pa", xlabel="cell radius r [µm]",
+                              ylabel="Young's modulus E [Pa]")
+    n = sum(len(c.get_offsets()) for c in fig.axes[0].collections)
+    assert n == len(runs)
+
+    rows = pd.DataFrame({"measure": ["inert_ratio_sq"] * 3 + ["deform_odd"] * 3,
+                         "eta_true_pa_s": [0.1, 0.3, 1.0] * 2,
+                         "eta_a_pa_s": [0.11, 0.28, 0.9, 0.05, 0.1, 0.2]})
+    fig = plots.viscosity_chart(rows)
+    assert "[Pa s]" in fig.axes[0].get_xlabel()
+
+    x = np.linspace(-50, 350, 30)
+    ve = {"r = 5 µm": pd.DataFrame({"x_um": x, "volume_error": 0.1 * np.sin(x / 60),
+                                    "volume_change": 1e-3})}
+    fig = plots.volume_error_chart(ve)
+    np.testing.assert_allclose(fig.axes[0].lines[0].get_ydata(), 10 * np.sin(x / 60))
+
+    curves = pd.DataFrame({"run_id": np.repeat(["a", "b"], 30), "x_um": np.tile(x, 2),
+                           "deform": np.r_[np.full(30, 0.01), np.full(30, 0.02)],
+                           "viscosity_pa_s": np.repeat([0.1, 0.5], 30), "radius_um": 5.0})
+    fig = plots.measure_curves(curves, "deform")
+    assert len([ln for ln in fig.axes[0].lines if len(ln.get_xdata()) == 30]) == 2
+
+    from rtdc_analysis.synth import cell_contour
+
+    conts = [cell_contour(5.0, centre_um=(xi, 0)) for xi in x]
+    fig = plots.contour_snapshots(conts, x, at_x_um=(0, 150, 300))
+    assert len([ln for ln in fig.axes[0].lines if len(ln.get_xdata()) > 100]) == 3
