@@ -1,0 +1,70 @@
+"""``rtdc-analysis lut``: our own Young's-modulus look-up table from the simulator."""
+from __future__ import annotations
+
+HELP = "simulate a grid of cell radii × Young's moduli and write a look-up table (dclab format)"
+DESCRIPTION = """\
+Build a Young's-modulus look-up table from our own simulations.
+
+Every (radius, Young's modulus) pair of the grid is simulated with the stationary
+scene (see 'rtdc-analysis simulate'); the converged points (area_um, deform,
+emodulus) are written in dclab's lut_*.txt format with full metadata, so both
+'rtdc-analysis fit' and dclab can use it. A CSV next to it lists every point,
+including those that did not converge and why (soft, large cells deform so much
+that the solver stops). Runs in parallel worker processes.
+
+Examples:
+  rtdc-analysis lut --radius 4 5 6 7 --emodulus 1000 1500 3000 -o lut_RA-HE-2D-FEM.txt
+  rtdc-analysis lut --radius-range 3 8 11 --emodulus-range 800 6000 12 --processes 2 -o lut_mine.txt
+"""
+
+
+def add_arguments(p):
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--radius", type=float, nargs="+", metavar="UM", help="cell radii in µm")
+    g.add_argument("--radius-range", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+                   help="N radii evenly from MIN to MAX µm")
+    h = p.add_mutually_exclusive_group(required=True)
+    h.add_argument("--emodulus", type=float, nargs="+", metavar="PA", help="Young's moduli in Pa")
+    h.add_argument("--emodulus-range", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
+                   help="N moduli spaced logarithmically from MIN to MAX Pa")
+    p.add_argument("--channel-width", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
+    p.add_argument("--flow-rate", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
+    p.add_argument("--viscosity", type=float, default=6.0, metavar="MPA_S",
+                   help="apparent buffer viscosity recorded in the table for rescaling (default 6.0 mPa s)")
+    p.add_argument("--mesh-level", type=int, default=2, help="mesh refinement (default 2)")
+    p.add_argument("--identifier", default="RA-HE-2D-FEM", help="table identifier (default RA-HE-2D-FEM)")
+    p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument("-o", "--output", required=True, metavar="lut_ID.txt", help="look-up table file to write")
+
+
+def run(args) -> int:
+    import pathlib
+
+    import numpy as np
+
+    from rtdc_analysis.cli import CLIError
+
+    radii = args.radius if args.radius else list(np.linspace(args.radius_range[0], args.radius_range[1],
+                                                             int(args.radius_range[2])))
+    moduli = args.emodulus if args.emodulus else list(np.geomspace(args.emodulus_range[0], args.emodulus_range[1],
+                                                                   int(args.emodulus_range[2])))
+    out = pathlib.Path(args.output)
+    if not out.parent.exists():
+        raise CLIError(f"output folder {out.parent} does not exist")
+    if args.processes < 1:
+        raise CLIError("--processes must be at least 1")
+    from rtdc_analysis.io.lut import write_lut
+    from rtdc_analysis.sim.lutgen import generate_lut, lut_from_points
+
+    kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
+    points = generate_lut(radii, moduli, processes=args.processes, **kw)
+    csv = out.with_suffix(".points.csv")
+    points.to_csv(csv, index=False)
+    n_ok = int((points["status"] == "ok").sum())
+    if n_ok == 0:
+        raise CLIError(f"no point converged; see {csv}")
+    lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.viscosity, sim_kwargs=kw)
+    write_lut(out, lut, comment="Young's-modulus look-up table simulated with rtdc-analysis "
+                                "(stationary axisymmetric scene).")
+    print(f"{n_ok} of {len(points)} points converged -> {out} (all points: {csv})")
+    return 0
