@@ -20,6 +20,8 @@ SUBCOMMANDS = {
     "sweep": "sweep",
     "demo": "demo",
     "flow": "flow",
+    "simulate": "simulate",
+    "lut": "lut",
 }
 
 _DESCRIPTION = """\
