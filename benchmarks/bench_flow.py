@@ -331,7 +331,7 @@ def main(argv=None):
     p.add_argument("--quick", action="store_true", help="small meshes (smoke test)")
     p.add_argument("--skip", nargs="*", default=[], choices=["duct", "assembly", "solvers", "chip"])
     p.add_argument("--chip-3d", nargs="*", default=None, metavar="CELLS[:krylov]",
-                   help="3D chip runs, last = reference (default: 1 2 3:krylov; quick: 1 2)")
+                   help="3D chip runs, last = reference (default: 1 2 3; quick: 1 2)")
     p.add_argument("--worker", nargs="*", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
@@ -354,7 +354,7 @@ def main(argv=None):
         if "solvers" not in args.skip:
             bench_solvers(args.quick, pathlib.Path(tmp))
     if "chip" not in args.skip:
-        spec = args.chip_3d if args.chip_3d is not None else (["1", "2"] if args.quick else ["1", "2", "3:krylov"])
+        spec = args.chip_3d if args.chip_3d is not None else (["1", "2"] if args.quick else ["1", "2", "3"])
         runs_3d = [(int(s.split(":")[0]), "krylov" if s.endswith(":krylov") else "direct") for s in spec]
         cmp, ref = bench_chip(args.quick, runs_3d)
         chart_chip(cmp, ref, HERE / "bench_flow_chip.png")

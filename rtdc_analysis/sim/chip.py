@@ -463,7 +463,7 @@ def solve_chip_flow(
     u_mean = (Qi + 2 * Qs) / (w_c * h)
     t1 = time.perf_counter()
     result = solve_steady(forms, basis, x, free, shear_rate_s=6.0 * u_mean / w_c, linear_method=linear_method,
-                          rtol=rtol, krylov=krylov, name=f"chip flow ({model})")
+                          rtol=rtol, krylov=krylov, name=f"chip flow ({model})", progress=progress)
     t_solve = time.perf_counter() - t1
     if progress:
         print(f"[chip {model}] Newton: {result.stages} ({t_solve:.1f} s)", flush=True)

@@ -646,6 +646,7 @@ def solve_steady(
     max_iter: int = 40,
     krylov: bool = False,
     name: str = "power-law Navier–Stokes",
+    progress: bool = False,
     **coefficient_kwargs,
 ):
     """Steady power-law (Navier–)Stokes by Newton with a Newtonian warm start.
@@ -691,6 +692,7 @@ def solve_steady(
             linear_method=method,
             saddle_point=saddle,
             name=f"{name} ({stage_name})",
+            progress=progress,
         )
         stages.append((forms.fluid.n, result.iterations))
         return result

@@ -489,6 +489,7 @@ def newton(
     name: str = "Newton",
     callback: Optional[Callable[[int, np.ndarray, float], None]] = None,
     symmetric_structure: bool = False,
+    progress: bool = False,
 ) -> NewtonResult:
     """Damped Newton for R(x) = 0 on the free DOFs.
 
@@ -499,7 +500,8 @@ def newton(
 
     Convergence: ‖R_free‖ ≤ max(atol, rtol·‖R_free(x0)‖), or the relative step
     ‖δx‖/‖x‖ ≤ step_rtol once the residual has dropped by 10³ (a solution to
-    round-off). ``symmetric_structure`` is passed to :func:`factorize`.
+    round-off). ``symmetric_structure`` is passed to :func:`factorize`;
+    ``progress`` prints one line per iteration (residual, step, linear solve time).
     Backtracking halves the step until ‖R‖ decreases (at most
     ``max_halvings`` times). With a direct solver the factorisation object is
     kept across iterations, so PARDISO re-does only the numerical phase when
@@ -537,7 +539,10 @@ def newton(
     fac: Optional[Factorization] = None
     try:
         for it in range(1, max_iter + 1):
+            t_it = time.perf_counter()
             JI = sp.csr_matrix(jacobian(x))[I][:, I]
+            t_asm = time.perf_counter() - t_it
+            lin_info: dict = {}
             if it == 1 and requested_method == "auto":
                 method = _resolve("auto", len(I), JI.nnz)
             try:
@@ -545,7 +550,7 @@ def newton(
                     # inexact Newton: a loose linear tolerance far from the solution, tight
                     # enough near it that the linear error stays below the Newton target
                     kr = krylov_rtol or min(1e-3, max(0.1 * target / max(rnorm(R), 1e-300), 1e-12))
-                    dI = solve_linear(JI, -R[I], method, saddle_point=saddle_I, rtol=kr)
+                    dI = solve_linear(JI, -R[I], method, saddle_point=saddle_I, rtol=kr, info=lin_info)
                 else:
                     fac = (Factorization(JI, method, symmetric_structure=symmetric_structure)
                            if fac is None else fac.refactor(JI))
@@ -580,6 +585,10 @@ def newton(
             step_hist.append(float(alpha * np.linalg.norm(dx)) / (xnorm if xnorm > 0 else 1.0))
             if callback is not None:
                 callback(it, x, r_try)
+            if progress:
+                extra = f", {lin_info['iterations']} Krylov its" if "iterations" in lin_info else ""
+                print(f"  {name}: iteration {it}: |R| = {r_try:.3e} (target {target:.1e}), step {alpha:g}, "
+                      f"assembly {t_asm:.1f} s, total {time.perf_counter() - t_it:.1f} s{extra}", flush=True)
             if not math.isfinite(r_try):
                 raise ConvergenceError(f"{name}: residual became NaN/inf in iteration {it}", res_hist, step_hist)
             if r_try <= target or (step_hist[-1] <= step_rtol and r_try < 1e-3 * r0):
