@@ -192,6 +192,24 @@ def area_deform_scatter(events: pd.DataFrame, lut=None, *, ax=None,
     return fig
 
 
+def _pct(values, q) -> float:
+    """Percentile of the finite values (NaN when there are none)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    return float(np.percentile(v, q)) if v.size else float("nan")
+
+
+def _value_ticks(ax, values, max_ticks: int = 8) -> None:
+    """Ticks at the swept values, labelled plainly (no 2×10³ on log axes)."""
+    import matplotlib.ticker as mticker
+
+    values = np.asarray(values, float)
+    if 1 < values.size <= max_ticks:
+        ax.xaxis.set_major_locator(mticker.FixedLocator(values))
+        ax.xaxis.set_major_formatter(mticker.FixedFormatter([f"{v:g}" for v in values]))
+        ax.xaxis.set_minor_locator(mticker.NullLocator())
+
+
 def _cmap(name):
     import matplotlib
 
@@ -353,12 +371,15 @@ def viscosity_chart(rows: pd.DataFrame, *, corrected: pd.Series | None = None, a
             label=f"η_a from {FIT_MEASURES.get(measure, measure)}")
     if corrected is not None:
         i2 = rows[rows["measure"] == "inert_ratio_sq"]
-        ax.plot(i2["eta_true_pa_s"], corrected, "x", color="k", label="η_corr (regression)")
+        corrected = np.asarray(corrected, float)
+        pos = corrected > 0
+        ax.plot(i2["eta_true_pa_s"].to_numpy()[pos], corrected[pos], "x", color="k",
+                label=f"η_corr (regression){'' if pos.all() else f'; {(~pos).sum()} ≤ 0 not shown'}")
     lo = np.nanmin(rows["eta_true_pa_s"]) / 2
     hi = np.nanmax(rows["eta_true_pa_s"]) * 2
     ax.plot([lo, hi], [lo, hi], "--", color="0.5", lw=1, label="η_a = η")
     ax.set_xscale("log")
-    ax.set_yscale("symlog", linthresh=max(lo / 2, 1e-4))
+    ax.set_yscale("log")  # η_a = E_a·τ_a > 0; negative η_corr are left out (see the maps)
     ax.set_xlabel("true cell viscosity η [Pa s]")
     ax.set_ylabel("apparent viscosity η_a [Pa s]")
     ax.legend(fontsize=7)
@@ -406,16 +427,17 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
         if col not in table:
             continue
         g = table.groupby(param)[col]
-        med_abs = g.apply(lambda s: np.nanmedian(np.abs(s))).reindex(xs)
-        lo = g.apply(lambda s: np.nanpercentile(np.abs(s), 16)).reindex(xs)
-        hi = g.apply(lambda s: np.nanpercentile(np.abs(s), 84)).reindex(xs)
-        bias = g.median().reindex(xs)
+        med_abs = g.apply(lambda s: _pct(np.abs(s), 50)).reindex(xs)
+        lo = g.apply(lambda s: _pct(np.abs(s), 16)).reindex(xs)
+        hi = g.apply(lambda s: _pct(np.abs(s), 84)).reindex(xs)
+        bias = g.apply(lambda s: _pct(s, 50)).reindex(xs)
         ax.plot(xs, scale * med_abs, "o-", color=f"C{k}", label=f"{label} |error|")
         ax.fill_between(xs, scale * lo, scale * hi, color=f"C{k}", alpha=0.15)
         ax.plot(xs, scale * bias, "x:", color=f"C{k}", label=f"{label} bias (median)")
     ax.axhline(0, color="0.4", lw=0.6)
     if logx:
         ax.set_xscale("log")
+    _value_ticks(ax, xs)
     ax.set_xlabel(xlabel or param)
     ax.set_ylabel("relative error [%]" if percent else "error")
     if cost and cost in table:
@@ -478,6 +500,7 @@ def stability_map(table: pd.DataFrame, x: str, y: str, *, category: str = "categ
             ax.set_xscale("log")
         if logy:
             ax.set_yscale("log")
+        _value_ticks(ax, np.sort(table[x].dropna().unique()))
         ax.set_xlabel(xlabel or x)
         if fv is not None:
             ax.set_title(f"{facet_by} = {fv:g}" if isinstance(fv, (int, float)) else str(fv),

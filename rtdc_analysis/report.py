@@ -268,3 +268,239 @@ def _frame_figure(res):
     ax.set_xlabel("x [px]")
     ax.set_ylabel("y [px]")
     return fig
+
+
+# ----------------------------------------------------------------------------
+# charts from reference-curve stores
+# ----------------------------------------------------------------------------
+#: closed-loop parameters that the accuracy charts put on the x axis
+_CAMERA_AXES = {"frame_rate_hz": ("camera frame rate [Hz]", True),
+                "pixel_size_um": ("pixel size [µm]", False),
+                "noise_scale": ("image noise [× real recordings]", False),
+                "n_cells": ("cells pooled per fit", True)}
+_LOOP_ERRORS = {"inert_ratio_sq_tau_rel_error": "τ from I²",
+                "deform_even_tau_rel_error": "τ from D_even",
+                "deform_odd_tau_rel_error": "τ from D_odd",
+                "inert_ratio_sq_emodulus_rel_error": "E_a"}
+
+
+def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -> list:
+    from rtdc_analysis import plots
+
+    done = runs[runs["status"] == "done"].copy()
+    notes = []
+    if done.empty:
+        return notes
+    axes = [p for p in _CAMERA_AXES if p in done and done[p].nunique() > 1]
+    for param in axes:
+        others = [p for p in _CAMERA_AXES if p in done and p != param]
+        sel = np.ones(len(done), bool)
+        for o in others:
+            sel &= (done[o] == done[o].mode().iloc[0]).to_numpy()
+        sub = done[sel]
+        if sub[param].nunique() < 2:
+            continue
+        label, logx = _CAMERA_AXES[param]
+        fig = plots.error_cost_chart(sub, param, _LOOP_ERRORS, cost="wall_time_s",
+                                     cost_label="time per closed loop [s]", logx=logx,
+                                     xlabel=label, title=f"closed loop: error against {label}\n"
+                                     f"({len(sub)} runs; band: 16–84 % over seeds and η)")
+        save(fig, f"{tag}closedloop_error_vs_{param}.png",
+             f"closed-loop error of τ (I², D_even, D_odd) and E_a against {label}")
+        table = sub.groupby(param)[[c for c in _LOOP_ERRORS if c in sub]].agg(
+            lambda s: plots._pct(np.abs(s.to_numpy(float)), 50))
+        table.to_csv(out / f"{tag}closedloop_error_vs_{param}.csv")
+    # viscosity: η_a against the truth at the most common camera settings
+    cam = [p for p in _CAMERA_AXES if p in done]
+    sel = np.ones(len(done), bool)
+    for o in cam:
+        sel &= (done[o] == done[o].mode().iloc[0]).to_numpy()
+    base = done[sel]
+    rows = []
+    for m in ("inert_ratio_sq", "deform_even", "deform_odd"):
+        col = f"{m}_eta_a_rel_error"
+        if col not in base:
+            continue
+        eta_a = (1 + base[col]) * base["truth_viscosity_pa_s"]
+        g = pd.DataFrame({"eta_true_pa_s": base["truth_viscosity_pa_s"], "eta": eta_a}).groupby(
+            "eta_true_pa_s")["eta"]
+        rows.append(pd.DataFrame({"measure": m, "eta_true_pa_s": g.median().index,
+                                  "eta_a_pa_s": g.median().to_numpy(),
+                                  "eta_a_err_low": g.quantile(0.16).to_numpy(),
+                                  "eta_a_err_high": g.quantile(0.84).to_numpy()}))
+    if rows and base["truth_viscosity_pa_s"].notna().any():
+        rows = pd.concat(rows, ignore_index=True)
+        desc = ", ".join(f"{_CAMERA_AXES[p][0].split(' [')[0]} {base[p].iloc[0]:g}"
+                         for p in cam)
+        fig = plots.viscosity_chart(rows, title=f"closed loop: η_a (pooled fit) against the "
+                                    f"true η; bars: 16–84 % over seeds\n{desc}")
+        save(fig, f"{tag}closedloop_viscosity.png",
+             "closed-loop apparent viscosity against the true viscosity per strain measure")
+        rows.to_csv(out / f"{tag}closedloop_viscosity.csv", index=False)
+    # where the fits are unidentified or η_corr is negative
+    if "frame_rate_hz" in done and "truth_tau_s" in done:
+        tab = runs.copy()
+        if "inert_ratio_sq_eta_corr_rel_error" in tab:
+            tab["eta_corr"] = (1 + tab["inert_ratio_sq_eta_corr_rel_error"]) * \
+                tab["truth_viscosity_pa_s"]
+        tab["category"] = tab.apply(plots.stability_category, axis=1,
+                                    identified_col="inert_ratio_sq_identified",
+                                    eta_corr_col="eta_corr")
+        tab["tau_ms"] = 1e3 * tab["truth_tau_s"]
+        fig = plots.stability_map(tab, "frame_rate_hz", "tau_ms", logx=True,
+                                  xlabel="camera frame rate [Hz]",
+                                  ylabel="true relaxation time τ [ms]",
+                                  title="closed loop (I²): where τ is not identified or "
+                                  "η_corr < 0")
+        save(fig, f"{tag}closedloop_stability.png",
+             "closed loop: runs whose I² fit is unidentified or whose η_corr is negative")
+    return notes
+
+
+def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -> list:
+    from rtdc_analysis import closedloop, plots
+
+    notes = []
+    tab = runs.copy()
+    tab["category"] = tab.apply(plots.stability_category, axis=1)
+    if {"radius_um", "emodulus_pa"} <= set(tab):
+        facet = "scene" if "scene" in tab and tab["scene"].nunique() > 1 else None
+        fig = plots.stability_map(tab, "radius_um", "emodulus_pa", facet_by=facet,
+                                  xlabel="cell radius r [µm]",
+                                  ylabel="Young's modulus E [Pa]",
+                                  title="simulations: done and failed runs "
+                                  "(markers spread over η)")
+        save(fig, f"{tag}simulation_stability.png",
+             "simulator stability map: which (r, E, η) runs failed and why")
+    done = tab[tab["status"] == "done"]
+    if done.empty:
+        notes.append(f"{store.path}: no finished simulation runs")
+        return notes
+    curves = store.curves(parameters=[c for c in ("scene", "geometry", "radius_um",
+                                                  "emodulus_pa", "viscosity_pa_s",
+                                                  "mesh_level") if c in runs])
+    scenes = curves["scene"].unique() if "scene" in curves else [None]
+    for scene in scenes:
+        cs = curves if scene is None else curves[curves["scene"] == scene]
+        e_values = sorted(cs["emodulus_pa"].unique()) if "emodulus_pa" in cs else [None]
+        for e in e_values:
+            ce = cs if e is None else cs[cs["emodulus_pa"] == e]
+            for m in ("deform", "inert_ratio_sq", "deform_even", "deform_odd"):
+                col = "inert_ratio_raw" if m == "inert_ratio_sq" else m
+                if col not in ce or "x_um" not in ce:
+                    continue
+                name = f"{tag}curves_{m}_{scene or 'all'}" + (f"_E{e:g}" if e else "") + ".png"
+                title = f"{plots.MEASURE_LABELS.get(m, m)}, {scene or ''}" + (
+                    f", E = {e / 1e3:g} kPa" if e else "")
+                fig = plots.measure_curves(ce, m, title=title)
+                save(fig, name, f"{title} over the channel (seed Fig. 3.6–3.11)")
+    records = list(store.records())
+    rows = closedloop.viscosity_rows(records)
+    if len(rows):
+        corr_note = ""
+        try:
+            corr, table = closedloop.refit_correction(rows)
+            table.to_csv(out / f"{tag}viscosity_correction.csv", index=False)
+            i2 = rows[rows["measure"] == "inert_ratio_sq"]
+            corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
+            corr_note = f"ours: R² = {corr.r2:.3f} on {corr.n_samples} runs"
+        except ValueError as exc:
+            corrected = None
+            notes.append(f"regression not refitted: {exc}")
+        fig = plots.viscosity_chart(rows, corrected=corrected,
+                                    title="simulated curves: η_a = E·τ_a against η (Fig. "
+                                    f"3.12b) {corr_note}")
+        save(fig, f"{tag}viscosity_simulated.png",
+             "apparent viscosity of the simulated curves against the true one (Fig. 3.12b)")
+        rows.to_csv(out / f"{tag}viscosity_simulated.csv", index=False)
+    vol = closedloop.volume_error_summary(records)
+    if len(vol):
+        vol.to_csv(out / f"{tag}volume_error.csv", index=False)
+        errors = {}
+        for rec in records:
+            if "volume_rot" not in rec.measures or "x_um" not in rec.measures:
+                continue
+            p = rec.parameters
+            v0 = None if "volume_um3" in rec.measures else 4 / 3 * np.pi * float(
+                p["radius_um"]) ** 3
+            label = f"{p.get('scene', '')} r = {p.get('radius_um')} µm, E = " \
+                    f"{float(p.get('emodulus_pa', np.nan)) / 1e3:g} kPa, η = {p.get('viscosity_pa_s')}"
+            errors[label] = closedloop.volume_error(rec.measures, true_volume_um3=v0)
+            if len(errors) >= 10:
+                break
+        fig = plots.volume_error_chart(errors)
+        save(fig, f"{tag}volume_error.png", "rotational-volume error over the channel "
+             "(Fig. 3.13)")
+    return notes
+
+
+def _flow_charts(store, runs, out, tag, save) -> list:
+    from rtdc_analysis import plots
+
+    done = runs[runs["status"] == "done"]
+    if done.empty:
+        return []
+    fig, ax = plots.new_figure()
+    for _, r in done.iterrows():
+        m = store.measures(r["run_id"])
+        ax.plot(m["y_um"], m["u_m_s"], label=r.get("label", r["run_id"]) if "label" in r
+                else f"Q = {r.get('flow_rate_ul_s', '?')} µl/s")
+    ax.set_xlabel("distance from the channel axis y [µm]")
+    ax.set_ylabel("flow velocity u [m/s]")
+    ax.legend(fontsize=7)
+    save(fig, f"{tag}flow_profiles.png", "developed flow profiles across the channel")
+    return []
+
+
+def make_charts(store_paths, out_dir, *, log=print) -> list:
+    """Every figure the stores support, into ``out_dir``; returns the written paths.
+
+    Closed-loop stores (runner "closedloop") give error-against-cost charts
+    (frame rate, pixel size, noise, cells pooled), the closed-loop viscosity
+    chart and a stability map; simulation stores (runner "simulate") give
+    measure curves over the channel (Fig. 3.6–3.11), the viscosity chart with
+    our regression beside the paper's (Fig. 3.12b, CSV), the volume error
+    (Fig. 3.13, CSV) and the stability map of failed runs. ``index.md`` lists
+    every figure with what it shows and the command that made it.
+    """
+    from rtdc_analysis.store import ReferenceStore
+
+    out = pathlib.Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    index, files, notes = [], [], []
+
+    def save(fig, name, what):
+        path = out / name
+        fig.savefig(path, dpi=120)
+        files.append(path)
+        index.append((name, what))
+        if log:
+            log(f"  {name}")
+
+    for sp in store_paths:
+        store = ReferenceStore(sp)
+        runs = store.runs()
+        if runs.empty:
+            notes.append(f"{sp}: empty store")
+            continue
+        tag = "" if len(store_paths) == 1 else f"{pathlib.Path(sp).parent.name}_"
+        if log:
+            log(f"{sp}: {len(runs)} runs")
+        for runner, part in runs.groupby("runner"):
+            if runner == "closedloop" or runner.endswith(":run_closed_loop"):
+                notes += _closed_loop_charts(part, out, tag, save)
+            elif runner == "simulate" or runner.endswith(":run_simulation"):
+                notes += _simulation_charts(store, part, out, tag, save)
+            elif runner == "developed_flow" or runner.endswith(":run_developed_flow"):
+                notes += _flow_charts(store, part, out, tag, save)
+            else:
+                notes.append(f"{sp}: no charts for runner {runner!r}")
+    lines = ["# Charts", "", "Made with:", "", "    rtdc-analysis charts "
+             + " ".join(str(p) for p in store_paths) + f" -o {out}", "",
+             "| figure | shows |", "|---|---|"]
+    lines += [f"| `{n}` | {w} |" for n, w in index]
+    if notes:
+        lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
+    (out / "index.md").write_text("\n".join(lines) + "\n")
+    files.append(out / "index.md")
+    return files

@@ -121,6 +121,23 @@ def _dumps(obj) -> str:
     return json.dumps(_jsonable(obj), sort_keys=True, allow_nan=False)
 
 
+_NONFINITE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf")}
+
+
+def _loads(text: str):
+    """JSON back to Python, with the strings "nan", "inf", "-inf" as floats again."""
+    def fix(v):
+        if isinstance(v, dict):
+            return {k: fix(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [fix(x) for x in v]
+        if isinstance(v, str) and v in _NONFINITE:
+            return _NONFINITE[v]
+        return v
+
+    return fix(json.loads(text or "{}"))
+
+
 @dataclass
 class RunRecord:
     """One run of a sweep: its parameters and either its curves or why it failed.
@@ -308,10 +325,10 @@ def _record(g, run_id: str, *, check: bool = False) -> RunRecord:
             tables[name] = _read_table(g["tables"][name], digest)
     if digest is not None and digest.hexdigest() != g.attrs.get("checksum"):
         raise StoreFormatError(f"run {run_id}: checksum mismatch (damaged data)")
-    return RunRecord(run_id=run_id, parameters=json.loads(attrs["parameters"]),
+    return RunRecord(run_id=run_id, parameters=_loads(attrs["parameters"]),
                      runner=attrs["runner"], status=attrs["status"], reason=attrs["reason"],
                      traceback=attrs["traceback"], measures=measures, contours=contours,
-                     tables=tables, summary=json.loads(attrs["summary"] or "{}"),
+                     tables=tables, summary=_loads(attrs["summary"]),
                      started=attrs["started"], finished=attrs["finished"],
                      wall_time_s=float(g.attrs.get("wall_time_s", np.nan)),
                      host=attrs["host"], code_version=attrs["code_version"])
@@ -427,8 +444,8 @@ class ReferenceStore:
         with h5py.File(self.path, "r") as h5:
             for run_id in self._ids:
                 g = h5["runs"][run_id]
-                params = json.loads(g.attrs["parameters"])
-                summary = json.loads(g.attrs.get("summary", "{}") or "{}")
+                params = _loads(g.attrs["parameters"])
+                summary = _loads(g.attrs.get("summary", "{}"))
                 row = {"run_id": run_id, "status": str(g.attrs["status"]),
                        "reason": str(g.attrs.get("reason", "")),
                        "runner": str(g.attrs.get("runner", ""))}
@@ -446,13 +463,15 @@ class ReferenceStore:
                 rows.append(row)
         return pd.DataFrame(rows)
 
-    def curves(self, columns: Iterable[str] | None = None, **where) -> pd.DataFrame:
+    def curves(self, columns: Iterable[str] | None = None, *, parameters="swept",
+               **where) -> pd.DataFrame:
         """Long table of the measures of all done runs, with their parameters.
 
         ``columns`` limits the measure columns; ``where`` selects runs by
         parameter value (``store.curves(radius_um=5, scene="inflow")``; a list
-        value matches any of its items). Parameter columns are added for every
-        swept parameter (those that differ between runs) plus ``run_id``.
+        value matches any of its items). Parameter columns beside ``run_id``:
+        ``parameters="swept"`` those that differ between the selected runs,
+        ``"all"`` every parameter, or a list of names.
         """
         runs = self.runs()
         if len(runs) == 0:
@@ -467,8 +486,13 @@ class ReferenceStore:
         runs = runs[sel]
         meta_cols = {"run_id", "status", "reason", "runner", "n_rows", "wall_time_s",
                      "started", "finished", "code_version"}
-        param_cols = [c for c in runs.columns if c not in meta_cols
-                      and runs[c].astype(str).nunique() > 1]
+        names = [c for c in runs.columns if c not in meta_cols]
+        if parameters == "swept":
+            param_cols = [c for c in names if runs[c].astype(str).nunique() > 1]
+        elif parameters == "all":
+            param_cols = [c for c in names if runs[c].notna().any()]
+        else:
+            param_cols = [c for c in parameters if c in runs]
         parts = []
         for _, row in runs.iterrows():
             m = self.measures(row["run_id"])

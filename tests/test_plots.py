@@ -151,3 +151,58 @@ def test_charts_draw_every_row():
     conts = [cell_contour(5.0, centre_um=(xi, 0)) for xi in x]
     fig = plots.contour_snapshots(conts, x, at_x_um=(0, 150, 300))
     assert len([ln for ln in fig.axes[0].lines if len(ln.get_xdata()) > 100]) == 3
+
+
+def _fake_simulation_store(tmp_path):
+    """Runs of the 'simulate' runner made from analytic passages (exact Kelvin–Voigt in I²)."""
+    from rtdc_analysis import closedloop, store
+
+    files = []
+    for r in (5.0, 6.0):
+        for e, eps1 in ((1000.0, 1.8), (1500.0, 1.5), (3000.0, 1.2)):
+            eta = 0.3
+            p = closedloop.kelvin_voigt_passage(r, eta / e, eps1=eps1, n_states=120)
+            m = p.measures()
+            m["volume_um3"] = 4 / 3 * math.pi * r**3
+            params = {"scene": "inflow", "radius_um": r, "emodulus_pa": e,
+                      "viscosity_pa_s": eta, "geometry": "axisymmetric"}
+            rec = store.RunRecord(run_id=f"r{r:g}E{e:g}", parameters=params, runner="simulate",
+                                  measures=m, contours=p.contours_um)
+            files.append(store.write_run_file(tmp_path / f"{rec.run_id}.h5", rec))
+    bad = store.RunRecord(run_id="bad", parameters={"scene": "outflow", "radius_um": 7.0,
+                                                    "emodulus_pa": 1000.0,
+                                                    "viscosity_pa_s": 0.3},
+                          runner="simulate", status="failed",
+                          reason="NotImplementedError: scene 'outflow' is not implemented yet")
+    files.append(store.write_run_file(tmp_path / "bad.h5", bad))
+    return store.collect(files, tmp_path / "sim" / "store.h5")
+
+
+def test_charts_command_makes_every_figure(tmp_path):
+    from rtdc_analysis import sweep
+    from rtdc_analysis.cli import main
+
+    sim = _fake_simulation_store(tmp_path)
+    cfg = sweep.parse_config({"sweep": {"runner": "closedloop", "name": "cl"},
+                              "defaults": {"tau_s": 3e-4, "eps1": 1.4, "n_cells": 3,
+                                           "lut": "none"},
+                              "grid": [{"frame_rate_hz": [2000.0, 4000.0]}]})
+    rep = sweep.run_sweep(cfg, tmp_path / "cl", scheduler="sync", progress=False)
+    assert rep.n_done == 2
+    out = tmp_path / "charts"
+    assert main(["charts", str(sim), str(tmp_path / "cl"), "-o", str(out)]) == 0
+    index = (out / "index.md").read_text()
+    names = {p.name for p in out.glob("*.png")}
+    for must in ("sim_simulation_stability.png", "sim_viscosity_simulated.png",
+                 "sim_volume_error.png", "sim_curves_deform_inflow_E1500.png",
+                 "cl_closedloop_error_vs_frame_rate_hz.png", "cl_closedloop_stability.png"):
+        assert must in names and f"`{must}`" in index
+    # Fig. 3.12 on exact Kelvin–Voigt curves: η_a = E·τ_a equals the true η
+    rows = pd.read_csv(out / "sim_viscosity_simulated.csv")
+    i2 = rows[rows["measure"] == "inert_ratio_sq"]
+    np.testing.assert_allclose(i2["eta_a_pa_s"], i2["eta_true_pa_s"], rtol=2e-3)
+    corr = pd.read_csv(out / "sim_viscosity_correction.csv").set_index("term")
+    assert corr.loc["η_a [Pa s]", "paper"] == 1.12
+    vol = pd.read_csv(out / "sim_volume_error.csv")
+    assert len(vol) == 6 and vol["stationary_max_abs"].notna().all()
+    assert main(["charts", str(tmp_path / "nothing"), "-o", str(out)]) == 2

@@ -37,7 +37,7 @@ def test_run_file_round_trip_keeps_every_value(tmp_path):
     back = store.read_run_file(path)
     assert back.run_id == "r1" and back.status == "done" and back.runner == "test"
     assert back.parameters == {"radius_um": 5.0, "scene": "inflow", "window": [50, 300]}
-    assert back.summary["tau_s"] == 3e-4 and back.summary["nan"] == "nan"
+    assert back.summary["tau_s"] == 3e-4 and np.isnan(back.summary["nan"])
     pd.testing.assert_frame_equal(back.measures, rec.measures, check_dtype=False)
     assert back.measures["error"].tolist() == rec.measures["error"].tolist()
     assert len(back.contours) == len(rec.contours)

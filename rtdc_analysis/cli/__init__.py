@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "track": "track",
     "sweep": "sweep",
     "demo": "demo",
+    "charts": "charts",
     "flow": "flow",
     "simulate": "simulate",
     "lut": "lut",
