@@ -433,3 +433,21 @@ def test_cli_flow_developed(capsys):
     assert main(["flow", "developed", "--flow-rate", "-1"]) == 2
     assert "flow_rate_ul_s" in capsys.readouterr().err
     assert main(["flow"]) == 2
+
+
+def test_moved_mesh_reuses_the_pattern_and_assembles_correctly():
+    """ALE: same connectivity, new coordinates -> cached pattern, values of the new geometry."""
+    mesh = skfem.MeshTri.init_tensor(np.linspace(0, 2, 6), np.linspace(0.1, 1, 4))
+    moved = mesh.translated(0.05 * np.sin(mesh.p[::-1]))
+    ns = NavierStokesForms(PowerLawFluid(0.4, 0.6, 800.0), "axisymmetric")
+    b1, b2 = taylor_hood_basis(mesh), taylor_hood_basis(moved)
+    x = np.random.default_rng(1).standard_normal(b1.N)
+    ns.assemble(b1, x)
+    J2, R2 = ns.assemble(b2, x)
+    from rtdc_analysis.sim import fluid
+
+    assert b2._rtdc_assembly_data["pattern"] is b1._rtdc_assembly_data["pattern"]
+    J_ref, R_ref = ns.assemble(b2, x, method="forms")
+    assert abs(J2 - J_ref).max() <= 1e-12 * abs(J_ref).max()
+    assert np.max(np.abs(R2 - R_ref)) <= 1e-12 * np.max(np.abs(R_ref))
+    assert len(fluid._PATTERN_CACHE) <= fluid._PATTERN_CACHE_SIZE

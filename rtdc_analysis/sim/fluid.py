@@ -767,9 +767,25 @@ def _chunk_rows_cols(A, sl):
     return rows, cols
 
 
+#: patterns by connectivity: a moved mesh (ALE) with the same elements reuses its pattern
+_PATTERN_CACHE: "dict" = {}
+_PATTERN_CACHE_SIZE = 4
+
+
 def _jacobian_pattern(A):
-    """CSR pattern of the Jacobian and, per chunk, where each local entry goes (built once)."""
+    """CSR pattern of the Jacobian and, per chunk, where each local entry goes.
+
+    Built once per connectivity (the DOF maps), not per basis: ALE steps and
+    Newton iterations on a moved mesh reuse it.
+    """
     if A["pattern"] is not None:
+        return A["pattern"]
+    import hashlib
+
+    key = (A["N"], A["step"], A["udofs"].shape, hashlib.sha1(np.ascontiguousarray(A["udofs"])).hexdigest(),
+           hashlib.sha1(np.ascontiguousarray(A["pdofs"])).hexdigest())
+    if key in _PATTERN_CACHE:
+        A["pattern"] = _PATTERN_CACHE[key]
         return A["pattern"]
     E, step, N = A["dx"].shape[0], A["step"], A["N"]
     keys = []
@@ -791,6 +807,9 @@ def _jacobian_pattern(A):
         inverse=np.split(inverse, np.cumsum(sizes)[:-1]),
     )
     A["pattern"] = pattern
+    if len(_PATTERN_CACHE) >= _PATTERN_CACHE_SIZE:
+        _PATTERN_CACHE.pop(next(iter(_PATTERN_CACHE)))
+    _PATTERN_CACHE[key] = pattern
     return pattern
 
 
