@@ -198,6 +198,11 @@ class _TallImage:
         self.buf[:, 0] = value
         self.buf[:, -1] = value
 
+    def counts(self) -> np.ndarray:
+        """Set pixels per frame (the ladder must be 0)."""
+        blocks = self.buf[self.sep:].reshape(self.n, self.stride * (self.w + 2))
+        return blocks.sum(axis=1, dtype=np.int64)
+
     def frame_and_row(self, y: np.ndarray):
         yy = y - self.sep
         return yy // self.stride, yy % self.stride
@@ -214,14 +219,14 @@ def _threshold(frames: np.ndarray, bgc, threshold: float, out: np.ndarray) -> No
     n = len(frames)
     which = bgc.which
     if len(images16) == n and np.array_equal(which, np.arange(n)):
-        np.less(frames.astype(np.int16) - shift[:, None, None], images16, out=out)
+        np.less(frames, images16 + shift[:, None, None], out=out)
         return
     # few background images (sparse median): runs of frames share one image
     change = np.flatnonzero(np.diff(which)) + 1
     bounds = np.concatenate([[0], change, [n]])
     for lo, hi in zip(bounds[:-1], bounds[1:]):
-        np.less(frames[lo:hi].astype(np.int16) - shift[lo:hi, None, None],
-                images16[which[lo]][None], out=out[lo:hi])
+        np.less(frames[lo:hi], images16[which[lo]][None] + shift[lo:hi, None, None],
+                out=out[lo:hi])
 
 
 def _frame_checks(frames, bgc, params: SegmentParams):
@@ -252,6 +257,23 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
 
     frames = np.asarray(frames)
     n, h, w = frames.shape
+    radius = int(params.kernel_radius_px) if params.morphology != "none" else 0
+    sep = max(1, radius)
+    per_part = (_MAX_TALL_ROWS - sep) // (h + sep)
+    if per_part < 1:
+        raise ValueError(f"frames of {h} rows are too tall for the segmentation buffer")
+    if n > per_part:
+        # OpenCV's flood fill stops at row 65536: segment taller chunks in parts
+        parts = []
+        for lo in range(0, n, per_part):
+            hi = min(lo + per_part, n)
+            sub = _BackgroundSlice(bgc, lo, hi)
+            parts.append(segment_frames(
+                frames[lo:hi], sub, params, pixel_size_um,
+                bad=None if bad is None else bad[lo:hi],
+                duplicate=None if duplicate is None else duplicate[lo:hi], start=start + lo,
+                keep_masks=keep_masks, columns=columns, brightness=brightness))
+        return _merge_chunks(parts)
     counts = dict.fromkeys(COUNTERS, 0)
     counts["frames"] = n
     flags = {}
@@ -273,11 +295,10 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     flags["dark"] = start + np.flatnonzero(dark)
     flags["saturated"] = start + np.flatnonzero(saturated)
 
-    radius = int(params.kernel_radius_px) if params.morphology != "none" else 0
-    tall = _TallImage(n, h, w, sep=max(1, radius))
+    tall = _TallImage(n, h, w, sep=sep)
     mask = tall.frames
     _threshold(frames, bgc, params.threshold, mask.view(bool))
-    fg_fraction = np.count_nonzero(mask.reshape(n, -1), axis=1) / float(h * w)
+    fg_fraction = tall.counts() / float(h * w)
     too_much = (fg_fraction > params.max_foreground_fraction) & ~skip
     counts["frames_too_much_foreground"] = int(too_much.sum())
     flags["too_much_foreground"] = start + np.flatnonzero(too_much)
@@ -286,11 +307,11 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     buf = tall.buf
 
     if params.clear_border:
-        before = np.count_nonzero(mask.reshape(n, -1), axis=1)
+        before = tall.counts()
         tall.set_ladder(1)
         # the ladder touches every frame border: one 8-connected fill removes cut objects
         cv2.floodFill(buf, None, (0, 0), 0, 0, 0, 8)
-        removed = before - np.count_nonzero(mask.reshape(n, -1), axis=1)
+        removed = before - tall.counts()
         counts["frames_with_border_cut"] = int((removed > params.min_size_px).sum())
     tall.set_ladder(0)
     if params.fill_holes:
@@ -316,27 +337,22 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
             _fill_holes(tall)
     np.minimum(buf, 1, out=buf)
 
-    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(buf, connectivity=8,
-                                                               ltype=cv2.CV_32S)
-    pixels = stats[:, cv2.CC_STAT_AREA].astype(np.int64)
-    big = pixels > params.min_size_px
-    big[0] = False
-    counts["objects_too_small"] = int(n_lab - 1 - big.sum())
     conts, _ = cv2.findContours(buf, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if conts:
         lens = np.fromiter((len(c) for c in conts), np.int64, len(conts))
         pts = np.concatenate(conts).reshape(-1, 2)
-        c_off = np.concatenate([[0], np.cumsum(lens)])
-        first = pts[c_off[:-1]]
-        lab_of = labels[first[:, 1], first[:, 0]]
-        keep = big[lab_of]
-        order = np.flatnonzero(keep)[np.argsort(lab_of[keep], kind="stable")]
     else:
         lens = np.zeros(0, np.int64)
         pts = np.zeros((0, 2), np.int32)
-        c_off = np.zeros(1, np.int64)
-        lab_of = np.zeros(0, np.int64)
-        order = np.zeros(0, np.int64)
+    c_off = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
+    # OpenCV starts each outer contour at the object's first pixel in raster order, so
+    # sorting by it gives dcnum's label order (frame by frame, top to bottom)
+    first = pts[c_off[:-1]].astype(np.int64)
+    order = np.argsort(first[:, 1] * (w + 2) + first[:, 0], kind="stable")
+    pixels = _object_pixels(buf, pts, c_off, params.min_size_px)
+    big = pixels > params.min_size_px
+    counts["objects_too_small"] = int((~big).sum())
+    order = order[big[order]]
 
     sel_len = lens[order]
     offsets = np.concatenate([[0], np.cumsum(sel_len)]).astype(np.int64)
@@ -345,9 +361,8 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     else:
         idx = np.zeros(0, np.int64)
     points = pts[idx].astype(np.int32)
-    ev_lab = lab_of[order]
-    top = stats[ev_lab, cv2.CC_STAT_TOP] if len(order) else np.zeros(0, np.int64)
-    ev_frame, _ = tall.frame_and_row(top.astype(np.int64))
+    ev_first = first[order]
+    ev_frame, _ = tall.frame_and_row(ev_first[:, 1])
     owner = np.repeat(ev_frame, sel_len)
     points[:, 0] -= 1
     points[:, 1] -= (tall.sep + owner * tall.stride).astype(np.int32)
@@ -361,11 +376,12 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
         group_start = np.maximum.accumulate(np.where(new_frame, np.arange(len(ev_frame)), 0))
         obj = np.arange(len(ev_frame)) - group_start
     df.insert(1, "object_index", obj)
-    df["mask_pixels"] = pixels[ev_lab]
     df["bg_off"] = bgc.bg_off[ev_frame] if len(ev_frame) else np.zeros(0)
 
     masks = None
     if keep_masks or brightness:
+        _, labels = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
+        ev_lab = labels[ev_first[:, 1], ev_first[:, 0]]
         lab_frames = labels[tall.sep:].reshape(n, tall.stride, w + 2)[:, :h, 1:w + 1]
         if brightness:
             _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab)
@@ -389,6 +405,85 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     counts["frames_segmented"] = int(segmented.sum())
     counts["frames_empty"] = int((segmented & ~with_events).sum())
     return ChunkResult(df, points, offsets, masks, counts, flags)
+
+
+#: rows of one tall image; cv2.floodFill does not reach beyond row 65536
+_MAX_TALL_ROWS = 65_000
+
+
+class _BackgroundSlice:
+    """Frames lo:hi of a :class:`~rtdc_analysis.background.BackgroundChunk`."""
+
+    def __init__(self, bgc, lo, hi):
+        self.images = bgc.images
+        self.which = bgc.which[lo:hi]
+        self.bg_off = bgc.bg_off[lo:hi]
+
+
+def _merge_chunks(parts: list) -> ChunkResult:
+    counts = dict.fromkeys(COUNTERS, 0)
+    flags: dict[str, list] = {}
+    for r in parts:
+        for k, v in r.counts.items():
+            counts[k] += v
+        for k, v in r.frame_flags.items():
+            flags.setdefault(k, []).extend(np.asarray(v).tolist())
+    base = np.cumsum([0] + [len(r.points) for r in parts])
+    offsets = np.concatenate([[0]] + [r.offsets[1:] + b for r, b in zip(parts, base)])
+    masks = None
+    if parts and parts[0].masks is not None:
+        masks = np.concatenate([r.masks for r in parts])
+    return ChunkResult(pd.concat([r.events for r in parts], ignore_index=True),
+                       np.concatenate([r.points for r in parts]), offsets.astype(np.int64),
+                       masks, counts, {k: np.asarray(v) for k, v in flags.items()})
+
+
+def _polygon_area(pts: np.ndarray, c_off: np.ndarray) -> np.ndarray:
+    """Shoelace area of each packed contour [px²]."""
+    n = len(c_off) - 1
+    if n == 0:
+        return np.zeros(0)
+    x = pts[:, 0].astype(np.float64)
+    y = pts[:, 1].astype(np.float64)
+    nxt = np.arange(1, len(pts) + 1)
+    nxt[c_off[1:] - 1] = c_off[:-1]
+    cross = x * y[nxt] - x[nxt] * y
+    return 0.5 * np.abs(np.add.reduceat(cross, c_off[:-1]))
+
+
+#: above this many small-object candidates per chunk, label the whole chunk at once
+_MAX_FLOOD_COUNTS = 256
+
+
+def _object_pixels(buf: np.ndarray, pts, c_off, min_size_px: int) -> np.ndarray:
+    """Pixel count of each object where the size gate needs it, else a lower bound.
+
+    A pixel-centre polygon lies inside its pixels, so an object whose polygon
+    area exceeds ``min_size_px`` has more pixels than that; only the few
+    smaller ones are counted exactly (flood fill of the object, or one
+    connected-component labelling when there are many).
+    """
+    import cv2
+
+    area = _polygon_area(pts, c_off)
+    count = area.copy()
+    small = np.flatnonzero(area <= min_size_px)
+    if small.size == 0:
+        return count
+    first = pts[c_off[:-1]]
+    if small.size > _MAX_FLOOD_COUNTS:
+        _, labels = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
+        sizes = np.bincount(labels.ravel())
+        count[small] = sizes[labels[first[small, 1], first[small, 0]]]
+        return count
+    for c in small:
+        seg = pts[c_off[c]:c_off[c + 1]]
+        x0, y0 = seg.min(axis=0) - 1
+        x1, y1 = seg.max(axis=0) + 2
+        crop = buf[max(y0, 0):y1, max(x0, 0):x1].copy()
+        seed = (int(first[c, 0] - max(x0, 0)), int(first[c, 1] - max(y0, 0)))
+        count[c] = cv2.floodFill(crop, None, seed, 2, 0, 0, 8)[0]
+    return count
 
 
 def _fill_holes(tall: _TallImage) -> None:
@@ -442,7 +537,7 @@ class SegmentResult:
     ``frame_index`` (position in the stack), ``time`` [s], ``object_index``,
     ``pos_x``, ``pos_y`` [µm], every contour measure (``area_um``,
     ``deform``, ``inert_ratio_raw``, ``deform_even``, ``deform_odd`` …),
-    ``mask_pixels`` [px] and ``bg_off`` [grey levels]. ``contours``: packed
+    and ``bg_off`` [grey levels]. ``contours``: packed
     pixel-centre contours ``(points (M, 2) int32 (x=col, y=row), offsets)``,
     event i = ``points[offsets[i]:offsets[i+1]]``. ``masks``: (n, H, W) bool
     when requested. ``report``: counters (frames skipped by reason, debris,
@@ -569,9 +664,24 @@ def _duplicates(frame_number: np.ndarray, frames: np.ndarray, prev_frame, prev_n
     return dup
 
 
+def _single_threaded():
+    """One thread per worker process: parallelism comes from the processes."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        import numba
+
+        numba.set_num_threads(1)
+    except (ImportError, ValueError):  # numba absent or threads already fixed
+        pass
+
+
 def _segment_range(stack, background, params, px, start, stop, keep_masks, columns,
-                   brightness):
+                   brightness, single_threaded=False):
     """Worker: read, correct and segment frames start:stop of a stack."""
+    if single_threaded:
+        _single_threaded()
     stack = stack.clone()  # own file handle: threads never share one
     frames, bad = stack.read(start, stop)
     fn = stack.frame_number
@@ -619,11 +729,12 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         size is required.
     chunk_size, workers, scheduler
         Frames per chunk (memory ∝ chunk; default: about 2·10⁷ pixels, i.e.
-        1000 frames of 80 × 250 px); ``workers`` > 1 runs chunks in
-        parallel on dask (threads by default — OpenCV and numpy release the
-        GIL); ``scheduler="processes"`` for local processes or a dask
-        scheduler address (``"tcp://host:8786"``) for a cluster, whose workers
-        must see the same file path.
+        1000 frames of 80 × 250 px); ``workers`` > 1 runs the chunks on a
+        local dask.distributed cluster of that many processes (start-up takes
+        a few seconds: worth it from some 10⁴ frames on);
+        ``scheduler="threads"`` uses threads instead, or give a dask
+        scheduler address (``"tcp://host:8786"``) for a cluster whose workers
+        see the same file path.
     keep_masks, columns, brightness
         Keep one (H, W) mask per event; contour measure set
         (``"all"``/``"dclab"``/``"seed"``); add ``bright_*`` features.
@@ -675,36 +786,73 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
 
 
 def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
-    """Run the chunks on dask: threads (default), processes or a distributed cluster."""
-    import dask
+    """Run the chunks on dask.
 
-    tasks = [dask.delayed(_segment_range)(stack, bg, *args, lo, hi, **kw) for lo, hi in ranges]
-    if scheduler in (None, "threads", "processes", "sync", "synchronous"):
-        sched = "threads" if scheduler is None else scheduler
+    ``scheduler``: ``None``/``"processes"`` — a local dask.distributed cluster of
+    ``workers`` single-threaded processes (the default for ``workers`` > 1);
+    ``"threads"`` — dask's thread pool in this process (no start-up cost, but
+    little gain: much of the work holds the GIL); an address
+    (``"tcp://host:8786"``) — an existing cluster whose workers see the same
+    files. At most two chunks per worker are in flight, so memory stays flat.
+    """
+    if scheduler in ("threads", "sync", "synchronous"):
+        import dask
+
+        tasks = [dask.delayed(_segment_range)(stack, bg, *args, lo, hi, **kw)
+                 for lo, hi in ranges]
         results = []
-        # compute in batches so that finished chunks can be reported and memory stays bounded
-        batch = max(1, 4 * max(1, workers))
+        batch = max(1, 2 * max(1, workers))
         for i in range(0, len(tasks), batch):
-            part = dask.compute(*tasks[i:i + batch], scheduler=sched, num_workers=workers)
-            results.extend(part)
+            results.extend(dask.compute(*tasks[i:i + batch], scheduler=scheduler,
+                                        num_workers=workers))
             if pbar is not None:
                 pbar.update(sum(hi - lo for lo, hi in ranges[i:i + batch]))
         return results
-    from dask.distributed import Client, as_completed
+    from dask.distributed import Client, LocalCluster, as_completed
 
-    client = Client(scheduler)
+    cluster = None
+    if scheduler in (None, "processes"):
+        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
+                               processes=True, dashboard_address=None,
+                               env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+                                    "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
+        client = Client(cluster)
+    else:
+        client = Client(scheduler)
     try:
-        futures = client.compute(tasks)
-        index = {f.key: i for i, f in enumerate(futures)}
-        results = [None] * len(futures)
-        for fut in as_completed(futures):
-            results[index[fut.key]] = fut.result()
+        stack_f, bg_f = client.scatter([stack, bg], broadcast=True)
+        n_slots = 2 * max(1, len(client.scheduler_info().get("workers", {})) or workers)
+        results = [None] * len(ranges)
+        pending = {}
+        todo = iter(enumerate(ranges))
+        queue = as_completed()
+
+        def submit_next():
+            try:
+                i, (lo, hi) = next(todo)
+            except StopIteration:
+                return False
+            fut = client.submit(_segment_range, stack_f, bg_f, *args, lo, hi, pure=False,
+                                single_threaded=True, **kw)
+            pending[fut.key] = i
+            queue.add(fut)
+            return True
+
+        for _ in range(n_slots):
+            if not submit_next():
+                break
+        for fut in queue:
+            i = pending.pop(fut.key)
+            results[i] = fut.result()
             if pbar is not None:
-                lo, hi = ranges[index[fut.key]]
+                lo, hi = ranges[i]
                 pbar.update(hi - lo)
+            submit_next()
         return results
     finally:
         client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def _combine(results, stack, bg, params, px, t0, keep_masks) -> SegmentResult:

@@ -289,3 +289,18 @@ def test_cli_segment(tmp_path, capsys):
     with pytest.raises(CLIError, match="frame rate"):
         cli.run(parser.parse_args([str(tif), "-o", str(tmp_path / "t.csv"), "--quiet",
                                    "--pixel-size-um", "0.34"]))
+
+
+def test_long_chunks_beyond_the_flood_fill_row_limit():
+    """One chunk of 900 frames of 80 rows is > 65536 rows of tall image (OpenCV's limit)."""
+    c = [[]] * 899 + [[cell_contour(5.0, centre_um=(20, 13.5))]]
+    frames, bg = render_frames(c[-2:], optics=Optics(texture_amplitude=0),
+                               channel=Channel(roi_shape_px=(80, 120)), seed=2)
+    frames = np.concatenate([np.repeat(frames[:1], 899, axis=0), frames[1:]])
+    st = ArrayStack(frames, frame_rate_hz=1000, pixel_size_um=PX,
+                    background=np.clip(np.rint(bg), 0, 255))
+    res = segment_stack(st, background="stored", chunk_size=900, params="dcnum")
+    small = segment_stack(st, background="stored", chunk_size=50, params="dcnum")
+    assert res.events["frame_index"].tolist() == [899]
+    np.testing.assert_allclose(res.events["area_um"], small.events["area_um"])
+    assert res.report["frames_empty"] == small.report["frames_empty"] == 899
