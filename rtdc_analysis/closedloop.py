@@ -268,7 +268,9 @@ def _elongation_for_i2(target_i2, table):
 
 def default_lut():
     """(LookupTable or None, note): dclab's HE-2D-FEM-22 when dclab is installed,
-    else a table bundled under ``rtdc_analysis/configs/``; None (with the reason) if neither."""
+    else a table bundled with the package (``rtdc_analysis/data/lut_*.txt`` or
+    ``rtdc_analysis/configs/lut_*.txt``, made by this project's simulator);
+    None (with the reason) if neither."""
     import pathlib
 
     from rtdc_analysis.io.lut import read_lut
@@ -277,7 +279,8 @@ def default_lut():
         return read_lut("HE-2D-FEM-22"), "HE-2D-FEM-22 (dclab)"
     except FileNotFoundError:
         pass
-    bundled = sorted((pathlib.Path(__file__).parent / "configs").glob("lut_*.txt"))
+    here = pathlib.Path(__file__).parent
+    bundled = sorted(here.glob("data/lut_*.txt")) + sorted(here.glob("configs/lut_*.txt"))
     if bundled:
         lut = read_lut(bundled[0])
         return lut, f"{lut.identifier} (bundled, made by this project's simulator)"

@@ -179,7 +179,8 @@ def test_default_lut_falls_back_with_a_note(monkeypatch):
 
     monkeypatch.setattr(lut_mod, "read_lut", without_dclab)
     table, note = cl.default_lut()
-    bundled = sorted((pathlib.Path(cl.__file__).parent / "configs").glob("lut_*.txt"))
+    here = pathlib.Path(cl.__file__).parent
+    bundled = sorted(here.glob("data/lut_*.txt")) + sorted(here.glob("configs/lut_*.txt"))
     if bundled:
         assert table is not None and "bundled" in note
     else:
