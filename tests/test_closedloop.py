@@ -274,3 +274,24 @@ def test_volume_error_summary_regions():
     assert s["outflow_max"] == pytest.approx(0.26)
     assert s["stationary_max_abs"] == pytest.approx(0.004)
     assert s["volume_change_max_abs"] == pytest.approx(1e-4)
+
+
+def test_closed_loop_on_a_stored_run(tmp_path, passage):
+    """The path simulated runs take: a store record → Passage (interpolated) → the loop."""
+    from rtdc_analysis import store
+
+    m = passage.measures()
+    rec = store.RunRecord(run_id="sim1", runner="simulate", measures=m,
+                          contours=passage.contours_um,
+                          parameters={"scene": "inflow", "radius_um": 5.0,
+                                      "emodulus_pa": 1500.0, "viscosity_pa_s": 1500.0 * TAU})
+    path = store.write_run_file(tmp_path / "sim1.h5", rec)
+    out = cl.run_closed_loop(source="store", store=str(path), run_id="sim1", n_cells=6,
+                             frame_rate_hz=10_000.0, lut=None)
+    assert out["summary"]["truth_tau_s"] == pytest.approx(TAU)
+    assert out["summary"]["link_n_tracks"] == 6
+    i2 = out["measures"].set_index("measure").loc["inert_ratio_sq"]
+    # interpolating the 400 stored states keeps the imaging-free fit exact
+    assert i2["tau_truth_contours_rel_error"] == pytest.approx(0, abs=0.01)
+    with pytest.raises(ValueError, match="needs store"):
+        cl.run_closed_loop(source="store")
