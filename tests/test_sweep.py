@@ -230,3 +230,30 @@ def test_cli_dry_run_lists_runs(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "4 runs" in text and "4 pending" in text
     assert main(["sweep", "no_such_grid", "-o", str(tmp_path / "o")]) == 2
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_simulate_runner_stores_the_stationary_scene(tmp_path):
+    """The production runner on the simulator's cheapest scene (coarsest mesh, ~10 s)."""
+    cfg = sweep.parse_config({
+        "sweep": {"runner": "simulate", "name": "stationary"},
+        "defaults": {"scene": "stationary", "emodulus_pa": 1500.0, "mesh_level": 0},
+        "grid": [{"radius_um": [5.0, 12.0]}]})  # 12 µm does not fit the channel
+    rep = sweep.run_sweep(cfg, tmp_path / "out", scheduler="sync", progress=False)
+    assert (rep.n_done, rep.n_failed) == (1, 1)
+    s = store.ReferenceStore(rep.store_path)
+    runs = s.runs().set_index("radius_um")
+    assert "does not fit" in runs.loc[12.0, "reason"]
+    rec = s.record(runs.loc[5.0, "run_id"], check=True)
+    m = rec.measures
+    assert len(m) == 1 and len(rec.contours) == 1 and "surface" in rec.tables
+    assert {"time_s", "x_um", "velocity_m_s", "volume_um3", "deform",
+            "inert_ratio_raw"} <= set(m.columns)
+    assert rec.summary["wall_time_s"] > 0 and rec.summary["n_elements"] > 0
+    # the stored shape against dclab's HE-2D-FEM-22 (the seed authors' COMSOL table)
+    dclab_emod = pytest.importorskip("dclab.features.emodulus")
+    e_kpa = dclab_emod.get_emodulus(area_um=m["area_um"].to_numpy(),
+                                    deform=m["deform"].to_numpy(), medium=6.0,
+                                    channel_width=20.0, flow_rate=0.04, px_um=0,
+                                    temperature=None, lut_data="HE-2D-FEM-22")
+    assert e_kpa[0] * 1e3 == pytest.approx(1500.0, rel=0.05)
