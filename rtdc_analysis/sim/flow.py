@@ -192,6 +192,11 @@ class DevelopedFlow:
         return out
 
 
+def _on(coordinate, value):
+    """Coordinate equals a wall position, to 10⁻⁹ of it (np.isclose's absolute 10⁻⁸ would be 10 nm here)."""
+    return np.abs(coordinate - value) <= 1e-9 * abs(value)
+
+
 def _graded(length, n_cells, grading):
     """Nodes on [0, length], refined towards ``length`` (the wall) by ``grading`` ≥ 1."""
     s = np.linspace(0.0, 1.0, n_cells + 1)
@@ -250,14 +255,17 @@ def _solve_section(basis, weight, multiplicity, Q, m, n, floor, gamma_ref, wall_
     wq = weight(basis)
     f = skfem.asm(load_form, basis, weight=wq)  # ∫ v w
     N = basis.N
-    # unknowns z = [u (N), G]; the flux row is scaled so that it weighs like a momentum row
+    # unknowns z = [u (N), G/G_ref]: G_ref makes the last unknown O(u) so that step norms
+    # are not dominated by G in Pa/m; the flux row is scaled to weigh like a momentum row
     eta_ref = m * gamma_ref ** (n - 1.0)
-    scale = eta_ref / max(float(np.sum(f)) * multiplicity, 1e-300) * N
+    area = max(float(np.sum(f)) * multiplicity, 1e-300)
+    G_ref = eta_ref * gamma_ref / math.sqrt(area)
+    scale = eta_ref / area * N
     flux_row = sp.csr_matrix(scale * multiplicity * f[None, :])
-    load_col = sp.csr_matrix(-f[:, None])
+    load_col = sp.csr_matrix(-G_ref * f[:, None])
 
     def residual(z):
-        u, G = z[:N], z[N]
+        u, G = z[:N], z[N] * G_ref
         r = skfem.asm(visc_form, basis, **coefficients(basis, u, wq)) - G * f
         return np.concatenate([r, [scale * (multiplicity * f @ u - Q)]])
 
@@ -278,9 +286,13 @@ def _solve_section(basis, weight, multiplicity, Q, m, n, floor, gamma_ref, wall_
         # Newtonian: the start is the solution (the problem is linear); report its residual
         from rtdc_analysis.sim.solvers import NewtonResult
 
-        return NewtonResult(z0, [float(np.linalg.norm(residual(z0)[free]))], [], 0, "linear")
-    return newton(residual, jacobian, z0, free_dofs=free, rtol=rtol, max_iter=max_iter, name=name,
-                  symmetric_structure=True)
+        result = NewtonResult(z0, [float(np.linalg.norm(residual(z0)[free]))], [], 0, "linear")
+    else:
+        result = newton(residual, jacobian, z0, free_dofs=free, rtol=rtol, max_iter=max_iter, name=name,
+                        symmetric_structure=True)
+    result.x = result.x.copy()
+    result.x[N] *= G_ref  # back to Pa/m
+    return result
 
 
 def developed_flow(
@@ -348,7 +360,7 @@ def developed_flow(
             nr = max(nr, int(math.ceil(R_um / h)))
         mesh = skfem.MeshLine(_graded(R, nr, grading))
         basis = skfem.Basis(mesh, skfem.ElementLineP2())
-        wall = basis.get_dofs(lambda x: np.isclose(x[0], R)).all()
+        wall = basis.get_dofs(lambda x: _on(x[0], R)).all()
         u_mean = Q / (math.pi * R**2)
         gamma_ref = 4.0 * u_mean / R
         res = _solve_section(
@@ -359,7 +371,7 @@ def developed_flow(
         u, G = res.x[: basis.N], float(res.x[basis.N])
         u_max = float((basis.probes(np.array([[0.0]])) @ u)[0])
         # wall shear rate: derivative at r = R from the last element
-        fb = skfem.FacetBasis(mesh, skfem.ElementLineP2(), facets=mesh.facets_satisfying(lambda x: np.isclose(x[0], R)))
+        fb = skfem.FacetBasis(mesh, skfem.ElementLineP2(), facets=mesh.facets_satisfying(lambda x: _on(x[0], R)))
         gw = float(np.abs(fb.interpolate(u).grad[0]).mean())
         wall_mean = wall_max = gw
         width, height = 2 * R_um, 2 * R_um
@@ -383,7 +395,7 @@ def developed_flow(
             ny = max(ny, int(math.ceil(0.5 * W_um / h)))
             nz = max(nz, int(math.ceil(0.5 * H_um / h)))
         mesh = skfem.MeshTri.init_tensor(_graded(a, ny, grading), _graded(b, nz, grading)).with_boundaries(
-            {"wall": lambda x: np.isclose(x[0], a) | np.isclose(x[1], b)}
+            {"wall": lambda x: _on(x[0], a) | _on(x[1], b)}
         )
         basis = skfem.Basis(mesh, skfem.ElementTriP2())
         wall = basis.get_dofs("wall").all()
@@ -447,7 +459,7 @@ def _developed_newtonian(width_um: float, height_um: float):
     ny = 24
     nz = max(1, int(round(ny * b / a)))
     mesh = skfem.MeshTri.init_tensor(_graded(a, ny, 1.5), _graded(b, nz, 1.5)).with_boundaries(
-        {"wall": lambda x: np.isclose(x[0], a) | np.isclose(x[1], b)}
+        {"wall": lambda x: _on(x[0], a) | _on(x[1], b)}
     )
     basis = skfem.Basis(mesh, skfem.ElementTriP2())
     from skfem.models.poisson import laplace, unit_load

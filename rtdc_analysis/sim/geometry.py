@@ -389,7 +389,7 @@ def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int =
     renum = -np.ones(p.shape[1], dtype=np.int64)
     renum[used] = np.arange(used.size)
     mesh = skfem.MeshTri(np.ascontiguousarray(p[:, used] * UM), np.ascontiguousarray(renum[t]))
-    tol = 1e-9
+    tol = 1e-6 * fine * UM  # relative to the smallest element (np.isclose's default is absolute 10 nm)
     mesh = mesh.with_boundaries({
         "inlet": lambda x: np.isclose(x[0], x_in * UM, atol=tol),
         "outlet": lambda x: np.isclose(x[0], x_out * UM, atol=tol),

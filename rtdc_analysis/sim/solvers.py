@@ -204,6 +204,8 @@ class Factorization:
         self.shape = A.shape
         self.symmetric_structure = bool(symmetric_structure)
         t0 = time.perf_counter()
+        self._matrix = sp.csr_matrix(A)
+        self.refinement_steps = 0
         if self.method == "superlu":
             self._lu = self._splu(A)
             self._A = None
@@ -243,6 +245,7 @@ class Factorization:
         if A.shape != self.shape:
             raise ValueError(f"refactor: new matrix {A.shape} differs from the factorised {self.shape}")
         t0 = time.perf_counter()
+        self._matrix = sp.csr_matrix(A)
         if self.method == "superlu":
             self._lu = self._splu(A)
         else:
@@ -266,16 +269,37 @@ class Factorization:
         self.factor_time_s = time.perf_counter() - t0
         return self
 
+    def _raw_solve(self, b):
+        if self.method == "superlu":
+            return self._lu.solve(b)
+        return self._solver.solve(self._A, b)
+
     def solve(self, b):
+        """Solve with the factorisation; up to 3 steps of iterative refinement when the
+        relative residual exceeds 10⁻¹¹ (PARDISO perturbs tiny pivots of bordered or
+        saddle-point systems, which can cost digits)."""
         b = np.asarray(b, dtype=float)
         if b.shape[0] != self.shape[0]:
             raise ValueError(f"right-hand side has {b.shape[0]} rows, factorised matrix has {self.shape[0]}")
-        if self.method == "superlu":
-            x = self._lu.solve(b)
-        else:
-            x = self._solver.solve(self._A, b)
+        x = self._raw_solve(b)
         if not np.all(np.isfinite(x)):
             raise np.linalg.LinAlgError(f"{self.method}: solution contains NaN/inf (singular matrix?)")
+        self.refinement_steps = 0
+        A = self._matrix
+        nb = float(np.linalg.norm(b))
+        if A is not None and nb > 0:
+            r = b - A @ x
+            rn = float(np.linalg.norm(r))
+            for _ in range(3):
+                if rn <= 1e-11 * nb:
+                    break
+                x_new = x + self._raw_solve(r)
+                r_new = b - A @ x_new
+                rn_new = float(np.linalg.norm(r_new))
+                if not rn_new < rn:
+                    break
+                x, r, rn = x_new, r_new, rn_new
+                self.refinement_steps += 1
         return x
 
     def free(self):
@@ -284,6 +308,7 @@ class Factorization:
             self._solver.free_memory(everything=True)
             self._solver = None
         self._lu = None
+        self._matrix = None
 
     def __del__(self):  # pragma: no cover - cleanup
         try:
@@ -499,8 +524,8 @@ def newton(
     (default: all free); the increments are zero there.
 
     Convergence: ‖R_free‖ ≤ max(atol, rtol·‖R_free(x0)‖), or the relative step
-    ‖δx‖/‖x‖ ≤ step_rtol once the residual has dropped by 10³ (a solution to
-    round-off). ``symmetric_structure`` is passed to :func:`factorize`;
+    ‖δx‖/‖x‖ ≤ step_rtol once the residual has dropped by 10⁶ (a solution to
+    round-off; mind that ‖x‖ mixes units — scale unknowns to similar sizes). ``symmetric_structure`` is passed to :func:`factorize`;
     ``progress`` prints one line per iteration (residual, step, linear solve time).
     Backtracking halves the step until ‖R‖ decreases (at most
     ``max_halvings`` times). With a direct solver the factorisation object is
@@ -591,7 +616,7 @@ def newton(
                       f"assembly {t_asm:.1f} s, total {time.perf_counter() - t_it:.1f} s{extra}", flush=True)
             if not math.isfinite(r_try):
                 raise ConvergenceError(f"{name}: residual became NaN/inf in iteration {it}", res_hist, step_hist)
-            if r_try <= target or (step_hist[-1] <= step_rtol and r_try < 1e-3 * r0):
+            if r_try <= target or (step_hist[-1] <= step_rtol and r_try < 1e-6 * r0):
                 return NewtonResult(x, res_hist, step_hist, it, method, time.perf_counter() - t0)
         raise ConvergenceError(
             f"{name}: not converged after {max_iter} iterations (target residual {target:.3e})", res_hist, step_hist
