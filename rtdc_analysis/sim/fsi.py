@@ -615,13 +615,27 @@ def solve_stationary_fsi(
 
 def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, max_iter, history, lam,
                          min_gap, a):
-    omega = 1.0
+    """One continuation step: IQN-ILS on the displacement of every cell node.
+
+    The secant model (interface quasi-Newton with an inverse least-squares
+    Jacobian, Degroote et al. 2009) works on the whole cell displacement, so
+    the solid's start state always has the interface the fluid was solved
+    on — the follower-pressure split in :meth:`StationaryCell.solve` is then
+    consistent. It removes the slow mode of the plain fixed point: the
+    channel's pressure gradient acts like a negative stiffness on the surface
+    (a front that bulges forward meets lower pressure), comparable to the
+    elastic stiffness μ/a for E ≈ 1 kPa.
+    """
     relaxation0 = 0.5
     r_prev = w_tilde_prev = None
     V, W = [], []
     res_hist = []
     ref_jac = _jacobians(mesh.fluid)
+    nd = cell.node_dofs
+    w_all = solid_x[nd].copy()
+    if_nodes = cell.interface_nodes
     for it in range(1, max_iter + 1):
+        w_if = w_all[:, if_nodes]
         disp = motion.extend(w_if)
         fmesh = _moved(mesh.fluid, disp)
         if not _orientation_kept(ref_jac, fmesh):
@@ -634,54 +648,49 @@ def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, ma
                            history, exc.residual_history) from exc
         forces = fluid.interface_forces(R)
         pressure = fluid.interface_pressure(z, fmesh)
+        x_start = solid_x.copy()
+        x_start[nd] = w_all
         try:
-            solid_x, shist = cell.solve(forces, solid_x, follower_pressure_pa=pressure)
+            solid_x, shist = cell.solve(forces, x_start, follower_pressure_pa=pressure)
         except InvertedElementError as exc:
             raise FSIError(f"λ = {lam:.4f}: {exc}", "inverted cell element", history, res_hist) from exc
         except ConvergenceError as exc:
             raise FSIError(f"solid Newton did not converge at λ = {lam:.4f}: {exc}", "solid Newton diverged",
                            history, exc.residual_history) from exc
-        w_new = cell.interface_displacement(solid_x)
-        # gap between the deformed cell and the wall
+        w_new_all = solid_x[nd]
+        w_new = w_new_all[:, if_nodes]
         r_surface = mesh.fluid.doflocs[1, mesh.fluid_interface_nodes] + w_new[1]
         gap = mesh.channel_radius_m - float(r_surface.max())
         if gap < min_gap:
             raise FSIError(f"λ = {lam:.4f}: the cell comes within {gap * 1e6:.3f} µm of the channel wall",
                            "cell touches wall", history, res_hist)
-        r = w_new - w_if
+        r_if = w_new - w_if
         scale = max(float(np.abs(w_new).max()), 1e-300)
-        rel = float(np.abs(r).max()) / scale
+        rel = float(np.abs(r_if).max()) / scale
         res_hist.append(rel)
         history.append({
-            "lambda": lam, "iteration": it, "coupling_residual": rel, "omega": omega,
+            "lambda": lam, "iteration": it, "coupling_residual": rel,
             "velocity_m_s": float(y[-1]), "fluid_newton": len(fhist) - 1, "solid_newton": len(shist) - 1,
         })
-        if rel <= tol or float(np.abs(r).max()) <= 1e-12:
+        if rel <= tol or float(np.abs(r_if).max()) <= 1e-13:
             disp = motion.extend(w_new)
             fmesh = _moved(mesh.fluid, disp)
             y, z, R, fbasis, _ = fluid.solve(fmesh, y)
             return {"y": y, "w_if": w_new, "solid_x": solid_x, "iterations": it, "z": z,
                     "fluid_mesh": fmesh, "fluid_basis": fbasis, "fluid_disp": disp}
-        # IQN-ILS (interface quasi-Newton with an inverse least-squares Jacobian model,
-        # Degroote et al. 2009): the stationary coupling has a weakly stable mode (the
-        # background pressure gradient acts like a negative stiffness on the surface), on
-        # which plain or Aitken-relaxed fixed points crawl; the secant model removes it.
-        w_tilde = w_new.ravel()
-        r_vec = r.ravel()
+        w_tilde = w_new_all.ravel()
+        r_vec = (w_new_all - w_all).ravel()
         if r_prev is None:
-            w_next = w_if.ravel() + relaxation0 * r_vec
+            w_next = w_all.ravel() + relaxation0 * r_vec
         else:
             V.insert(0, r_vec - r_prev)
             W.insert(0, w_tilde - w_tilde_prev)
-            Vm = np.array(V).T
-            Wm = np.array(W).T
-            c, *_ = np.linalg.lstsq(Vm, -r_vec, rcond=1e-12)
-            w_next = w_tilde + Wm @ c
-        omega = np.nan
+            c, *_ = np.linalg.lstsq(np.array(V).T, -r_vec, rcond=1e-12)
+            w_next = w_tilde + np.array(W).T @ c
         if it >= 8 and rel > 10 * min(res_hist):
             break
         r_prev, w_tilde_prev = r_vec, w_tilde
-        w_if = w_next.reshape(w_if.shape)
+        w_all = w_next.reshape(w_all.shape)
     raise FSIError(f"the fluid–cell coupling did not converge at λ = {lam:.4f} in {it} iterations",
                    "coupling did not converge", history, res_hist)
 
