@@ -35,6 +35,8 @@ __all__ = [
     "chip_mesh_2d",
     "chip_mesh_3d",
     "funnel_mesh",
+    "funnel_profile_um",
+    "funnel_radius_um",
     "classify_boundary",
 ]
 
@@ -314,21 +316,35 @@ def _check_cells(geometry, channel_cells):
         raise ValueError(f"the chip ({geometry.height_um} µm deep) is thinner than the mesh size {fine:g} µm")
 
 
-def funnel_radius_um(geometry: ChipGeometry, x_um):
-    """Radius [µm] of the axisymmetric funnel: the equal-resistance radius of the local w(x) × h duct.
+FUNNEL_TAPER_POINTS = 16
 
-    Computed with :func:`rtdc_analysis.sim.flow.equivalent_radius_um` (Newtonian) on
-    a few widths and interpolated in between (the taper is linear in w).
-    """
+
+def _equal_resistance_radius_um(geometry: ChipGeometry, width_um):
     from rtdc_analysis.sim.flow import equivalent_radius_um
 
     widths = np.linspace(geometry.channel_width_um, geometry.reservoir_width_um, 12)
     radii = np.array([equivalent_radius_um(float(w), geometry.height_um) for w in widths])
-    return np.interp(geometry.width_at_um(x_um), widths, radii)
+    return np.interp(width_um, widths, radii)
 
 
-def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int = 6, far_factor: float = 6.0,
-                taper_points: int = 16):
+def funnel_profile_um(geometry: ChipGeometry, taper_points: int = FUNNEL_TAPER_POINTS):
+    """(x, r) [µm] of the funnel wall polygon: the equal-resistance radius at the ends of the
+    reservoirs and at ``taper_points`` positions along each taper."""
+    L, Lt = geometry.channel_length_um, geometry.taper_length_um
+    xs = np.concatenate([[geometry.x_reservoir_start_um], np.linspace(-Lt, 0, taper_points),
+                         np.linspace(L, L + Lt, taper_points), [geometry.x_outlet_um]])
+    return xs, _equal_resistance_radius_um(geometry, geometry.width_at_um(xs))
+
+
+def funnel_radius_um(geometry: ChipGeometry, x_um):
+    """Radius [µm] of the axisymmetric funnel at x [µm]: the equal-resistance radius of the local
+    w(x) × h duct (computed with :func:`rtdc_analysis.sim.flow.equivalent_radius_um`), linear
+    between the points of :func:`funnel_profile_um` — exactly the wall of :func:`funnel_mesh`."""
+    xs, rs = funnel_profile_um(geometry)
+    return np.interp(x_um, xs, rs)
+
+
+def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int = 6, far_factor: float = 6.0):
     """Meridian-plane (x, r) triangular mesh [m] of the axisymmetric funnel model.
 
     Inlet at the reservoir start (the sample and sheath streams merged),
@@ -341,8 +357,7 @@ def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int =
     _check_cells(geometry, channel_cells)
     L, Lt = geometry.channel_length_um, geometry.taper_length_um
     x_in, x_out = geometry.x_reservoir_start_um, geometry.x_outlet_um
-    xs = np.concatenate([[x_in], np.linspace(-Lt, 0, taper_points), np.linspace(L, L + Lt, taper_points), [x_out]])
-    rs = funnel_radius_um(geometry, xs)
+    xs, rs = funnel_profile_um(geometry)
     R_c = float(funnel_radius_um(geometry, 0.5 * L))
     fine = R_c / channel_cells
     far = far_factor * fine
