@@ -58,13 +58,13 @@ def part1(store_path: pathlib.Path) -> None:
             continue
         print(f"\n{_CAMERA_AXES[param][0]} (others at "
               + ", ".join(f"{o} = {done[o].mode().iloc[0]:g}" for o in others) + ")")
-        head = f"{param:>14s} {'runs':>4s}"
+        head = f"{param:>14s} {'τ [ms]':>6s} {'runs':>4s}"
         for col, lab in _LOOP_ERRORS.items():
             head += f" | {lab + ' |err|':>15s} {'bias':>7s}"
         head += f" | {'ident. I²':>9s} {'s/loop':>7s}"
         print(head)
-        for v, g in sub.groupby(param):
-            line = f"{v:14g} {len(g):4d}"
+        for (v, tau), g in sub.groupby([param, "truth_tau_s"]):
+            line = f"{v:14g} {1e3 * tau:6.2f} {len(g):4d}"
             for col in _LOOP_ERRORS:
                 e = g[col].to_numpy(float)
                 e = e[np.isfinite(e)]
@@ -74,10 +74,15 @@ def part1(store_path: pathlib.Path) -> None:
             line += f" | {100 * ident:8.0f}% {g['wall_time_s'].median():7.1f}"
             print(line)
         label, logx = _CAMERA_AXES[param]
-        fig = plots.error_cost_chart(sub, param, _LOOP_ERRORS, cost="wall_time_s",
-                                     cost_label="time per closed loop [s]", logx=logx,
-                                     xlabel=label, title=f"closed loop: error against {label}\n"
-                                     f"({len(sub)} runs; band: 16–84 % over seeds and η)")
+        fig, axes = plots.new_figure(1, 2, width_in=12.5, height_in=4.4)
+        for ax, (tau, g) in zip(axes, sub.groupby("truth_tau_s")):
+            plots.error_cost_chart(g, param, _LOOP_ERRORS, cost="wall_time_s",
+                                   cost_label="time per closed loop [s]", logx=logx,
+                                   xlabel=label, ax=ax,
+                                   title=f"τ = {1e3 * tau:g} ms ({len(g)} runs; band: 16–84 % "
+                                   "over 5 seeds)")
+        fig.suptitle(f"closed loop: error against {label}, 20 cells pooled, r = 5 µm, "
+                     "E = 1.5 kPa", fontsize=10)
         out = HERE / f"bench_closedloop_{param}.png"
         fig.savefig(out, dpi=120)
         print(f"chart: {out.name}")

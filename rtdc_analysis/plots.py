@@ -412,13 +412,15 @@ def volume_error_chart(errors: dict, *, ax=None, inlet_outlet_um=(0.0, 300.0),
 
 def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str | None = None,
                      cost_label: str = "cost [s per run]", ax=None, logx: bool = False,
-                     xlabel: str | None = None, title: str = "", percent: bool = True):
+                     xlabel: str | None = None, title: str = "", percent: bool = True,
+                     ylim_percent: tuple | None = (-100.0, 150.0)):
     """Error against a parameter (median |error| with the 16–84 % band), cost beside.
 
     ``table``: one row per run (e.g. :meth:`ReferenceStore.runs`);
     ``errors``: {column of relative errors: legend label}; the signed median
     is drawn too (bias). ``cost``: a column drawn as grey bars on a second
-    axis (e.g. seconds per run).
+    axis (e.g. seconds per run). ``ylim_percent`` clips the error axis (a
+    fit that runs away to its search bound would flatten every other line).
     """
     fig, ax = _figure_of(ax)
     scale = 100.0 if percent else 1.0
@@ -435,6 +437,12 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
         ax.fill_between(xs, scale * lo, scale * hi, color=f"C{k}", alpha=0.15)
         ax.plot(xs, scale * bias, "x:", color=f"C{k}", label=f"{label} bias (median)")
     ax.axhline(0, color="0.4", lw=0.6)
+    if percent and ylim_percent is not None:
+        lo_y, hi_y = ax.get_ylim()
+        if lo_y < ylim_percent[0] or hi_y > ylim_percent[1]:
+            ax.set_ylim(max(lo_y, ylim_percent[0]), min(hi_y, ylim_percent[1]))
+            ax.text(0.01, 0.01, f"axis clipped at {ylim_percent[0]:g}…{ylim_percent[1]:g} %",
+                    transform=ax.transAxes, fontsize=6, color="0.4")
     if logx:
         ax.set_xscale("log")
     _value_ticks(ax, xs)
@@ -452,7 +460,9 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
         ax2.tick_params(axis="y", colors="0.4")
         ax.set_zorder(ax2.get_zorder() + 1)
         ax.patch.set_visible(False)
-    ax.legend(fontsize=7, loc="best")
+    # below the axes: error lines cross the whole plot and a legend inside hides them
+    ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2,
+              frameon=False)
     if title:
         ax.set_title(title, fontsize=10)
     return fig

@@ -292,6 +292,7 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
     if done.empty:
         return notes
     axes = [p for p in _CAMERA_AXES if p in done and done[p].nunique() > 1]
+    taus = sorted(done["truth_tau_s"].dropna().unique()) if "truth_tau_s" in done else [None]
     for param in axes:
         others = [p for p in _CAMERA_AXES if p in done and p != param]
         sel = np.ones(len(done), bool)
@@ -301,13 +302,22 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
         if sub[param].nunique() < 2:
             continue
         label, logx = _CAMERA_AXES[param]
-        fig = plots.error_cost_chart(sub, param, _LOOP_ERRORS, cost="wall_time_s",
-                                     cost_label="time per closed loop [s]", logx=logx,
-                                     xlabel=label, title=f"closed loop: error against {label}\n"
-                                     f"({len(sub)} runs; band: 16–84 % over seeds and η)")
-        save(fig, f"{tag}closedloop_error_vs_{param}.png",
-             f"closed-loop error of τ (I², D_even, D_odd) and E_a against {label}")
-        table = sub.groupby(param)[[c for c in _LOOP_ERRORS if c in sub]].agg(
+        for tau in taus:
+            part = sub if tau is None else sub[np.isclose(sub["truth_tau_s"], tau)]
+            if part[param].nunique() < 2:
+                continue
+            tname = "" if tau is None else f"_tau{1e3 * tau:g}ms"
+            ttitle = "" if tau is None else f"τ = {1e3 * tau:g} ms, "
+            fig = plots.error_cost_chart(
+                part, param, _LOOP_ERRORS, cost="wall_time_s",
+                cost_label="time per closed loop [s]", logx=logx, xlabel=label,
+                title=f"closed loop: error against {label}\n({ttitle}{len(part)} runs; "
+                "band: 16–84 % over seeds)")
+            save(fig, f"{tag}closedloop_error_vs_{param}{tname}.png",
+                 f"closed-loop error of τ (I², D_even, D_odd) and E_a against {label}"
+                 f"{', ' + ttitle.rstrip(', ') if ttitle else ''}")
+        keys = [param] + (["truth_tau_s"] if tau is not None else [])
+        table = sub.groupby(keys)[[c for c in _LOOP_ERRORS if c in sub]].agg(
             lambda s: plots._pct(np.abs(s.to_numpy(float)), 50))
         table.to_csv(out / f"{tag}closedloop_error_vs_{param}.csv")
     # viscosity: η_a against the truth at the most common camera settings
