@@ -195,7 +195,8 @@ def test_charts_command_makes_every_figure(tmp_path):
     names = {p.name for p in out.glob("*.png")}
     for must in ("sim_simulation_stability.png", "sim_viscosity_simulated.png",
                  "sim_volume_error.png", "sim_curves_deform_inflow_E1500.png",
-                 "cl_closedloop_error_vs_frame_rate_hz.png", "cl_closedloop_stability.png"):
+                 "cl_closedloop_error_vs_frame_rate_hz_tau0.3ms.png",
+                 "cl_closedloop_stability.png"):
         assert must in names and f"`{must}`" in index
     # Fig. 3.12 on exact Kelvin–Voigt curves: η_a = E·τ_a equals the true η
     rows = pd.read_csv(out / "sim_viscosity_simulated.csv")
