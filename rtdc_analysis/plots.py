@@ -503,7 +503,7 @@ def stability_map(table: pd.DataFrame, x: str, y: str, *, category: str = "categ
             col, mk = STABILITY_STYLE.get(cat, ("k", "*"))
             k = rank.loc[part.index].to_numpy()
             xv = part[x].to_numpy(float)
-            xv = xv * (1 + 0.04 * k) if logx else xv + 0.015 * span * k
+            xv = xv * (1 + 0.025 * k) if logx else xv + 0.012 * span * k
             ax.scatter(xv, part[y].to_numpy(float), c=col, marker=mk, s=40, label=cat,
                        edgecolors="k", linewidths=0.3)
         if logx:

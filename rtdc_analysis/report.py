@@ -349,7 +349,10 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
         rows.to_csv(out / f"{tag}closedloop_viscosity.csv", index=False)
     # where the fits are unidentified or η_corr is negative
     if "frame_rate_hz" in done and "truth_tau_s" in done:
+        # the frame-rate axis at the most common other settings (one point per seed)
         tab = runs.copy()
+        for o in (p for p in _CAMERA_AXES if p in tab and p != "frame_rate_hz"):
+            tab = tab[tab[o] == done[o].mode().iloc[0]]
         if "inert_ratio_sq_eta_corr_rel_error" in tab:
             tab["eta_corr"] = (1 + tab["inert_ratio_sq_eta_corr_rel_error"]) * \
                 tab["truth_viscosity_pa_s"]
@@ -361,7 +364,7 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
                                   xlabel="camera frame rate [Hz]",
                                   ylabel="true relaxation time τ [ms]",
                                   title="closed loop (I²): where τ is not identified or "
-                                  "η_corr < 0")
+                                  "η_corr < 0\n(markers side by side: seeds)")
         save(fig, f"{tag}closedloop_stability.png",
              "closed loop: runs whose I² fit is unidentified or whose η_corr is negative")
     return notes
