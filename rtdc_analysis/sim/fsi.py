@@ -433,11 +433,11 @@ class StationaryCell:
 
         @LinearForm
         def load(v, q, w):
-            return np.einsum("i...,i...->...", w["load"].value, np.asarray(v)) * 2 * np.pi * w.x[1]
+            return np.einsum("i...,i...->...", np.asarray(w["load"]), np.asarray(v)) * 2 * np.pi * w.x[1]
 
         @BilinearForm
         def load_tangent(du, dp, v, q, w):
-            return np.einsum("i...,ib...,b...->...", np.asarray(v), w["L"].value, gc(du, w.x)) * 2 * np.pi * w.x[1]
+            return np.einsum("i...,ib...,b...->...", np.asarray(v), np.asarray(w["L"]), gc(du, w.x)) * 2 * np.pi * w.x[1]
 
         def assemble(x):
             st = state(x)

@@ -265,8 +265,8 @@ class NeoHookeanKelvinVoigt:
             X = w.x
             Gdu = gc(dw, X)
             Gv = gc(v, X)
-            B = w["B"].value
-            out = np.einsum("a...,ab...,b...->...", Gv, w["A"].value, Gdu)
+            B = np.asarray(w["B"])
+            out = np.einsum("a...,ab...,b...->...", Gv, np.asarray(w["A"]), Gdu)
             out = out + dp * np.einsum("a...,a...->...", B, Gv) + q * np.einsum("a...,a...->...", B, Gdu)
             out = out - w["inv_kappa"] * dp * q
             return out * _weight(X, geometry)
@@ -283,8 +283,8 @@ class NeoHookeanKelvinVoigt:
         @LinearForm
         def residual(v, q, w):
             X = w.x
-            out = np.einsum("a...,a...->...", w["P"].value, gc(v, X))
-            out = out + q * (w["J"].value - 1.0 - w["inv_kappa"] * w["p"].value)
+            out = np.einsum("a...,a...->...", np.asarray(w["P"]), gc(v, X))
+            out = out + q * (np.asarray(w["J"]) - 1.0 - w["inv_kappa"] * np.asarray(w["p"]))
             return out * _weight(X, geometry)
 
         return residual
