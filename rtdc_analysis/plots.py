@@ -373,8 +373,9 @@ def viscosity_chart(rows: pd.DataFrame, *, corrected: pd.Series | None = None, a
         i2 = rows[rows["measure"] == "inert_ratio_sq"]
         corrected = np.asarray(corrected, float)
         pos = corrected > 0
+        hidden = "" if pos.all() else f"; {(~pos).sum()} ≤ 0 not shown"
         ax.plot(i2["eta_true_pa_s"].to_numpy()[pos], corrected[pos], "x", color="k",
-                label=f"η_corr (regression){'' if pos.all() else f'; {(~pos).sum()} ≤ 0 not shown'}")
+                label=f"η_corr (regression){hidden}")
     lo = np.nanmin(rows["eta_true_pa_s"]) / 2
     hi = np.nanmax(rows["eta_true_pa_s"]) * 2
     ax.plot([lo, hi], [lo, hi], "--", color="0.5", lw=1, label="η_a = η")

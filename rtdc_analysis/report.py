@@ -436,8 +436,9 @@ def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, s
             p = rec.parameters
             v0 = None if "volume_um3" in rec.measures else 4 / 3 * np.pi * float(
                 p["radius_um"]) ** 3
-            label = f"{p.get('scene', '')} r = {p.get('radius_um')} µm, E = " \
-                    f"{float(p.get('emodulus_pa', np.nan)) / 1e3:g} kPa, η = {p.get('viscosity_pa_s')}"
+            e_kpa = float(p.get("emodulus_pa", np.nan)) / 1e3
+            label = (f"{p.get('scene', '')} r = {p.get('radius_um')} µm, E = {e_kpa:g} kPa, "
+                     f"η = {p.get('viscosity_pa_s')}")
             errors[label] = closedloop.volume_error(rec.measures, true_volume_um3=v0)
             if len(errors) >= 10:
                 break

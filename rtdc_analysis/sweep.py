@@ -378,7 +378,8 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "") -> dict:
     t0 = time.perf_counter()
     with open(log_path, "a", encoding="utf-8") as fh:
         fh.write(f"=== attempt {attempt} started {started} on {host} pid {pid}\n")
-        fh.write(f"runner: {spec.runner}\nparameters: {json.dumps(_store._jsonable(spec.parameters), sort_keys=True)}\n")
+        params_json = json.dumps(_store._jsonable(spec.parameters), sort_keys=True)
+        fh.write(f"runner: {spec.runner}\nparameters: {params_json}\n")
         fh.flush()
         handler = logging.StreamHandler(_Tee(fh))
         handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
@@ -392,7 +393,8 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "") -> dict:
                 measures, contours, tables, summary = _record_parts(result)
         except Exception as exc:  # a failed run is a result, never a crash of the sweep
             status = "failed"
-            reason = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}"
+            first_line = (str(exc).strip().splitlines() or [""])[0]
+            reason = f"{type(exc).__name__}: {first_line}"
             tb = _traceback.format_exc()
             history = getattr(exc, "history", None) or getattr(exc, "residual_history", None)
             if history is not None:
@@ -596,8 +598,9 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
 
         def finished(outcome):
             counts[outcome["status"]] += 1
+            why = f" {outcome['reason']}" if outcome["reason"] else ""
             _log(out_dir, f"run {outcome['run_id']} {outcome['status']} "
-                 f"({outcome['wall_time_s']:.2f} s){' ' + outcome['reason'] if outcome['reason'] else ''}")
+                 f"({outcome['wall_time_s']:.2f} s){why}")
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(failed=counts["failed"])
