@@ -555,13 +555,20 @@ def _write_manifest(config: SweepConfig, out_dir: pathlib.Path, version: str) ->
     os.replace(tmp, out_dir / "sweep.json")
 
 
+#: times a run is retried on another worker after its worker died, before it is
+#: recorded as failed (dask's default, 3, repeats a crashing simulation four times)
+ALLOWED_WORKER_DEATHS = 1
+
+
 def _start_client(scheduler, workers):
+    import dask
     from dask.distributed import Client, LocalCluster
 
     if scheduler is None:
-        cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
-                               processes=True, dashboard_address=":0",
-                               silence_logs=logging.ERROR)
+        with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS}):
+            cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
+                                   processes=True, dashboard_address=":0",
+                                   silence_logs=logging.CRITICAL)
         return Client(cluster), cluster
     return Client(scheduler), None
 
@@ -576,6 +583,9 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
     of a running dask scheduler (``"tcp://host:8786"``; its workers must see
     ``out_dir``). ``retry_failed`` redoes runs recorded as failed. Returns a
     :class:`SweepReport`; ``OUT/store.h5`` holds every finished run.
+
+    In a script, call it under ``if __name__ == "__main__":``: the local
+    cluster starts its worker processes by re-importing the main module.
     """
     if not isinstance(config, SweepConfig):
         config = load_config(config)

@@ -257,3 +257,20 @@ def test_simulate_runner_stores_the_stationary_scene(tmp_path):
                                     channel_width=20.0, flow_rate=0.04, px_um=0,
                                     temperature=None, lut_data="HE-2D-FEM-22")
     assert e_kpa[0] * 1e3 == pytest.approx(1500.0, rel=0.05)
+
+
+def test_a_crashing_worker_is_recorded_and_the_sweep_goes_on(tmp_path):
+    """A run that kills its worker process (as a segfault would) is a failed run."""
+    specs = [sweep.RunSpec(sweep.run_id_for("os:abort", {}), "os:abort", {}, "crash"),
+             sweep.RunSpec(sweep.run_id_for("developed_flow", {"cells": 8}), "developed_flow",
+                           {"cells": 8}, "ok")]
+    cfg = sweep.SweepConfig("crash", "mixed", specs)
+    rep = sweep.run_sweep(cfg, tmp_path / "out", workers=2, progress=False)
+    st = rep.status.set_index("label")
+    assert st.loc["ok", "status"] == "done"
+    assert st.loc["crash", "status"] == "failed"
+    assert "worker lost" in st.loc["crash", "reason"]
+    # one retry on another worker, then recorded: two attempts in the run's log
+    assert st.loc["crash", "attempts"] == 1 + sweep.ALLOWED_WORKER_DEATHS
+    log = (tmp_path / "out" / "logs" / f"{specs[0].run_id}.log").read_text()
+    assert "=== driver" in log
