@@ -1017,6 +1017,9 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
     sel = rows[rows["measure"] == measure] if "measure" in rows else rows
     if identified_only and "identified" in sel:
         sel = sel[sel["identified"].astype(bool)]
+    if "eta_true_pa_s" in sel and sel["eta_true_pa_s"].nunique() < 2:
+        raise ValueError("the regression needs runs with at least two different true "
+                         "viscosities (η is its response)")
     ours = fit_correction(sel)
     names = ("coef_radius_per_um", "coef_emodulus_per_pa", "coef_eta_a", "intercept_pa_s", "r2")
     table = pd.DataFrame({"term": ["r [µm]", "E [Pa]", "η_a [Pa s]", "intercept", "R²"],

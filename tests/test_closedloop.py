@@ -228,6 +228,8 @@ def test_viscosity_rows_and_refit_on_known_coefficients():
     assert corr.r2 > 0.999
     assert table.set_index("term").loc["R²", "paper"] == 0.98
     assert table.set_index("term").loc["η_a [Pa s]", "paper"] == 1.12
+    with pytest.raises(ValueError, match="two different true"):
+        cl.refit_correction(rows.assign(eta_true_pa_s=0.45))
 
 
 def test_viscosity_rows_from_store_records(passage):
