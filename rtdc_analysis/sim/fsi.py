@@ -118,7 +118,7 @@ class MeshMotion:
         self.interface_nodes = np.asarray(interface_nodes)
         basis = Basis(fluid_mesh, ElementTriP2(), intorder=4)
         area = np.sum(basis.dx, axis=1)
-        stiffening = np.broadcast_to((area.max() / area)[:, None], basis.dx.shape).copy()
+        stiffening = np.broadcast_to(((area.max() / area) ** 1.5)[:, None], basis.dx.shape).copy()
 
         @BilinearForm
         def laplace(u, v, w):
@@ -232,6 +232,7 @@ class CoMovingFluid:
         iu, ip = basis.split_indices()
         ub, pb = basis.split_bases()
         self.iu, self.ip = iu, ip
+        self.velocity_element, self.pressure_element = basis.elem.elems
         nd = iu[node_dofs(ub)]  # (2, n_nodes) composite indices
         self.node_dofs = nd
         self.N = basis.N
@@ -336,22 +337,47 @@ class CoMovingFluid:
         self.last_residual = cache["R"]
         return y, z, cache["R"], basis, hist
 
-    def interface_pressure(self, z: np.ndarray, mesh) -> np.ndarray:
-        """Fluid pressure [Pa] at the interface P2 nodes (P1 field; midside nodes = edge means)."""
-        from skfem import Basis, ElementTriP1
+    def interface_stress(self, z: np.ndarray, mesh) -> np.ndarray:
+        """Fluid Cauchy stress σ = −pI + 2η(γ̇)S (3.2) at the interface nodes, (2, 2, n_interface) [Pa].
 
-        pb = self._pressure_nodes_basis = getattr(self, "_pressure_nodes_basis", None) or Basis(
-            self.reference_mesh, ElementTriP1())
-        p_vert = np.zeros(pb.N)
-        p_vert[pb.nodal_dofs[0]] = z[self.ip]  # P1 DOFs follow the vertex order
+        L2 projection onto the quadratic trace space of Γ_c of the stress at
+        the facet quadrature points (the velocity gradient is discontinuous
+        between elements; the projection is the smooth surface field).
+        """
+        from skfem import BilinearForm, ElementTriP2, FacetBasis, LinearForm
+        import scipy.sparse.linalg as spla
+
+        from rtdc_analysis.sim.fluid import shear_rate_squared_s2
+
+        facets = mesh.boundaries["interface"]
+        ub = FacetBasis(mesh, self.velocity_element, facets=facets, intorder=4)
+        pb = FacetBasis(mesh, self.pressure_element, facets=facets, intorder=4)
+        sb = FacetBasis(mesh, ElementTriP2(), facets=facets, intorder=4)
+        u = ub.interpolate(z[self.iu])
+        p = np.asarray(pb.interpolate(z[self.ip]))
+        X = ub.global_coordinates().value
+        g = shear_rate_squared_s2(u.grad, np.asarray(u)[1] / X[1])
+        eta = self.forms.fluid.viscosity_pa_s(g)
+        S = 0.5 * (u.grad + np.swapaxes(u.grad, 0, 1))
+        sigma = 2.0 * eta * S
+        sigma[0, 0] -= p
+        sigma[1, 1] -= p
+
+        @BilinearForm
+        def mass(a, b, w):
+            return a * b
+
+        @LinearForm
+        def rhs(b, w):
+            return np.asarray(w["s"]) * b
+
         nodes = self.interface_nodes
-        nv = self.reference_mesh.nvertices
-        out = np.empty(nodes.size)
-        is_vertex = nodes < nv
-        out[is_vertex] = p_vert[nodes[is_vertex]]
-        facets = nodes[~is_vertex] - nv
-        ends = self.reference_mesh.facets[:, facets]
-        out[~is_vertex] = 0.5 * (p_vert[ends[0]] + p_vert[ends[1]])
+        M = mass.assemble(sb).tocsr()[nodes][:, nodes].tocsc()
+        lu = spla.splu(M)
+        out = np.empty((2, 2, nodes.size))
+        for i in range(2):
+            for j in range(2):
+                out[i, j] = lu.solve(rhs.assemble(sb, s=sigma[i, j])[nodes])
         return out
 
     def interface_forces(self, R: np.ndarray) -> np.ndarray:
@@ -392,8 +418,13 @@ class StationaryCell:
         self.material = material
         return self
 
-    def _follower_pressure(self, pressure_nodes: np.ndarray):
-        """Forms of the load −∫ p J F⁻ᵀN·v dA₀ (Nanson) of a pressure that follows the surface."""
+    def _follower_traction(self, stress_nodes: np.ndarray):
+        """Forms of the load ∫ σ_f J F⁻ᵀN·v dA₀ (Nanson) of a fluid stress frozen on the material surface.
+
+        ``stress_nodes`` (2, 2, n_interface): the in-plane fluid Cauchy stress
+        at the interface nodes (σ_xθ = σ_rθ = 0 in axisymmetric flow, and the
+        surface normal has no θ component, so the hoop stress never acts).
+        """
         from skfem import BilinearForm, FacetBasis, LinearForm
 
         from rtdc_analysis.sim.solid import _ddot, _eye, _inv3, _det3, _mm, _t, full_gradient
@@ -408,9 +439,14 @@ class StationaryCell:
         fb, fbv, fbs = self._facet_basis, self._facet_vector, self._facet_scalar
         geometry = self.material.geometry
         comps = self.material.components()
-        scalar = np.zeros(fbs.N)
-        scalar[self.interface_nodes] = pressure_nodes  # scalar P2 DOFs = mesh nodes
-        pf = np.asarray(fbs.interpolate(scalar))
+        sigma = np.zeros((3, 3) + fbs.X.shape[-1:])
+        sig_q = np.zeros((3, 3, fbs.nelems, fbs.X.shape[-1]))
+        for i in range(2):
+            for j in range(2):
+                nodal = np.zeros(fbs.N)
+                nodal[self.interface_nodes] = stress_nodes[i, j]  # scalar P2 DOFs = mesh nodes
+                sig_q[i, j] = np.asarray(fbs.interpolate(nodal))
+        del sigma
 
         def state(x):
             w = fbv.interpolate(np.asarray(x)[self.iu])
@@ -426,8 +462,8 @@ class StationaryCell:
                 G = np.zeros_like(F)
                 G[k, l] = 1.0
                 dJFit = J * (_ddot(Fit, G) * Fit - _mm(_mm(Fit, _t(G)), Fit))
-                L[:, b] = -pf * np.einsum("ij...,j...->i...", dJFit, N)[:2]
-            return {"load": -pf * JFN[:2], "L": L}
+                L[:, b] = np.einsum("ij...,j...->i...", sig_q, np.einsum("ij...,j...->i...", dJFit, N))[:2]
+            return {"load": np.einsum("ij...,j...->i...", sig_q, JFN)[:2], "L": L}
 
         gc = self.material._gradient_components
 
@@ -446,23 +482,24 @@ class StationaryCell:
         return assemble
 
     def solve(self, interface_forces: np.ndarray, x0: Optional[np.ndarray] = None, *, tol: float = 1e-10,
-              max_iter: int = 30, follower_pressure_pa: Optional[np.ndarray] = None):
+              max_iter: int = 30, follower_stress_pa: Optional[np.ndarray] = None):
         """Equilibrium under the nodal forces (2, n_interface); returns the DOF vector.
 
-        With ``follower_pressure_pa`` (the fluid pressure at the interface
-        nodes), that pressure is applied as a follower load (normal to the
-        current surface, Nanson's formula) plus the remaining dead part
-        ``forces − follower(x0)``: identical loads at the configuration the
-        fluid was solved on, but the tangent then carries the load stiffness.
-        Without it, dead loads of the order of μ admit spurious (Rivlin-type)
-        instabilities of the incompressible cell.
+        With ``follower_stress_pa`` (the fluid stress at the interface nodes,
+        (2, 2, n_interface)), the traction σ_f·n is applied as a follower
+        load on the current surface (Nanson's formula) plus the remaining dead
+        part ``forces − follower(x0)``: identical loads at the configuration
+        the fluid was solved on (x0), but the tangent then carries the load
+        stiffness. Without it, fluid loads of the order of μ act as dead loads
+        on a rotating surface and admit spurious (Rivlin-type) instabilities
+        of the incompressible cell.
         """
         f = np.zeros(self.basis.N)
         f[self.node_dofs[:, self.interface_nodes]] = interface_forces
         x_full = (self.x if x0 is None else x0).copy()
         follower = None
-        if follower_pressure_pa is not None:
-            follower = self._follower_pressure(follower_pressure_pa)
+        if follower_stress_pa is not None:
+            follower = self._follower_traction(follower_stress_pa)
             f = f - follower(x_full)[1]
 
         def assemble(y):
@@ -556,6 +593,7 @@ def solve_stationary_fsi(
     steps_done = []
     last_result = None
     total_coupling = 0
+    secant = None
 
     def log(msg):
         if progress is not None:
@@ -569,7 +607,7 @@ def solve_stationary_fsi(
             result = _coupled_fixed_point(
                 mesh, fluid, cell, motion, y, w_if.copy(), solid_x.copy(),
                 tol=coupling_tol, max_iter=max_coupling_iter, history=history, lam=lam,
-                min_gap=min_wall_gap_fraction * R_channel, a=a,
+                min_gap=min_wall_gap_fraction * R_channel, a=a, secant=secant,
             )
         except FSIError as exc:
             history.append({"lambda": lam, "failed": exc.reason, "message": str(exc)})
@@ -577,6 +615,7 @@ def solve_stationary_fsi(
             if exc.reason == "cell touches wall" and lam == 1.0 and step == 1.0:
                 pass
             step *= 0.5
+            secant = None
             if step < min_continuation_step:
                 cell.with_material(base_material)
                 raise FSIError(
@@ -586,6 +625,7 @@ def solve_stationary_fsi(
                 ) from exc
             continue
         y, w_if, solid_x = result["y"], result["w_if"], result["solid_x"]
+        secant = result["secant"]
         total_coupling += result["iterations"]
         converged_lam = lam
         steps_done.append(lam)
@@ -614,7 +654,7 @@ def solve_stationary_fsi(
 
 
 def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, max_iter, history, lam,
-                         min_gap, a):
+                         min_gap, a, secant=None):
     """One continuation step: IQN-ILS on the displacement of every cell node.
 
     The secant model (interface quasi-Newton with an inverse least-squares
@@ -628,17 +668,28 @@ def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, ma
     """
     relaxation0 = 0.5
     r_prev = w_tilde_prev = None
-    V, W = [], []
+    # secant pairs kept from the previous continuation step (IQN-ILS with reuse): the
+    # Jacobian of the fixed-point map changes slowly with the stiffness
+    V, W = secant if secant is not None else ([], [])
+    V_old = len(V)
     res_hist = []
     ref_jac = _jacobians(mesh.fluid)
     nd = cell.node_dofs
     w_all = solid_x[nd].copy()
     if_nodes = cell.interface_nodes
     for it in range(1, max_iter + 1):
-        w_if = w_all[:, if_nodes]
-        disp = motion.extend(w_if)
-        fmesh = _moved(mesh.fluid, disp)
-        if not _orientation_kept(ref_jac, fmesh):
+        for _ in range(5):
+            w_if = w_all[:, if_nodes]
+            disp = motion.extend(w_if)
+            fmesh = _moved(mesh.fluid, disp)
+            if _orientation_kept(ref_jac, fmesh):
+                break
+            if w_tilde_prev is None:
+                raise FSIError("the moved fluid mesh has an inverted element (the cell deforms too much "
+                               "for the ALE mesh; refine or remesh)", "inverted fluid element", history, res_hist)
+            # the secant step overshot: back off towards the last solid shape
+            w_all = 0.5 * (w_all + w_tilde_prev.reshape(w_all.shape))
+        else:
             raise FSIError("the moved fluid mesh has an inverted element (the cell deforms too much "
                            "for the ALE mesh; refine or remesh)", "inverted fluid element", history, res_hist)
         try:
@@ -647,11 +698,11 @@ def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, ma
             raise FSIError(f"fluid Newton did not converge at λ = {lam:.4f}: {exc}", "fluid Newton diverged",
                            history, exc.residual_history) from exc
         forces = fluid.interface_forces(R)
-        pressure = fluid.interface_pressure(z, fmesh)
+        stress = fluid.interface_stress(z, fmesh)
         x_start = solid_x.copy()
         x_start[nd] = w_all
         try:
-            solid_x, shist = cell.solve(forces, x_start, follower_pressure_pa=pressure)
+            solid_x, shist = cell.solve(forces, x_start, follower_stress_pa=stress)
         except InvertedElementError as exc:
             raise FSIError(f"λ = {lam:.4f}: {exc}", "inverted cell element", history, res_hist) from exc
         except ConvergenceError as exc:
@@ -677,15 +728,17 @@ def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, ma
             fmesh = _moved(mesh.fluid, disp)
             y, z, R, fbasis, _ = fluid.solve(fmesh, y)
             return {"y": y, "w_if": w_new, "solid_x": solid_x, "iterations": it, "z": z,
-                    "fluid_mesh": fmesh, "fluid_basis": fbasis, "fluid_disp": disp}
+                    "fluid_mesh": fmesh, "fluid_basis": fbasis, "fluid_disp": disp, "secant": (V, W)}
         w_tilde = w_new_all.ravel()
         r_vec = (w_new_all - w_all).ravel()
-        if r_prev is None:
-            w_next = w_all.ravel() + relaxation0 * r_vec
-        else:
+        if r_prev is not None:
             V.insert(0, r_vec - r_prev)
             W.insert(0, w_tilde - w_tilde_prev)
-            c, *_ = np.linalg.lstsq(np.array(V).T, -r_vec, rcond=1e-12)
+            del V[30:], W[30:]
+        if not V:
+            w_next = w_all.ravel() + relaxation0 * r_vec
+        else:
+            c, *_ = np.linalg.lstsq(np.array(V).T, -r_vec, rcond=1e-8)
             w_next = w_tilde + np.array(W).T @ c
         if it >= 8 and rel > 10 * min(res_hist):
             break
