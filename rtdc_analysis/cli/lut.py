@@ -31,7 +31,7 @@ def add_arguments(p):
     p.add_argument("--flow-rate", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     p.add_argument("--viscosity", type=float, default=6.0, metavar="MPA_S",
                    help="apparent buffer viscosity recorded in the table for rescaling (default 6.0 mPa s)")
-    p.add_argument("--mesh-level", type=int, default=2, help="mesh refinement (default 2)")
+    p.add_argument("--mesh-level", type=int, default=1, help="mesh refinement (default 1; 2 is ~4× slower, 0.02 %% in D)")
     p.add_argument("--identifier", default="RA-HE-2D-FEM", help="table identifier (default RA-HE-2D-FEM)")
     p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("-o", "--output", required=True, metavar="lut_ID.txt", help="look-up table file to write")

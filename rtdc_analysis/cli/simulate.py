@@ -38,7 +38,8 @@ def add_arguments(p):
                    help="cell bulk modulus in Pa (default: exactly incompressible; the paper used 2.15e9)")
     p.add_argument("--navier-stokes", action="store_true",
                    help="include fluid inertia (slower; changes the deformation by about 0.1 %%)")
-    p.add_argument("--mesh-level", type=int, default=2, help="mesh refinement, 0 (coarse) to 4 (fine); default 2")
+    p.add_argument("--mesh-level", type=int, default=1,
+                   help="mesh refinement, 0 (coarse) to 3 (fine); default 1 (deformation within 0.2 %%)")
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 

@@ -148,7 +148,7 @@ def lut_from_points(points: pd.DataFrame, *, identifier: str = DEFAULT_IDENTIFIE
         "bulk_modulus": kw.get("bulk_modulus_pa"),
         "bulk_modulus_unit": "Pa (null: exactly incompressible)",
         "inertia": bool(kw.get("inertia", False)),
-        "mesh_level": int(kw.get("mesh_level", 2)),
+        "mesh_level": int(kw.get("mesh_level", 1)),
         "grid_radii_um": sorted(set(float(r) for r in points["radius_um"])),
         "grid_emoduli_pa": sorted(set(float(e) for e in points["emodulus_pa"])),
         "points_converged": int(len(ok)),

@@ -123,7 +123,7 @@ def simulate_stationary(
     fluid_density_kg_m3: float = 1000.0,
     bulk_modulus_pa: Optional[float] = None,
     inertia: bool = False,
-    mesh_level: int = 2,
+    mesh_level: int = 1,
     upstream_um: Optional[float] = None,
     downstream_um: Optional[float] = None,
     coupling_tol: float = 1e-4,
@@ -151,7 +151,8 @@ def simulate_stationary(
         benchmarks/README.md), and Stokes is cheaper.
     mesh_level
         Mesh refinement (12·2^level elements on the half circumference of
-        the cell; 2 meets 1 % in D, see the benchmark).
+        the cell). Level 1 (default) meets 1 % in D: 0.15 % from the level-3
+        value at r = 5 µm, E = 1.5 kPa; level 2: 0.02 % (benchmarks/README.md).
     upstream_um, downstream_um
         Channel length before/after the cell [µm] (default 4 pipe radii).
     coupling_tol
