@@ -10,8 +10,10 @@ measure every event and write an .rtdc output file:
   defaults), ``num_procs`` processes;
 * ours: :func:`rtdc_analysis.segment.segment_stack` with ``params="dcnum"``
   and all contour measures (dclab set + seed set incl. Fourier D_even/D_odd),
-  written with contours by :meth:`SegmentResult.to_rtdc`, in one process and
-  on a local dask cluster of ``--workers`` processes.
+  the events written by :meth:`SegmentResult.to_rtdc` — in one process, on an
+  already running dask cluster of ``--workers`` processes (``--scheduler``
+  use), with that cluster's start-up included, and with the contours written
+  as well (dclab's one-dataset-per-event layout; dcnum writes masks instead).
 
 The machine is shared, so every pipeline runs ``--repeat`` times, alternating,
 and the best wall time counts; CPU seconds (this process + its children) are
@@ -30,7 +32,6 @@ import argparse
 import json
 import os
 import pathlib
-import resource
 import subprocess
 import sys
 import tempfile
@@ -85,14 +86,23 @@ def run_dcnum(path, out, num_procs):
                 "deform": h5["events/deform"][:]}
 
 
-def run_ours(path, out, workers):
+def run_ours(path, out, opts):
     from rtdc_analysis.segment import segment_stack
 
     out.unlink(missing_ok=True)
-    res = segment_stack(path, params="dcnum", workers=workers)
-    res.to_rtdc(out, with_masks=False)
+    res = segment_stack(path, params="dcnum", workers=opts.get("workers", 1),
+                        scheduler=opts.get("scheduler"))
+    res.to_rtdc(out, with_masks=False, with_contours=opts.get("contours", False))
     return {"events": len(res.events), "deform": res.events["deform"].to_numpy(),
             "report": res.report}
+
+
+def _warm_up():
+    """Import and compile once in a worker (numba cache, OpenCV)."""
+    from rtdc_analysis.segment import segment_stack
+
+    segment_stack(np.zeros((4, 20, 20), np.uint8), background="rollmed", pixel_size_um=0.34,
+                  background_kwargs={"kernel_size": 2})
 
 
 def timed(fn, *args):
@@ -103,9 +113,10 @@ def timed(fn, *args):
 
 def peak_memory_mb(path, n_frames):
     """Peak RSS [MB] of a fresh process that segments ``path`` (first n_frames)."""
-    code = ("import resource, sys; from rtdc_analysis.segment import segment_stack; "
+    # VmHWM of the new process: ru_maxrss would report the parent's peak at fork time
+    code = ("from rtdc_analysis.segment import segment_stack; "
             f"segment_stack({str(path)!r}, params='dcnum', stop={n_frames}); "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+            "print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, env={**os.environ, "OMP_NUM_THREADS": "1"})
     return int(out.stdout.strip().splitlines()[-1]) / 1024
@@ -123,22 +134,41 @@ def main(argv=None):
 
     rows = []
     memory = []
+    from dask.distributed import Client, LocalCluster
+
+    # a cluster that is already running, as with --scheduler ADDRESS; its workers are
+    # single-threaded processes like those segment_stack starts for workers > 1
+    t0 = time.perf_counter()
+    cluster = LocalCluster(n_workers=args.workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None,
+                           env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"})
+    address = cluster.scheduler_address
+    print(f"dask cluster of {args.workers} workers started in {time.perf_counter() - t0:.1f} s")
+    with Client(cluster) as client:  # load the numba cache in each worker once
+        client.run(_warm_up)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)
         for name, (roi, fps, dens, vel) in CASES.items():
             n = args.frames if roi[1] <= 250 else max(1000, args.frames // 4)
             src = make_recording(tmp / "raw.rtdc", n, roi, fps, dens, vel)
             best = {}
+            pipelines = [(f"dcnum ({args.workers} procs)", run_dcnum, args.workers),
+                         ("ours (1 process)", run_ours, {}),
+                         (f"ours ({args.workers} procs, running dask cluster)", run_ours,
+                          {"scheduler": address})]
+            if roi[1] <= 250:
+                pipelines += [("ours (1 process, + contours)", run_ours, {"contours": True}),
+                              (f"ours ({args.workers} procs, incl. cluster start)", run_ours,
+                               {"workers": args.workers})]
             for rep in range(args.repeat):
-                for label, fn, arg in (
-                        (f"dcnum ({args.workers} procs)", run_dcnum, args.workers),
-                        ("ours (1 process)", run_ours, 1),
-                        (f"ours ({args.workers} procs, dask)", run_ours, args.workers)):
+                for label, fn, arg in pipelines:
                     out = tmp / ("dcnum.rtdc" if fn is run_dcnum else "ours.rtdc")
                     wall, cpu, info = timed(fn, src, out, arg)
+                    if isinstance(arg, dict) and arg.get("scheduler"):
+                        cpu = float("nan")  # the cluster's worker processes are not ours
                     prev = best.get(label)
                     if prev is None or wall < prev[0]:
-                        best[label] = (wall, min(cpu, prev[1]) if prev else cpu, info)
+                        best[label] = (wall, np.fmin(cpu, prev[1]) if prev else cpu, info)
                     elif cpu < prev[1]:
                         best[label] = (prev[0], cpu, prev[2])
                     print(f"  {name} | {label}: {wall:.2f} s wall, {cpu:.2f} s CPU, "
@@ -159,12 +189,13 @@ def main(argv=None):
                 big.unlink()
             src.unlink()
 
+    cluster.close()
     print()
-    hdr = (f"{'case':20s} {'pipeline':24s} {'frames':>7s} {'wall s':>7s} {'frames/s':>9s} "
+    hdr = (f"{'case':20s} {'pipeline':40s} {'frames':>7s} {'wall s':>7s} {'frames/s':>9s} "
            f"{'CPU s':>7s} {'fr/CPU-s':>9s} {'× dcnum':>8s} {'× CPU':>6s} {'events':>7s} same")
     print(hdr)
     for r in rows:
-        print(f"{r['case']:20s} {r['pipeline']:24s} {r['frames']:7d} {r['wall_s']:7.2f} "
+        print(f"{r['case']:20s} {r['pipeline']:40s} {r['frames']:7d} {r['wall_s']:7.2f} "
               f"{r['frames_per_s']:9.0f} {r['cpu_s']:7.2f} {r['frames_per_cpu_s']:9.0f} "
               f"{r['speed_vs_dcnum']:8.1f} {r['cpu_vs_dcnum']:6.1f} {r['events']:7d} "
               f"{r['same_events_as_dcnum']}")
@@ -192,7 +223,7 @@ def _chart(rows, memory):
     for key, ax, title in (("frames_per_s", axes[0], "frames per second (wall clock)"),
                            ("frames_per_cpu_s", axes[1], "frames per CPU-second")):
         for j, p in enumerate(pipes):
-            vals = [next(r[key] for r in rows if r["case"] == c and r["pipeline"] == p)
+            vals = [next((r[key] for r in rows if r["case"] == c and r["pipeline"] == p), 0)
                     for c in cases]
             ax.bar(np.arange(len(cases)) + j * width, vals, width, label=p)
         ax.set_xticks(np.arange(len(cases)) + width * (len(pipes) - 1) / 2)
