@@ -296,8 +296,8 @@ class RTDCImageStack(ImageStack):
         self._h5 = None
         h5 = self._file()
         if "events" not in h5 or "image" not in h5["events"]:
-            raise ValueError(f"{self.path} has no 'events/image' dataset: it holds no camera frames "
-                             f"(features only?)")
+            raise ValueError(f"{self.path} has no 'events/image' dataset: it holds no camera "
+                             f"frames (features only?)")
         ds = h5["events/image"]
         if ds.ndim != 3:
             raise ValueError(f"{self.path}: events/image must be (n, H, W), got shape {ds.shape}")
@@ -418,8 +418,6 @@ class TiffStack(ImageStack):
     def __init__(self, path, *, frame_rate_hz: float | None = None,
                  pixel_size_um: float | None = None):
         super().__init__()
-        import tifffile
-
         self.path = pathlib.Path(path)
         if not self.path.exists():
             raise FileNotFoundError(f"no such TIFF file: {self.path}")
@@ -448,7 +446,6 @@ class TiffStack(ImageStack):
             fr = float(ij["fps"])
         self.frame_rate_hz = float(fr) if fr else None
         self.pixel_size_um = float(pixel_size_um) if pixel_size_um else None
-        del tifffile
 
     def __getstate__(self):
         state = self.__dict__.copy()
