@@ -11,9 +11,10 @@ Four parts, each ours vs a reference measured side by side in this run:
    (cells = 64) and, for n = 1, the classical series solution.
 2. assembly of the 3D Navier–Stokes Jacobian: vectorised (ours) against
    scikit-fem's per-pair forms (same weak form).
-3. linear solvers on one 3D Taylor–Hood Navier–Stokes Newton system:
-   SuperLU vs PARDISO vs AMG-preconditioned GMRES (each in its own process,
-   so that the peak memory is its own).
+3. linear solvers on one 3D Taylor–Hood Navier–Stokes Newton system of the
+   seed chip: SuperLU vs PARDISO vs AMG-preconditioned GMRES, each in a fresh
+   process that only loads the saved system and solves it (so the peak memory
+   is the solver's).
 4. chip flow: the depth-averaged and axisymmetric models and coarse 3D runs
    against the finest 3D run: ROI inflow profile, centreline velocity and
    pressure drops against time and memory (each run in its own process).
@@ -130,17 +131,18 @@ def bench_assembly(quick):
 
 # -- 3. linear solvers (workers) ------------------------------------------------------------------
 
-def _chip_newton_system(cells):
-    """The first power-law Newton system of the small 3D chip (condensed), as in solve_chip_flow."""
+def _chip_newton_system(cells, geometry_name):
+    """A power-law Newton system of the 3D chip (condensed), as solve_chip_flow builds it."""
     from rtdc_analysis.sim.chip import solve_chip_flow
     from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid, velocity_dofs
-    from rtdc_analysis.sim.solvers import SaddlePoint
+    from rtdc_analysis.sim.geometry import ChipGeometry
 
-    g = small_geometry()
-    f = solve_chip_flow(g, "3d", channel_cells=cells, far_factor=4)
+    g = small_geometry() if geometry_name == "small" else ChipGeometry()
+    f = solve_chip_flow(g, "3d", channel_cells=cells, far_factor=4 if geometry_name == "small" else 8)
     ns = NavierStokesForms(PowerLawFluid(), "cartesian")
     basis = f.basis
-    J, R = ns.assemble(basis, f.x * 0.9)  # a state near the solution
+    state = f.x * 0.9  # a state near the solution: a typical late Newton step
+    J, R = ns.assemble(basis, state)
     fixed = np.concatenate([velocity_dofs(basis, name) for name in ("wall", "sample_inlet", "sheath_inlet")]
                            + [velocity_dofs(basis, "outlet", [1, 2]), velocity_dofs(basis, "symmetry_y", 1),
                               velocity_dofs(basis, "symmetry_z", 2)])
@@ -150,21 +152,37 @@ def _chip_newton_system(cells):
     for k in range(3):
         comp[velocity_dofs(basis, None, k)] = k
     B = np.stack([comp[iu] == k for k in range(3)], axis=1).astype(float)
-    saddle = SaddlePoint(iu, ip, ns.assemble_schur(basis, f.x * 0.9), near_nullspace=B).restricted(I)
-    return J[I][:, I].tocsr(), -R[I], saddle
+    return J[I][:, I].tocsr(), -R[I], iu, ip, ns.assemble_schur(basis, state).tocsr(), B, I
 
 
-def worker_solver(method, cells):
-    from rtdc_analysis.sim.solvers import solve_linear
+def worker_system(cells, geometry_name, path):
+    import scipy.sparse as sp
 
-    A, b, saddle = _chip_newton_system(cells)
+    A, b, iu, ip, schur, B, I = _chip_newton_system(int(cells), geometry_name)
+    sp.save_npz(path + "_A.npz", A)
+    sp.save_npz(path + "_S.npz", schur)
+    np.savez(path + "_rest.npz", b=b, iu=iu, ip=ip, B=B, I=I)
+    print(json.dumps(dict(n=A.shape[0], nnz=A.nnz)))
+
+
+def worker_solver(method, path):
+    """Load the saved system and solve it: this process's peak memory is the solver's."""
+    import scipy.sparse as sp
+
+    from rtdc_analysis.sim.solvers import SaddlePoint, solve_linear
+
+    A = sp.load_npz(path + "_A.npz").tocsr()
+    rest = np.load(path + "_rest.npz")
+    b = rest["b"]
+    saddle = SaddlePoint(rest["iu"], rest["ip"], sp.load_npz(path + "_S.npz"), near_nullspace=rest["B"])
+    saddle = saddle.restricted(rest["I"])
     base = rss_mb()
     info = {}
     t = time.perf_counter()
     x = solve_linear(A, b, method, saddle_point=saddle if method == "amg-krylov" else None, rtol=1e-8, info=info)
     dt = time.perf_counter() - t
     res = float(np.linalg.norm(A @ x - b) / np.linalg.norm(b))
-    np.save(os.environ["BENCH_OUT"], x)
+    np.save(path + f"_x_{method}.npy", x)
     print(json.dumps(dict(method=method, n=A.shape[0], nnz=A.nnz, time_s=dt, residual=res,
                           peak_rss_mb=rss_mb(), rss_before_mb=base, iterations=info.get("iterations"))))
 
@@ -179,23 +197,27 @@ def run_worker(args, env_extra=None):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def bench_solvers(quick, tmp):
-    cells = 1 if quick else 2
+def bench_solvers(quick, tmp, cells=None):
+    geometry_name = "small" if quick else "seed"
+    cells = (1 if quick else 2) if cells is None else cells
+    path = str(tmp / "system")
+    sysinfo = run_worker(["system", cells, geometry_name, path])
     rows, sols = [], {}
     for method in ("superlu", "pardiso", "amg-krylov"):
-        path = tmp / f"x_{method}.npy"
-        r = run_worker(["solver", method, cells], {"BENCH_OUT": str(path)})
+        r = run_worker(["solver", method, path])
         rows.append(r)
-        sols[method] = np.load(path)
+        sols[method] = np.load(path + f"_x_{method}.npy")
     ref = sols["superlu"]
-    print(f"\n## 3. Linear solvers, one 3D Navier–Stokes Newton system ({rows[0]['n']} unknowns, {rows[0]['nnz']} entries)")
-    print("| solver | time [s] | time / SuperLU | peak RSS [MB] (process) | rel. residual | max |x − x_SuperLU| / max |x| | Krylov its |")
+    print(f"\n## 3. Linear solvers, one 3D Navier–Stokes Newton system of the {geometry_name} chip, "
+          f"{cells} P2 cells per channel half-width ({sysinfo['n']} unknowns, {sysinfo['nnz']} entries)")
+    print("| solver | time [s] | time / SuperLU | memory of the solve [MB] | rel. residual | "
+          "max |x − x_SuperLU| / max |x| | Krylov its |")
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         d = np.max(np.abs(sols[r["method"]] - ref)) / np.max(np.abs(ref))
         r["diff"] = float(d)
-        print(f"| {r['method']} | {r['time_s']:.2f} | {r['time_s'] / rows[0]['time_s']:.2f} | {r['peak_rss_mb']:.0f} | "
-              f"{r['residual']:.1e} | {d:.1e} | {r['iterations'] or ''} |")
+        print(f"| {r['method']} | {r['time_s']:.2f} | {r['time_s'] / rows[0]['time_s']:.2f} | "
+              f"{r['peak_rss_mb'] - r['rss_before_mb']:.0f} | {r['residual']:.1e} | {d:.1e} | {r['iterations'] or ''} |")
     return rows
 
 
@@ -332,12 +354,16 @@ def main(argv=None):
     p.add_argument("--skip", nargs="*", default=[], choices=["duct", "assembly", "solvers", "chip"])
     p.add_argument("--chip-3d", nargs="*", default=None, metavar="CELLS[:krylov]",
                    help="3D chip runs, last = reference (default: 1 2 3; quick: 1 2)")
+    p.add_argument("--solver-cells", type=int, default=None,
+                   help="P2 cells per channel half-width of the 3D system of part 3 (default 2; quick: 1)")
     p.add_argument("--worker", nargs="*", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         kind, *rest = args.worker
+        if kind == "system":
+            return worker_system(*rest)
         if kind == "solver":
-            return worker_solver(rest[0], int(rest[1]))
+            return worker_solver(*rest)
         if kind == "chip":
             return worker_chip(*rest)
         raise SystemExit(f"unknown worker {kind}")
@@ -352,7 +378,7 @@ def main(argv=None):
         bench_assembly(args.quick)
     with tempfile.TemporaryDirectory() as tmp:
         if "solvers" not in args.skip:
-            bench_solvers(args.quick, pathlib.Path(tmp))
+            bench_solvers(args.quick, pathlib.Path(tmp), args.solver_cells)
     if "chip" not in args.skip:
         spec = args.chip_3d if args.chip_3d is not None else (["1", "2"] if args.quick else ["1", "2", "3"])
         runs_3d = [(int(s.split(":")[0]), "krylov" if s.endswith(":krylov") else "direct") for s in spec]

@@ -291,10 +291,18 @@ def set_velocity(basis, x, where, velocity_m_s) -> np.ndarray:
 
 
 def _split_bases(basis):
-    """``basis.split_bases()``, built once per basis (it constructs new bases)."""
+    """(velocity basis for DOF bookkeeping only, pressure basis), built once per basis.
+
+    ``basis.split_bases()`` would evaluate the vector P2 basis at every quadrature
+    point again (1.6 GB for a 36 k-tetrahedron mesh); only its DOF numbering is
+    needed, so it is built on a one-point rule. The pressure basis is small.
+    """
     cached = getattr(basis, "_rtdc_split_bases", None)
     if cached is None:
-        cached = basis.split_bases()
+        velocity_element, pressure_element = basis.elem.elems
+        ub = type(basis)(basis.mesh, velocity_element, basis.mapping, intorder=1)
+        pb = type(basis)(basis.mesh, pressure_element, basis.mapping, quadrature=basis.quadrature)
+        cached = (ub, pb)
         try:
             basis._rtdc_split_bases = cached
         except AttributeError:  # pragma: no cover - slotted basis classes
@@ -453,10 +461,12 @@ class NavierStokesForms:
         def field(arr, what):
             arr = np.asarray(arr, dtype=float)
             if arr.ndim == 1:
-                ubasis = _split_bases(basis)[0]
-                if arr.shape[0] != ubasis.N:
-                    raise ValueError(f"{what}: DOF vector of length {arr.shape[0]}, velocity basis has {ubasis.N}")
-                return np.asarray(ubasis.interpolate(arr))
+                iu = basis.split_indices()[0]
+                if arr.shape[0] != iu.size:
+                    raise ValueError(f"{what}: DOF vector of length {arr.shape[0]}, velocity basis has {iu.size}")
+                full = np.zeros(basis.N)
+                full[iu] = arr
+                return np.asarray(_interpolate(basis, full)[0])
             return np.broadcast_to(arr, u.shape) if arr.shape != u.shape else arr
 
         flags = np.zeros(3)  # [convective depends on u, frozen convective given, transient]
@@ -772,6 +782,15 @@ _PATTERN_CACHE: "dict" = {}
 _PATTERN_CACHE_SIZE = 4
 
 
+def _sorted_unique(a):
+    """np.unique by sorting (numpy ≥ 2.3 picks a hash table for int64 here, 7× slower)."""
+    a = np.sort(a)
+    keep = np.empty(a.size, dtype=bool)
+    keep[:1] = True
+    np.not_equal(a[1:], a[:-1], out=keep[1:])
+    return a[keep]
+
+
 def _jacobian_pattern(A):
     """CSR pattern of the Jacobian and, per chunk, where each local entry goes.
 
@@ -788,15 +807,23 @@ def _jacobian_pattern(A):
         A["pattern"] = _PATTERN_CACHE[key]
         return A["pattern"]
     E, step, N = A["dx"].shape[0], A["step"], A["N"]
-    keys = []
-    for e0 in range(0, E, step):
-        r, c = _chunk_rows_cols(A, slice(e0, min(E, e0 + step)))
-        keys.append(r.astype(np.int64) * N + c)
-    sizes = [len(k) for k in keys]
-    unique, inverse = np.unique(np.concatenate(keys), return_inverse=True)
-    del keys
+    chunks = [slice(e0, min(E, e0 + step)) for e0 in range(0, E, step)]
+
+    def chunk_keys(sl):
+        r, c = _chunk_rows_cols(A, sl)
+        return r.astype(np.int64) * N + c
+
+    # two passes over the chunks instead of one global sort of all local entries
+    # (34² per tetrahedron): memory stays at one chunk plus the pattern
+    per_chunk = []
+    for sl in chunks:
+        u_c, inv_c = np.unique(chunk_keys(sl), return_inverse=True)
+        per_chunk.append((u_c, inv_c.astype(np.int32 if len(u_c) < 2**31 - 1 else np.int64)))
+    unique = _sorted_unique(np.concatenate([u_c for u_c, _ in per_chunk]))
     itype = np.int32 if len(unique) < 2**31 - 1 else np.int64
-    inverse = inverse.astype(itype)
+    # sorted chunk keys: searchsorted walks the global pattern in order (cache friendly)
+    inverse = [np.searchsorted(unique, u_c).astype(itype)[inv_c] for u_c, inv_c in per_chunk]
+    del per_chunk
     rows = unique // N
     indptr = np.zeros(N + 1, dtype=np.int64)
     np.cumsum(np.bincount(rows, minlength=N), out=indptr[1:])
@@ -804,7 +831,7 @@ def _jacobian_pattern(A):
         indices=(unique % N).astype(itype),
         indptr=indptr.astype(itype),
         nnz=len(unique),
-        inverse=np.split(inverse, np.cumsum(sizes)[:-1]),
+        inverse=inverse,
     )
     A["pattern"] = pattern
     if len(_PATTERN_CACHE) >= _PATTERN_CACHE_SIZE:
