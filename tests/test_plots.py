@@ -160,7 +160,8 @@ def _fake_simulation_store(tmp_path):
     files = []
     for r in (5.0, 6.0):
         for e, eps1 in ((1000.0, 1.8), (1500.0, 1.5), (3000.0, 1.2)):
-            eta = 0.3
+            # the regression needs several true viscosities, not collinear with r, E
+            eta = {5.0: 0.2, 6.0: 0.45}[r] * (1 + e / 3000)
             p = closedloop.kelvin_voigt_passage(r, eta / e, eps1=eps1, n_states=120)
             m = p.measures()
             m["volume_um3"] = 4 / 3 * math.pi * r**3
