@@ -623,7 +623,6 @@ def plot_chip_flow(flow: ChipFlow, path=None, *, roi_x_um: Optional[tuple] = Non
     ax = axes[1]
     x0, x1 = (g.roi_x_um if roi_x_um is None else roi_x_um)
     ylim = 0.5 * float(g.width_at_um(x0))
-    upper = Tm.y.reshape(2, -1)[0]  # first copy is y ≥ 0
     tpc = ax.tripcolor(Tm, np.where(np.arange(Tm.x.size) < T.x.size, sp_m, np.nan), shading="gouraud", cmap="viridis")
     p_m = np.concatenate([P, P]) / 1e3
     Tlow = mtri.Triangulation(Tm.x, Tm.y, Tm.triangles[T.triangles.shape[0]:])
@@ -638,7 +637,6 @@ def plot_chip_flow(flow: ChipFlow, path=None, *, roi_x_um: Optional[tuple] = Non
     ax.set_title("ROI: speed and streamlines (top), pressure and isobars (bottom)")
     ax.set_xlabel("x [µm]")
     ax.set_ylabel("y [µm]")
-    del upper
     fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=150)
