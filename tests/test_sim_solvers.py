@@ -202,7 +202,8 @@ def test_newton_not_converged_raises_with_history_and_no_field():
 
 def test_newton_nan_residual_raises():
     def residual(x):
-        return np.log(x) - 1.0  # NaN for x < 0
+        with np.errstate(invalid="ignore"):
+            return np.log(x) - 1.0  # NaN for x < 0
 
     def jacobian(x):
         return sp.diags(1.0 / x, format="csr")
