@@ -60,7 +60,9 @@ depth-averaged in-plane velocity ū, w = h, and two terms are added to the
 residual: the wall friction of developed power-law slit flow,
 h·K|ū|^(n−1)ū·v with K = m((2n+1)/n)ⁿ(2/h)^(n+1) (12μ/h² for n = 1), and the
 depth shear rate in the viscosity, γ̇² = 2 S̄:S̄ + (c|ū|)², c = 2(2n+1)/((n+1)h)
-(the gap-averaged |∂u/∂z| of the slit profile). Exact for wide, slowly
+(the gap-averaged |∂u/∂z| of the slit profile); the convective term is
+ρ(ū·∇)ū without the profile factor ∫u²dz/(hū²) (≈ 1.2; Re ≈ 0.3, so a
+sub-percent effect). Exact for wide, slowly
 varying regions (reservoirs); approximate where the width is comparable to h
 (the narrow channel) — see benchmarks/README.md for what it gets wrong.
 
