@@ -5,13 +5,17 @@ say so in their argument names. Importing this package is light; scikit-fem and
 gmsh are imported by the sub-modules that need them.
 
 Sub-modules (one concept each):
-    flow       developed duct/pipe flow, equivalent radius, chip flow, ROI inflow
+    flow       developed duct/pipe flow, equivalent radius
+    geometry   gmsh geometries of the chip (2D half, 3D quarter, axisymmetric funnel)
+    chip       full-chip flow (3D / depth-averaged / axisymmetric), ROI inflow export
+    cellmesh   gmsh meshes of a cell in the equivalent-radius pipe
     fluid      power-law Navier–Stokes forms (3.1–3.4)
     solid      neo-Hookean Kelvin–Voigt forms (3.5–3.9)
     fsi        fluid–cell coupling, ALE mesh motion
     scenes     stationary / inflow / outflow drivers behind :func:`simulate`
     solvers    linear-solver layer (SuperLU, pypardiso, pyamg) and Newton loop
     result     SimulationResult: measures, contours, surface stresses, HDF5
+    lutgen     our own Young's-modulus look-up table from stationary runs
 """
 from __future__ import annotations
 
