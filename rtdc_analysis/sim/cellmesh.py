@@ -113,8 +113,8 @@ def build_cell_channel_mesh(
         ``sizes_um`` gives explicit sizes.
     upstream_um, downstream_um
         Channel length before and after the cell centre [µm]; default 4·R
-        each. The cell's disturbance of the pipe flow decays like
-        exp(−x/(0.2 R)), so 4·R leaves < 1e-6 of it at the ends.
+        each. Measured at r = 5 µm, E = 1.5 kPa: ±4R gives D within 0.03 %
+        and U within 1e-7 of ±8R; ±2R changes D by 0.2 % (benchmarks/README.md).
     sizes_um
         Optional element sizes [µm] overriding the level (keys ``interface``,
         ``cell``, ``wall``, ``far``).
