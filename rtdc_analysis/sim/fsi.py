@@ -564,7 +564,7 @@ def solve_stationary_fsi(
     coupling_tol: float = 1e-4,
     max_coupling_iter: int = 40,
     min_wall_gap_fraction: float = 0.02,
-    min_continuation_step: float = 1.0 / 64,
+    min_continuation_step: float = 1.0 / 32,
     progress: Optional[Callable[[str], None]] = None,
 ) -> FSIState:
     """Partitioned stationary fluid–cell solve with Aitken relaxation and stiffness continuation.
@@ -572,8 +572,9 @@ def solve_stationary_fsi(
     ``mesh`` is the :class:`~rtdc_analysis.sim.cellmesh.CellChannelMesh`.
     Continuation: λ ∈ (0, 1], cell modulus E/λ; first try λ = 1; a failed
     step (inverted element, diverging Newton, coupling not converging) is
-    retried from the last converged state with half the step; the solve stops
-    with :class:`FSIError` when the step falls below ``min_continuation_step``.
+    retried from the last converged state with half the step, a converged one
+    grows the step by 1.5; the solve stops with :class:`FSIError` when the
+    step falls below ``min_continuation_step``.
     Coupling convergence: max |Δw_Γ| ≤ ``coupling_tol`` · max |w_Γ| (or
     ≤ 1e-12 m for a nearly rigid cell).
     """
@@ -631,7 +632,7 @@ def solve_stationary_fsi(
         steps_done.append(lam)
         last_result = result
         log(f"λ={lam:.3f} converged in {result['iterations']} coupling iterations, U={y[-1]:.5f} m/s")
-        step = min(1.0, 2.0 * step)
+        step = min(1.0, 1.5 * step)
 
     cell.with_material(base_material)
     r = last_result
