@@ -234,6 +234,13 @@ def test_generated_lut_is_read_by_dclab(tmp_path):
     e = get_emodulus(area_um=three["area_um"].mean(), deform=three["deform"].mean(), medium=6.0,
                      channel_width=20.0, flow_rate=0.04, px_um=0, temperature=None, lut_data=path)
     assert float(e) == pytest.approx(three["emodulus_pa"].mean() / 1e3, rel=1e-3)
+    # and our own look-up reads the same file to the same number
+    from rtdc_analysis.emodulus import get_emodulus as our_get_emodulus
+
+    ours = our_get_emodulus(area_um=np.array([three["area_um"].mean()]), deform=np.array([three["deform"].mean()]),
+                            lut=path, viscosity_mpa_s=6.0, channel_width_um=20.0, flow_rate_ul_s=0.04,
+                            pixel_size_um=0.0)
+    assert float(ours[0]) == pytest.approx(float(e) * 1e3, rel=1e-6)
 
 
 # -- production size (slow) -------------------------------------------------------------
