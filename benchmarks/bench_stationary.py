@@ -87,25 +87,33 @@ def convergence(radius_um=5.0, emodulus_pa=1500.0, levels=(0, 1, 2, 3)):
                           "observed_order": float(order), "richardson_deform": float(d_extra),
                           "navier_stokes_change": ns_change})
 
+    _plot_convergence(_load()["convergence"])
+
+
+def _plot_convergence(data):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4.2))
+    rows = data["rows"]
+    fig, ax = plt.subplots(figsize=(6.2, 4.4))
     for ins, style in ((False, "o-"), (True, "s--")):
         sel = [r for r in rows if r["inertia"] == ins]
-        ax.loglog([r["wall_time_s"] for r in sel], [max(r["error_vs_richardson"], 1e-6) for r in sel], style,
-                  label="Navier–Stokes" if ins else "Stokes")
-        for r in sel:
-            ax.annotate(f"L{r['level']}", (r["wall_time_s"], max(r["error_vs_richardson"], 1e-6)),
-                        textcoords="offset points", xytext=(4, 4), fontsize=8)
+        err = [max(r["error_vs_richardson"], 1e-6) for r in sel]
+        ax.loglog([r["wall_time_s"] for r in sel], err, style,
+                  label="Navier–Stokes (floor: inertia changes D by +0.08 %)" if ins else "Stokes")
+        for r, e in zip(sel, err):
+            ax.annotate(f"L{r['level']}", (r["wall_time_s"], e), textcoords="offset points", xytext=(4, 4),
+                        fontsize=8)
     ax.axhline(0.01, color="grey", lw=0.8, ls=":")
     ax.axvline(30, color="grey", lw=0.8, ls=":")
-    ax.set_xlabel("wall time per stationary point [s] (2-core machine, 1 thread)")
-    ax.set_ylabel("relative error of D (vs Richardson extrapolation)")
-    ax.set_title(f"stationary cell r = {radius_um:g} µm, E = {emodulus_pa / 1e3:g} kPa")
-    ax.legend()
+    ax.text(31, 0.011, "goal: 1 % in ≤ 30 s", fontsize=7, color="grey")
+    ax.set_xlabel("wall time per stationary point [s] (shared 2-core machine, 1 thread)")
+    ax.set_ylabel("|D − D_Richardson(Stokes)| / D")
+    ax.set_title(f"stationary cell r = {data['radius_um']:g} µm, E = {data['emodulus_pa'] / 1e3:g} kPa, "
+                 "mesh levels L0–L3")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(HERE / "bench_stationary_error_vs_time.png", dpi=120)
     print("chart:", HERE / "bench_stationary_error_vs_time.png")
@@ -226,10 +234,18 @@ def stability(processes=2, level=1, radii=(4.0, 5.0, 6.0, 7.0, 8.0), moduli=(500
 
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--part", choices=["convergence", "lut", "stability", "all"], default="all")
+    p.add_argument("--part", choices=["convergence", "lut", "stability", "all", "replot"], default="all",
+                   help="replot: redraw the charts from bench_stationary.json")
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("--level", type=int, default=None, help="mesh level for lut/stability")
     a = p.parse_args()
+    if a.part == "replot":
+        import pandas as pd
+
+        data = _load()
+        _plot_convergence(data["convergence"])
+        _plot_isoelastics(pd.DataFrame(data["lut"]["points"]))
+        return
     if a.part in ("convergence", "all"):
         convergence()
     if a.part in ("lut", "all"):
