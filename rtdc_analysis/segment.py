@@ -78,10 +78,13 @@ class SegmentParams:
         A frame in which more than this fraction of pixels passes the
         threshold is not a cell image (corrupt data, illumination jump): it
         is skipped and counted.
-    dark_fraction, saturated_fraction
+    dark_fraction, saturated_fraction, corrupt_level
         Flash failures: a frame whose mean is below ``dark_fraction`` × the
         background mean is dark; one with more than ``saturated_fraction`` of
-        its pixels at 255 is saturated. Both are skipped and counted.
+        its pixels at 255 is saturated. A frame whose median pixel differs
+        from the background by more than ``corrupt_level`` grey levels is
+        corrupt (garbage decoded from a damaged file). All are skipped and
+        counted.
     skip_duplicates
         Skip a frame that repeats the previous one (same camera frame number
         and identical pixels: .rtdc files store one image per event, so two
@@ -99,6 +102,7 @@ class SegmentParams:
     max_foreground_fraction: float = 0.5
     dark_fraction: float = 0.3
     saturated_fraction: float = 0.2
+    corrupt_level: float = 25.0
     skip_duplicates: bool = True
 
     def __post_init__(self):
@@ -155,7 +159,8 @@ def ellipse_kernel(radius_px: int) -> np.ndarray:
 # ----------------------------------------------------------------------------
 COUNTERS = (
     "frames", "frames_unreadable", "frames_dark", "frames_saturated",
-    "frames_too_much_foreground", "frames_duplicate", "frames_segmented", "frames_empty",
+    "frames_corrupt", "frames_too_much_foreground", "frames_duplicate", "frames_segmented",
+    "frames_empty",
     "frames_with_border_cut", "objects_too_small", "debris_dropped", "contour_errors",
     "suspect_merged", "events",
 )
@@ -231,13 +236,23 @@ def _threshold(frames: np.ndarray, bgc, threshold: float, out: np.ndarray) -> No
 
 
 def _frame_checks(frames, bgc, params: SegmentParams):
-    """Dark and saturated frames (flash failures), from a 4× subsampled view."""
+    """Dark, saturated and corrupt frames, from a 4× subsampled view.
+
+    Dark and saturated: flash failures. Corrupt: the median pixel departs from
+    the background by more than ``corrupt_level`` grey levels — cells cover
+    far less than half of a real frame, so its median deviation is the noise
+    (~2 grey levels); garbage from a damaged file is not.
+    """
     sub = frames[:, ::4, ::4]
+    bg_sub = bgc.images[:, ::4, ::4]
     mean = sub.mean(axis=(1, 2), dtype=np.float64)
-    bg_mean = bgc.images[:, ::4, ::4].mean(axis=(1, 2), dtype=np.float64)[bgc.which]
+    bg_mean = bg_sub.mean(axis=(1, 2), dtype=np.float64)[bgc.which]
     dark = mean < params.dark_fraction * bg_mean
-    saturated = (sub == 255).mean(axis=(1, 2)) > params.saturated_fraction
-    return dark, saturated & ~dark
+    saturated = ((sub == 255).mean(axis=(1, 2)) > params.saturated_fraction) & ~dark
+    dev = np.abs(sub.astype(np.int16) - bg_sub[bgc.which] - np.round(bgc.bg_off)[:, None, None])
+    corrupt = (np.median(dev.reshape(len(sub), -1), axis=1) > params.corrupt_level) \
+        & ~dark & ~saturated
+    return dark, saturated, corrupt
 
 
 def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um: float, *,
@@ -287,14 +302,17 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
         dup = duplicate & ~skip
         skip |= dup
         counts["frames_duplicate"] = int(dup.sum())
-    dark, saturated = _frame_checks(frames, bgc, params)
+    dark, saturated, corrupt = _frame_checks(frames, bgc, params)
     dark &= ~skip
     saturated &= ~skip
-    skip |= dark | saturated
+    corrupt &= ~skip
+    skip |= dark | saturated | corrupt
     counts["frames_dark"] = int(dark.sum())
     counts["frames_saturated"] = int(saturated.sum())
+    counts["frames_corrupt"] = int(corrupt.sum())
     flags["dark"] = start + np.flatnonzero(dark)
     flags["saturated"] = start + np.flatnonzero(saturated)
+    flags["corrupt"] = start + np.flatnonzero(corrupt)
 
     tall = _TallImage(n, h, w, sep=sep)
     mask = tall.frames
@@ -568,7 +586,8 @@ class SegmentResult:
             f"({r['frames_segmented']} frames segmented, {r['frames_empty']} without a cell)",
         ]
         skipped = {k: r[k] for k in ("frames_unreadable", "frames_dark", "frames_saturated",
-                                      "frames_too_much_foreground", "frames_duplicate") if r[k]}
+                                      "frames_corrupt", "frames_too_much_foreground",
+                                      "frames_duplicate") if r[k]}
         if skipped:
             lines.append("skipped frames: " + ", ".join(f"{k[7:].replace('_', ' ')} {v}"
                                                         for k, v in skipped.items()))

@@ -158,8 +158,8 @@ def test_synthetic_area_and_deformation_within_pixelation_bias(radius_um, elonga
 
 
 def _awkward_stack():
-    """Frames 0 … 11: empty, cell, repeat of 1, touching pair, border-cut cell, debris,
-    saturated, dark, unreadable, garbage, three cells, empty."""
+    """Frames 0 … 12: empty, cell, repeat of 1, touching pair, border-cut cell, debris,
+    saturated, dark, unreadable, garbage, three cells, empty, shadow over 60 % of it."""
     R = 5.0
     y = 13.5
     scenes = [
@@ -171,7 +171,7 @@ def _awkward_stack():
         [cell_contour(0.95, centre_um=(40, y))],  # ~1–1.7 µm² after pixelation
         [], [], [], [],
         [cell_contour(4.0, centre_um=(x, y + dy)) for x, dy in ((15, 0), (42, 2), (70, -2))],
-        [],
+        [], [],
     ]
     frames, bg = render_frames(scenes, optics=Optics(texture_amplitude=0), channel=Channel(),
                                seed=11)
@@ -180,6 +180,7 @@ def _awkward_stack():
     frames[6, :5] = 200
     frames[7] = (frames[7] * 0.1).astype(np.uint8)
     frames[9] = np.random.default_rng(0).integers(0, 256, frames[9].shape)
+    frames[12, 32:] -= 20  # a shadow below the top rows that set the brightness offset
     bad = np.zeros(len(frames), bool)
     bad[8] = True
     number = np.arange(len(frames))
@@ -191,11 +192,12 @@ def _awkward_stack():
 def test_awkward_frames_are_counted_not_fatal():
     res = segment_stack(_awkward_stack(), background="stored")
     r = res.report
-    assert r["frames"] == 12
+    assert r["frames"] == 13
     assert r["frames_unreadable"] == 1
     assert r["frames_duplicate"] == 1
     assert r["frames_saturated"] == 1
     assert r["frames_dark"] == 1
+    assert r["frames_corrupt"] == 1
     assert r["frames_too_much_foreground"] == 1
     assert r["frames_segmented"] == 7
     assert r["debris_dropped"] == 1
@@ -206,6 +208,8 @@ def test_awkward_frames_are_counted_not_fatal():
     assert r["frames_empty"] == 4  # frames 0, 4 (cut cell), 5 (debris), 11
     assert sorted(res.frame_flags["dark"]) == [7]
     assert sorted(res.frame_flags["saturated"]) == [6]
+    assert sorted(res.frame_flags["corrupt"]) == [9]
+    assert sorted(res.frame_flags["too_much_foreground"]) == [12]
     assert "unreadable" in res.summary() or "skipped" in res.summary()
     # with chunks of one frame the counts are the same (duplicates across chunks too)
     res1 = segment_stack(_awkward_stack(), background="stored", chunk_size=1)
@@ -304,3 +308,39 @@ def test_long_chunks_beyond_the_flood_fill_row_limit():
     assert res.events["frame_index"].tolist() == [899]
     np.testing.assert_allclose(res.events["area_um"], small.events["area_um"])
     assert res.report["frames_empty"] == small.report["frames_empty"] == 899
+
+
+def test_corrupt_chunk_in_an_rtdc_recording_is_skipped_and_counted(tmp_path):
+    """A damaged HDF5 chunk mid-recording: its frames are reported, the rest is segmented.
+
+    gzip detects the damage (h5py raises: "unreadable"). hdf5plugin's Zstd filter
+    is not tested here: on garbage input it may return garbage frames (which the
+    frame checks catch as dark/corrupt) or crash the interpreter outright."""
+    compression = "gzip"
+    from rtdc_analysis.io import write_rtdc
+
+    s = flow_scene(150, frame_rate_hz=5000, roi_shape_px=(80, 250), cells_per_frame=1.5,
+                   velocity_m_s=0.1, seed=8)
+    feats = {"frame": np.arange(150), "time": np.arange(150) / 5000}
+    good = write_rtdc(tmp_path / "good.rtdc", feats, s.rtdc_meta(), images=s.frames)
+    bad = write_rtdc(tmp_path / "bad.rtdc", feats, s.rtdc_meta(), images=s.frames,
+                     compression=compression)
+    with h5py.File(bad) as h5:
+        ds = h5["events/image"]
+        assert ds.chunks[0] < 150  # several chunks: damage the second one
+        info = ds.id.get_chunk_info(1)
+        first, n_bad = ds.chunks[0], min(ds.chunks[0], 150 - ds.chunks[0])
+    with open(bad, "r+b") as fh:  # garbage in place of the compressed frames
+        fh.seek(info.byte_offset)
+        fh.write(bytes(np.random.default_rng(0).integers(0, 256, info.size, dtype=np.uint8)))
+    ref = segment_stack(good, background="sparsemed")
+    res = segment_stack(bad, background="sparsemed")
+    r = res.report
+    kinds = ("unreadable", "dark", "saturated", "corrupt", "too_much_foreground")
+    assert sum(r[f"frames_{k}"] for k in kinds) == n_bad
+    flagged = sorted(i for k in kinds for i in res.frame_flags.get(k, []))
+    assert flagged == list(range(first, first + n_bad))
+    assert r["frames_unreadable"] == n_bad
+    assert len(res.frame_flags["unreadable_reasons"]) == n_bad
+    keep = ~ref.events["frame_index"].between(first, first + n_bad - 1)
+    assert keep.sum() == len(res.events) > 30
