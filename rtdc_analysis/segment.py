@@ -243,15 +243,19 @@ def _frame_checks(frames, bgc, params: SegmentParams):
     far less than half of a real frame, so its median deviation is the noise
     (~2 grey levels); garbage from a damaged file is not.
     """
-    sub = frames[:, ::4, ::4]
-    bg_sub = bgc.images[:, ::4, ::4]
-    mean = sub.mean(axis=(1, 2), dtype=np.float64)
-    bg_mean = bg_sub.mean(axis=(1, 2), dtype=np.float64)[bgc.which]
+    n = len(frames)
+    sub = np.ascontiguousarray(frames[:, ::4, ::4]).reshape(n, -1)
+    bg_sub = np.ascontiguousarray(bgc.images[:, ::4, ::4]).reshape(len(bgc.images), -1)
+    mean = sub.mean(axis=1, dtype=np.float64)
+    bg_mean = bg_sub.mean(axis=1, dtype=np.float64)[bgc.which]
     dark = mean < params.dark_fraction * bg_mean
-    saturated = ((sub == 255).mean(axis=(1, 2)) > params.saturated_fraction) & ~dark
-    dev = np.abs(sub.astype(np.int16) - bg_sub[bgc.which] - np.round(bgc.bg_off)[:, None, None])
-    corrupt = (np.median(dev.reshape(len(sub), -1), axis=1) > params.corrupt_level) \
-        & ~dark & ~saturated
+    saturated = (np.count_nonzero(sub == 255, axis=1) > params.saturated_fraction
+                 * sub.shape[1]) & ~dark
+    # the median of |frame − background| over every other sub-sampled pixel
+    dev = np.abs(sub[:, ::2].astype(np.int16) - bg_sub[bgc.which][:, ::2]
+                 - np.round(bgc.bg_off).astype(np.int16)[:, None])
+    kth = dev.shape[1] // 2
+    corrupt = (np.partition(dev, kth, axis=1)[:, kth] > params.corrupt_level) & ~dark & ~saturated
     return dark, saturated, corrupt
 
 
