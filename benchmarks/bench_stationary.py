@@ -188,7 +188,7 @@ def _plot_isoelastics(pts):
     print("chart:", HERE / "bench_stationary_isoelastics.png")
 
 
-def stability(processes=2, level=1, radii=(4.0, 5.0, 6.0, 7.0, 8.0), moduli=(500.0, 750.0, 1000.0, 1500.0, 3000.0)):
+def stability(processes=2, level=1, radii=(4.0, 5.0, 6.0, 7.0, 8.0), moduli=(600.0, 1000.0, 1500.0, 3000.0)):
     from rtdc_analysis.sim.lutgen import generate_lut
 
     t0 = time.perf_counter()

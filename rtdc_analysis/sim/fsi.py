@@ -699,7 +699,11 @@ def _coupled_fixed_point(mesh, fluid, cell, motion, y, w_if, solid_x, *, tol, ma
             raise FSIError(f"fluid Newton did not converge at λ = {lam:.4f}: {exc}", "fluid Newton diverged",
                            history, exc.residual_history) from exc
         forces = fluid.interface_forces(R)
-        stress = fluid.interface_stress(z, fmesh)
+        try:
+            stress = fluid.interface_stress(z, fmesh)
+        except Exception as exc:  # scikit-fem's isoparametric inverse map fails on distorted elements
+            raise FSIError(f"λ = {lam:.4f}: the moved fluid mesh is too distorted at the cell surface ({exc})",
+                           "inverted fluid element", history, res_hist) from exc
         x_start = solid_x.copy()
         x_start[nd] = w_all
         try:

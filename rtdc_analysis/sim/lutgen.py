@@ -18,7 +18,7 @@ import datetime
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from typing import Iterable, Optional
 
 import numpy as np
@@ -50,7 +50,7 @@ def simulate_point(radius_um: float, emodulus_pa: float, sim_kwargs: Optional[di
         row.update({"status": "failed", "reason": exc.reason, "message": str(exc)[:500]})
         steps = [h.get("lambda") for h in exc.history if "failed" not in h]
         row["last_converged_lambda"] = float(max(steps)) if steps else 0.0
-    except (ValueError, ArithmeticError) as exc:
+    except Exception as exc:  # one bad point must not lose a whole sweep: record why it stopped
         row.update({"status": "failed", "reason": type(exc).__name__, "message": str(exc)[:500]})
     else:
         m = res.measures.iloc[0]
@@ -102,8 +102,12 @@ def generate_lut(
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=int(processes), mp_context=ctx) as pool:
             futures = [pool.submit(simulate_point, r, e, sim_kwargs) for r, e in grid]
-            for fut in as_completed(futures):
-                rows.append(fut.result())
+            for (r, e), fut in zip(grid, futures):
+                try:
+                    rows.append(fut.result())
+                except Exception as exc:  # a crashed worker process
+                    rows.append({"radius_um": r, "emodulus_pa": e, "status": "failed",
+                                 "reason": type(exc).__name__, "message": str(exc)[:500], "wall_time_s": np.nan})
                 if bar is not None:
                     bar.update()
     if bar is not None:
