@@ -289,6 +289,12 @@ def test_cli_segment(tmp_path, capsys):
 
     with pytest.raises(CLIError, match="exists"):
         cli.run(parser.parse_args([str(raw), "-o", str(out), "--quiet"]))
+    # the registered sub-command of the rtdc-analysis program
+    from rtdc_analysis.cli import main
+
+    assert main(["segment", str(raw), "-o", str(tmp_path / "e.rtdc"), "--quiet"]) == 0
+    assert main(["track", str(tmp_path / "e.rtdc"), "--quiet"]) == 0
+    assert (tmp_path / "e_tracked.rtdc").exists() and (tmp_path / "e_tracks.csv").exists()
     tif = save_stack(tmp_path / "s.tif", s.frames)  # no frame rate stored
     with pytest.raises(CLIError, match="frame rate"):
         cli.run(parser.parse_args([str(tif), "-o", str(tmp_path / "t.csv"), "--quiet",
