@@ -204,75 +204,87 @@ def link(events: pd.DataFrame, *, params: TrackParams | None = None,
     track_of = np.full(n, -1, np.int64)
     index_in = np.full(n, -1, np.int64)
 
+    # per-sighting values in frame order, so that each frame is a slice (no gathers)
+    ts, xs, ys, ars, dfs = t[idx], x[idx], y[idx], area[idx], deform[idx]
+    tr_of_sorted = np.full(len(idx), -1, np.int64)
+    index_sorted = np.full(len(idx), -1, np.int64)
+    gate = p.gate
+    a_s = p.velocity_smoothing
     it = range(len(uniq))
     if progress:
         from tqdm.auto import tqdm
 
         it = tqdm(it, desc="link", unit="frame")
-    for k in it:
-        f = uniq[k]
-        det = idx[starts[k]:stops[k]]
-        # end tracks unseen for longer than the allowed gap
-        if active.size:
-            active = active[f - tr_frame[active] <= p.max_gap_frames + 1]
-        assigned = np.full(len(det), -1, np.int64)
-        if active.size:
-            dt = t[det][None, :] - tr_t[active][:, None]
-            known = tr_n[active] >= 2
-            v = np.where(known, tr_v[active], v0)[:, None]
-            tol = np.where(known, p.velocity_tolerance, p.velocity_tolerance_new)[:, None]
-            gap = (f - tr_frame[active] - 1)[:, None]
-            sx = p.sigma_x_um * np.sqrt(1 + gap) + tol * np.abs(v * dt)
-            zx = (x[det][None, :] - (tr_x[active][:, None] + v * dt)) / sx
-            zy = (y[det][None, :] - tr_y[active][:, None]) / (p.sigma_y_um * np.sqrt(1 + gap))
-            with np.errstate(divide="ignore", invalid="ignore"):
-                za = np.log(area[det][None, :] / tr_a[active][:, None]) / p.sigma_log_area
-            zd = (deform[det][None, :] - tr_d[active][:, None]) / p.sigma_deform
-            # a sighting without a valid size or shape is not penalised for it
-            za[np.isnan(za)] = 0.0
-            zd[np.isnan(zd)] = 0.0
-            cost = zx**2 + zy**2 + za**2 + zd**2 + p.gap_cost * gap
-            ok = ((np.abs(zx) < p.gate) & (np.abs(zy) < p.gate) & (np.abs(za) < p.gate)
-                  & (np.abs(zd) < p.gate) & (dt > 0))
-            if ok.any():
-                big = 1e6 + cost[ok].max()
-                rows, cols = linear_sum_assignment(np.where(ok, cost, big))
-                good = ok[rows, cols]
-                assigned[cols[good]] = active[rows[good]]
-        new = np.flatnonzero(assigned < 0)
-        if new.size:
-            need = n_tracks + new.size
-            if need > cap:
-                cap = max(2 * cap, need)
-                tr_frame, tr_t, tr_x, tr_y, tr_a, tr_d, tr_v, tr_n = (
-                    np.resize(a, cap) for a in (tr_frame, tr_t, tr_x, tr_y, tr_a, tr_d, tr_v,
-                                                tr_n))
-            ids = np.arange(n_tracks, n_tracks + new.size)
-            n_tracks += new.size
-            assigned[new] = ids
-            tr_n[ids] = 0
-            tr_v[ids] = v0
-            tr_a[ids] = np.nan
-            tr_d[ids] = np.nan
-            active = np.concatenate([active, ids])
-        cont = assigned[tr_n[assigned] > 0]
-        dets_cont = det[tr_n[assigned] > 0]
-        if cont.size:
-            dtc = t[dets_cont] - tr_t[cont]
-            v_new = (x[dets_cont] - tr_x[cont]) / dtc
-            first = tr_n[cont] == 1
-            a_s = p.velocity_smoothing
-            tr_v[cont] = np.where(first, v_new, a_s * v_new + (1 - a_s) * tr_v[cont])
-        tr_frame[assigned] = f
-        tr_t[assigned] = t[det]
-        tr_x[assigned] = x[det]
-        tr_y[assigned] = y[det]
-        # keep the last valid size/shape when a sighting has none
-        tr_a[assigned] = np.where(np.isfinite(area[det]), area[det], tr_a[assigned])
-        tr_d[assigned] = np.where(np.isfinite(deform[det]), deform[det], tr_d[assigned])
-        index_in[det] = tr_n[assigned]
-        tr_n[assigned] += 1
-        track_of[det] = assigned
+    old_err = np.seterr(divide="ignore", invalid="ignore")
+    try:
+        for k in it:
+            f = uniq[k]
+            lo, hi = starts[k], stops[k]
+            td, xd, yd, ad, dd = ts[lo:hi], xs[lo:hi], ys[lo:hi], ars[lo:hi], dfs[lo:hi]
+            # end tracks unseen for longer than the allowed gap
+            if active.size:
+                active = active[f - tr_frame[active] <= p.max_gap_frames + 1]
+            assigned = np.full(hi - lo, -1, np.int64)
+            if active.size:
+                known = tr_n[active] >= 2
+                v = np.where(known, tr_v[active], v0)[:, None]
+                tol = np.where(known, p.velocity_tolerance, p.velocity_tolerance_new)[:, None]
+                gap = (f - tr_frame[active] - 1)[:, None]
+                dt = td[None, :] - tr_t[active][:, None]
+                step = v * dt
+                widen = np.sqrt(1 + gap)
+                zx = (xd[None, :] - tr_x[active][:, None] - step) / (
+                    p.sigma_x_um * widen + tol * np.abs(step))
+                zy = (yd[None, :] - tr_y[active][:, None]) / (p.sigma_y_um * widen)
+                za = np.log(ad[None, :] / tr_a[active][:, None]) / p.sigma_log_area
+                zd = (dd[None, :] - tr_d[active][:, None]) / p.sigma_deform
+                # a sighting without a valid size or shape is not penalised for it
+                za[za != za] = 0.0
+                zd[zd != zd] = 0.0
+                worst = np.maximum(np.maximum(np.abs(zx), np.abs(zy)),
+                                   np.maximum(np.abs(za), np.abs(zd)))
+                ok = (worst < gate) & (dt > 0)
+                if ok.any():
+                    cost = zx * zx + zy * zy + za * za + zd * zd + p.gap_cost * gap
+                    rows, cols = linear_sum_assignment(np.where(ok, cost, 1e6 + cost[ok].max()))
+                    good = ok[rows, cols]
+                    assigned[cols[good]] = active[rows[good]]
+            new = np.flatnonzero(assigned < 0)
+            if new.size:
+                need = n_tracks + new.size
+                if need > cap:
+                    cap = max(2 * cap, need)
+                    tr_frame, tr_t, tr_x, tr_y, tr_a, tr_d, tr_v, tr_n = (
+                        np.resize(a, cap) for a in (tr_frame, tr_t, tr_x, tr_y, tr_a, tr_d,
+                                                    tr_v, tr_n))
+                ids = np.arange(n_tracks, n_tracks + new.size)
+                n_tracks += new.size
+                assigned[new] = ids
+                tr_n[ids] = 0
+                tr_v[ids] = v0
+                tr_a[ids] = np.nan
+                tr_d[ids] = np.nan
+                active = np.concatenate([active, ids])
+            seen = tr_n[assigned] > 0
+            if seen.any():
+                cont = assigned[seen]
+                v_new = (xd[seen] - tr_x[cont]) / (td[seen] - tr_t[cont])
+                tr_v[cont] = np.where(tr_n[cont] == 1, v_new,
+                                      a_s * v_new + (1 - a_s) * tr_v[cont])
+            tr_frame[assigned] = f
+            tr_t[assigned] = td
+            tr_x[assigned] = xd
+            tr_y[assigned] = yd
+            # keep the last valid size/shape when a sighting has none
+            tr_a[assigned] = np.where(ad == ad, ad, tr_a[assigned])
+            tr_d[assigned] = np.where(dd == dd, dd, tr_d[assigned])
+            index_sorted[lo:hi] = tr_n[assigned]
+            tr_n[assigned] += 1
+            tr_of_sorted[lo:hi] = assigned
+    finally:
+        np.seterr(**old_err)
+    track_of[idx] = tr_of_sorted
+    index_in[idx] = index_sorted
 
     out["track_id"] = track_of
     out["track_index"] = index_in
