@@ -200,13 +200,16 @@ def stability(processes=2, level=1, radii=(4.0, 5.0, 6.0, 7.0, 8.0), moduli=(600
               f"{r.get('last_converged_lambda', np.nan):10.3f} {r['wall_time_s']:7.1f}  {r['reason']}")
     print(f"total {wall:.0f} s on {processes} processes")
     _save("stability", {"level": level, "wall_time_s": wall, "points": json.loads(pts.to_json(orient="records"))})
+    _plot_stability(pts, level)
 
+
+def _plot_stability(pts, level):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.4))
+    fig, ax = plt.subplots(figsize=(6.4, 5.0))
     marks = {"ok": ("o", "tab:green"), "cell touches wall": ("^", "tab:red"),
              "inverted fluid element": ("s", "tab:orange"), "inverted cell element": ("D", "tab:purple"),
              "coupling did not converge": ("x", "tab:brown"), "solid Newton diverged": ("v", "tab:pink"),
@@ -223,10 +226,16 @@ def stability(processes=2, level=1, radii=(4.0, 5.0, 6.0, 7.0, 8.0), moduli=(600
         ax.annotate(f"{r['deform']:.3f}", (r["radius_um"], r["emodulus_pa"] / 1e3), textcoords="offset points",
                     xytext=(5, 4), fontsize=7)
     ax.set_yscale("log")
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    ax.set_yticks(sorted(set(pts["emodulus_pa"] / 1e3)))
+    ax.yaxis.set_major_formatter(ScalarFormatter())
+    ax.yaxis.set_minor_formatter(NullFormatter())
+    ax.set_xlim(pts["radius_um"].min() - 0.5, pts["radius_um"].max() + 0.8)
     ax.set_xlabel("cell radius [µm]")
     ax.set_ylabel("Young's modulus [kPa]")
     ax.set_title(f"stationary solver: converged points (D annotated), mesh level {level}")
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3)
     fig.tight_layout()
     fig.savefig(HERE / "bench_stationary_stability.png", dpi=120)
     print("chart:", HERE / "bench_stationary_stability.png")
@@ -245,6 +254,8 @@ def main():
         data = _load()
         _plot_convergence(data["convergence"])
         _plot_isoelastics(pd.DataFrame(data["lut"]["points"]))
+        if "stability" in data:
+            _plot_stability(pd.DataFrame(data["stability"]["points"]), data["stability"]["level"])
         return
     if a.part in ("convergence", "all"):
         convergence()

@@ -630,6 +630,7 @@ def solve_stationary_fsi(
         total_coupling += result["iterations"]
         converged_lam = lam
         steps_done.append(lam)
+        history.append({"lambda": lam, "converged": True, "iterations": result["iterations"]})
         last_result = result
         log(f"λ={lam:.3f} converged in {result['iterations']} coupling iterations, U={y[-1]:.5f} m/s")
         step = min(1.0, 1.5 * step)

@@ -48,7 +48,7 @@ def simulate_point(radius_um: float, emodulus_pa: float, sim_kwargs: Optional[di
         res = simulate_stationary(radius_um, emodulus_pa, **kw)
     except FSIError as exc:
         row.update({"status": "failed", "reason": exc.reason, "message": str(exc)[:500]})
-        steps = [h.get("lambda") for h in exc.history if "failed" not in h]
+        steps = [h["lambda"] for h in exc.history if h.get("converged")]
         row["last_converged_lambda"] = float(max(steps)) if steps else 0.0
     except Exception as exc:  # one bad point must not lose a whole sweep: record why it stopped
         row.update({"status": "failed", "reason": type(exc).__name__, "message": str(exc)[:500]})
