@@ -467,9 +467,13 @@ def write_rtdc(
                 if len(contours) != n:
                     raise ValueError(f"{len(contours)} contours for {n} events")
                 cg = ev.create_group("contour")
+                small = all(len(c) == 0 or (np.min(c) >= 0 and np.max(c) < 65536)
+                            for c in contours)
+                dtype = np.uint16 if small else np.int64
+                # one small dataset per event (the format): compressing each
+                # costs more time than it saves space
                 for i, c in enumerate(contours):
-                    cg.create_dataset(str(i), data=np.asarray(c, dtype=np.uint16 if np.all(
-                        np.asarray(c) >= 0) and np.max(c, initial=0) < 65536 else np.int64), **comp)
+                    cg.create_dataset(str(i), data=np.asarray(c, dtype=dtype))
             if logs:
                 lg = h5.create_group("logs")
                 for name, lines in logs.items():
