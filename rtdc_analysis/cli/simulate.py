@@ -1,35 +1,49 @@
 """``rtdc-analysis simulate``: the shape of a cell in the channel, from the bundled simulator."""
 from __future__ import annotations
 
-HELP = "simulate a cell in the channel (stationary shape: area, deformation, velocity, surface stresses)"
+HELP = "simulate a cell in the channel (stationary shape, or its passage through the inlet or outlet)"
 DESCRIPTION = """\
 Simulate one cell carried by the measurement buffer through the narrow RT-DC channel.
 
   rtdc-analysis simulate stationary   the steady shape deep inside the channel (what
                                       the camera sees at the end of the channel and
                                       what a Young's-modulus look-up table records)
+  rtdc-analysis simulate inflow       the passage from the wide inlet region through the
+                                      channel inlet to the end of the channel: a round
+                                      cell at rest at x = -100 µm carried to x = 300 µm
+                                      (x = 0 is the channel inlet); needs --viscosity
+  rtdc-analysis simulate outflow      the stationary cell leaving the channel into the
+                                      wide outlet region (x = 250 to 400 µm); needs
+                                      --viscosity
 
 The cell is an incompressible neo-Hookean (rubber-like) sphere of the given radius
-and Young's modulus; the buffer is shear-thinning (power law, m = 0.4057 Pa sⁿ,
-n = 0.6039 by default). The square channel is modelled as a round pipe with the
+and Young's modulus; for the passage it also has a viscosity (a Kelvin-Voigt cell:
+it takes about viscosity/modulus seconds to follow a change of stress). The buffer
+is shear-thinning (power law, m = 0.4057 Pa sⁿ, n = 0.6039 by default). The square channel is modelled as a round pipe with the
 same pressure drop (diameter 1.094 × the channel width). The result file (HDF5)
 holds the camera-view contour, its shape measures (area_um, deform, inertia ratio,
 Fourier deformations, volume), the cell's velocity and true volume, the pressure
-and shear stress along the cell surface, and every parameter.
+and shear stress along the cell surface, and every parameter; for the passage one
+row per time step (time, position). A passage that cannot be completed (for example
+a soft large cell that touches the channel wall) stops with the reason; the states
+up to that point are still written, flagged as incomplete.
 
 Examples:
   rtdc-analysis simulate stationary --radius 5 --emodulus 1500 -o run.h5
   rtdc-analysis simulate stationary --radius 6 --emodulus 3000 --flow-rate 0.08 --mesh-level 3 -o fine.h5
+  rtdc-analysis simulate inflow --radius 5 --emodulus 1500 --viscosity 0.125 -o passage.h5
+  rtdc-analysis simulate outflow --radius 5 --emodulus 1000 --viscosity 2 --x-end 450 -o outflow.h5
 """
 
 
 def add_arguments(p):
     p.add_argument("scene", choices=["stationary", "inflow", "outflow"],
-                   help="stationary: steady shape in the channel (inflow/outflow: not available yet)")
+                   help="stationary: steady shape in the channel; inflow / outflow: the passage through "
+                        "the channel inlet / outlet over time")
     p.add_argument("--radius", type=float, required=True, metavar="UM", help="radius of the undeformed cell in µm")
     p.add_argument("--emodulus", type=float, required=True, metavar="PA", help="Young's modulus of the cell in Pa")
     p.add_argument("--viscosity", type=float, default=None, metavar="PA_S",
-                   help="cell viscosity in Pa s (does not change the stationary shape)")
+                   help="cell viscosity in Pa s (needed for inflow/outflow; does not change the stationary shape)")
     p.add_argument("--channel-width", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
     p.add_argument("--flow-rate", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     p.add_argument("--m", type=float, default=0.4057, metavar="PA_SN", help="buffer consistency m in Pa sⁿ (default 0.4057)")
@@ -40,6 +54,13 @@ def add_arguments(p):
                    help="include fluid inertia (slower; changes the deformation by about 0.1 %%)")
     p.add_argument("--mesh-level", type=int, default=1,
                    help="mesh refinement, 0 (coarse) to 3 (fine); default 1 (deformation within 0.2 %%)")
+    p.add_argument("--x-start", type=float, default=None, metavar="UM",
+                   help="inflow/outflow: start position of the cell centre in µm (default -100 / 250)")
+    p.add_argument("--x-end", type=float, default=None, metavar="UM",
+                   help="inflow/outflow: end position of the cell centre in µm (default 300 / 400)")
+    p.add_argument("--time-tol", type=float, default=None, metavar="REL",
+                   help="inflow/outflow: allowed error of the cell outline per time step, as a fraction of "
+                        "the cell radius (default 2e-4; smaller is slower and more accurate)")
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -49,12 +70,11 @@ def run(args) -> int:
 
     from rtdc_analysis.cli import CLIError
 
-    if args.scene != "stationary":
-        raise CLIError(f"scene {args.scene!r} is not available yet (transient passage: next simulator issue); "
-                       "use 'stationary'")
     out = pathlib.Path(args.output)
     if not out.parent.exists():
         raise CLIError(f"output folder {out.parent} does not exist")
+    if args.scene != "stationary":
+        return _run_passage(args, out)
     from rtdc_analysis.sim import simulate
     from rtdc_analysis.sim.fsi import FSIError
 
@@ -72,4 +92,55 @@ def run(args) -> int:
     print(f"radius {args.radius:g} µm, E {args.emodulus:g} Pa: area_um {m['area_um']:.3f} µm², "
           f"deform {m['deform']:.5f}, velocity {m['velocity_m_s']:.4f} m/s, "
           f"volume change {m['volume_change']:.2e}; {res.parameters['wall_time_s']:.1f} s -> {out}")
+    return 0
+
+
+def _run_passage(args, out) -> int:
+    """inflow / outflow with a progress bar of the cell's position; a stopped run is saved, flagged."""
+    from rtdc_analysis.cli import CLIError
+
+    if args.viscosity is None:
+        raise CLIError(f"the {args.scene} passage needs the cell viscosity: add --viscosity PA_S "
+                       "(e.g. 0.125; 0 for a purely elastic cell)")
+    from tqdm import tqdm
+
+    from rtdc_analysis.sim import simulate
+    from rtdc_analysis.sim.transient import DEFAULT_POSITIONS_UM
+
+    x0, x1 = DEFAULT_POSITIONS_UM[args.scene]
+    x0 = x0 if args.x_start is None else args.x_start
+    x1 = x1 if args.x_end is None else args.x_end
+    bar = None if args.quiet else tqdm(total=round(x1 - x0, 1), unit="µm",
+                                       bar_format="{desc} |{bar}| {n:.0f}/{total:.0f} µm [{elapsed}<{remaining}]")
+
+    def progress(info):
+        if bar is None:
+            return
+        bar.n = min(max(info["x_um"] - info["x_start_um"], 0.0), bar.total)
+        bar.set_description_str(f"{args.scene}: cell at x = {info['x_um']:6.1f} µm, t = {info['t_s'] * 1e3:.3f} ms, "
+                                f"step {info['steps']}", refresh=False)
+        bar.refresh()
+
+    kwargs = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate,
+                  fluid_consistency_pa_sn=args.m, fluid_index=args.n, bulk_modulus_pa=args.bulk_modulus,
+                  inertia=args.navier_stokes, mesh_level=args.mesh_level, x_start_um=x0, x_end_um=x1,
+                  progress=progress, on_failure="return")
+    if args.time_tol is not None:
+        kwargs["time_tol"] = args.time_tol
+    try:
+        res = simulate(args.scene, args.radius, args.emodulus, args.viscosity, **kwargs)
+    finally:
+        if bar is not None:
+            bar.close()
+    res.save(out)
+    m = res.measures
+    if not res.complete:
+        raise CLIError(f"the {args.scene} passage stopped at x = {m['x_um'].iloc[-1]:.1f} µm "
+                       f"({res.parameters.get('failure_reason')}): {res.parameters.get('failure_message')}; "
+                       f"the {len(m)} states up to there are in {out}, flagged incomplete")
+    p = res.parameters
+    print(f"{args.scene}: radius {args.radius:g} µm, E {args.emodulus:g} Pa, viscosity {args.viscosity:g} Pa s: "
+          f"{len(m)} states from x = {m['x_um'].iloc[0]:.1f} to {m['x_um'].iloc[-1]:.1f} µm in "
+          f"{m['time_s'].iloc[-1] * 1e3:.3f} ms; deform max {m['deform'].max():.5f}, end {m['deform'].iloc[-1]:.5f}; "
+          f"volume change max {m['volume_change'].abs().max():.1e}; {p['wall_time_s']:.0f} s -> {out}")
     return 0

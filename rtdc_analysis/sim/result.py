@@ -18,6 +18,12 @@ rear, measured about the cell's centroid).
 
 Saved to HDF5 with every parameter (JSON attribute ``parameters``), so a
 result file alone tells how it was made.
+
+Transient scenes (``inflow``, ``outflow``; :mod:`rtdc_analysis.sim.transient`)
+store one row per accepted time step, the first at t = 0; a run that stopped
+early keeps the rows up to the failure and is flagged: :attr:`SimulationResult.complete`
+is False and ``parameters["failure_reason"]`` / ``["failure_message"]`` say why
+(HDF5 attribute ``complete``).
 """
 from __future__ import annotations
 
@@ -69,6 +75,11 @@ class SimulationResult:
     def area_um(self) -> float:
         return float(self.measures["area_um"].iloc[0])
 
+    @property
+    def complete(self) -> bool:
+        """False for a transient run that stopped before its end (the rows up to the failure)."""
+        return bool(self.parameters.get("complete", True))
+
     def __repr__(self) -> str:
         p = self.parameters
         return (f"SimulationResult(scene={self.scene!r}, radius_um={p.get('radius_um')}, "
@@ -83,6 +94,7 @@ class SimulationResult:
             h5.attrs["format"] = "rtdc-analysis simulation"
             h5.attrs["format_version"] = FORMAT_VERSION
             h5.attrs["scene"] = self.scene
+            h5.attrs["complete"] = self.complete
             h5.attrs["parameters"] = json.dumps(_jsonable(self.parameters))
             h5.attrs["history"] = json.dumps(_jsonable(self.history))
             g = h5.create_group("measures")

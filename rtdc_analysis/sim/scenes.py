@@ -7,8 +7,8 @@ frame moving with the cell (no time stepping), axisymmetric in a pipe of the
 equivalent radius (1.094 × the square width in diameter, §3.4), with the
 cell velocity from zero net axial force (:mod:`.fsi`).
 
-``"inflow"`` and ``"outflow"`` (the transient passage) are not implemented
-yet: they belong to the transient-passage issue, which reuses these forms.
+``"inflow"`` and ``"outflow"``: the transient passage through the channel inlet
+and outlet (the cell's shape history), :func:`rtdc_analysis.sim.transient.simulate_passage`.
 """
 from __future__ import annotations
 
@@ -76,8 +76,8 @@ def simulate(
     Parameters
     ----------
     scene
-        ``"stationary"`` (implemented); ``"inflow"``/``"outflow"`` come with
-        the transient-passage issue.
+        ``"stationary"``; ``"inflow"``/``"outflow"`` (the transient passage,
+        keyword arguments of :func:`rtdc_analysis.sim.transient.simulate_passage`).
     radius_um
         Radius of the undeformed (spherical) cell [µm].
     emodulus_pa
@@ -93,10 +93,10 @@ def simulate(
     if scene not in SCENES:
         raise ValueError(f"unknown scene {scene!r}; choose one of {SCENES}")
     if scene in ("inflow", "outflow"):
-        raise NotImplementedError(
-            f"scene {scene!r} (the transient passage through the channel) is not implemented yet: "
-            "it is the next simulator issue (transient inflow/outflow); use scene='stationary'"
-        )
+        from rtdc_analysis.sim.transient import simulate_passage
+
+        return simulate_passage(scene, radius_um, emodulus_pa, viscosity_pa_s=viscosity_pa_s, geometry=geometry,
+                                **kwargs)
     if geometry != "axisymmetric":
         raise NotImplementedError(
             f"geometry {geometry!r} is not implemented; the stationary scene is axisymmetric "

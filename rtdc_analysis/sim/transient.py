@@ -851,7 +851,7 @@ def simulate_passage(
     radius_um, emodulus_pa
         Undeformed cell radius [µm] and Young's modulus E [Pa] (μ = E/3).
     viscosity_pa_s
-        Cell viscosity η_c [Pa s] (τ = η_c/E, (3.7)); ``None`` = 0 (elastic).
+        Cell viscosity η_c [Pa s] (τ = η_c/E, (3.7)); required (0 = elastic).
     channel_width_um, flow_rate_ul_s, fluid_consistency_pa_sn, fluid_index, fluid_density_kg_m3
         Square channel width [µm] (the equivalent radius is used), total flow
         rate [µl/s] and the power-law buffer (3.4).
@@ -916,7 +916,10 @@ def simulate_passage(
     emodulus_pa = _check_positive("emodulus_pa", emodulus_pa)
     flow_rate_ul_s = _check_positive("flow_rate_ul_s", flow_rate_ul_s)
     channel_width_um = _check_positive("channel_width_um", channel_width_um)
-    eta_c = 0.0 if viscosity_pa_s is None else float(viscosity_pa_s)
+    if viscosity_pa_s is None:
+        raise ValueError("the transient scenes need the cell viscosity viscosity_pa_s [Pa s] (the Kelvin–Voigt "
+                         "relaxation time τ = η_c/E of (3.7) is what they resolve); pass 0 for an elastic cell")
+    eta_c = float(viscosity_pa_s)
     if not (math.isfinite(eta_c) and eta_c >= 0):
         raise ValueError(f"viscosity_pa_s (the cell viscosity) must be ≥ 0, got {viscosity_pa_s!r}")
     for name, v in (("time_tol", time_tol), ("dt_initial_s", dt_initial_s), ("dt_max_s", dt_max_s),
