@@ -38,10 +38,12 @@ __all__ = ["DEMO_RADII_UM", "DEMO_EMODULI_PA", "DEMO_VISCOSITIES_PA_S", "demo_po
            "DemoReport", "run_demo"]
 
 DEMO_RADII_UM = (5.0, 6.0)
-DEMO_EMODULI_PA = (1000.0, 1500.0, 3000.0)
+# 1.2 kPa rather than the paper's 1 kPa: our bundled table (and the stationary
+# solver behind it) does not reach r = 6 µm at 1 kPa
+DEMO_EMODULI_PA = (1200.0, 1500.0, 3000.0)
 DEMO_VISCOSITIES_PA_S = (0.2, 0.6)
 #: stationary I² of the demo cells when no LUT places them on an isoelastic line
-_NO_LUT_EPS1 = {1000.0: 1.9, 1500.0: 1.5, 3000.0: 1.2}
+_NO_LUT_EPS1 = {1200.0: 1.7, 1500.0: 1.5, 3000.0: 1.2}
 
 
 def demo_population(lut=None, *, copies: int = 2):
