@@ -216,7 +216,7 @@ def main(argv=None):
     # unless r(φ) is sampled densely enough
     cp, co = C.contours_from_masks(masks[:50])
     truth = measure((cp, co), n_modes=10, n_resample=8192)
-    sub_pts, sub_offs = smooth_contours(4000)
+    sub_pts, sub_offs = smooth_contours(20000)
     res_list = [20, 32, 64, 128, 256, 512]
     errs, costs = [], []
     numba.set_num_threads(1)
@@ -224,8 +224,9 @@ def main(argv=None):
         m = measure((cp, co), n_modes=10, n_resample=nr)
         errs.append(max(np.max(np.abs(m.deform_even - truth.deform_even)),
                         np.max(np.abs(m.deform_odd - truth.deform_odd))))
-        tt, _ = best_of(lambda: measure((sub_pts, sub_offs), columns="seed", n_resample=nr))
-        costs.append(tt / 4000 * 1e6)
+        tt, _ = best_of(lambda: measure((sub_pts, sub_offs), columns="seed", n_resample=nr),
+                        repeat=5)
+        costs.append(tt / 20000 * 1e6)
 
     import matplotlib
 
