@@ -299,7 +299,7 @@ def surface_stresses(co_fluid, state, centroid_x_m: float, fluid) -> pd.DataFram
     basis = state.fluid_basis
     fb = FacetBasis(mesh, basis.elem, facets=mesh.boundaries["interface"], intorder=co_fluid.intorder)
     u, p = fb.interpolate(state.fluid_state)
-    X = fb.global_coordinates().value
+    X = np.asarray(fb.global_coordinates())
     g = shear_rate_squared_s2(u.grad, np.asarray(u)[1] / X[1])
     eta = fluid.viscosity_pa_s(g)
     S = 0.5 * (u.grad + np.swapaxes(u.grad, 0, 1))

@@ -308,7 +308,7 @@ class PassageCell:
             nl = fv.Nbfun
             phi = np.array([np.asarray(fv.basis[i][0]) for i in range(nl)])
             grad = np.array([np.asarray(fv.basis[i][0].grad) for i in range(nl)])
-            x = fv.global_coordinates().value
+            x = np.asarray(fv.global_coordinates())
             dF = np.zeros((nl, 3, 3) + x.shape[1:])
             dF[:, :2, :2] = grad
             dF[:, 2, 2] = phi[:, 1] / x[1]
@@ -323,62 +323,6 @@ class PassageCell:
                 "p_local": _positions(self.interface_vertices, fp.element_dofs),
             }
         return self._fa
-
-    def assemble(self, state: np.ndarray, **kv):
-        """(tangent CSR, residual) of the material's forms, vectorised over local DOF pairs.
-
-        The same weak form as :attr:`NeoHookeanKelvinVoigt.jacobian` /
-        ``.residual`` (skfem calls a form once per pair of the 15 local
-        functions; here all pairs at once, 10–20× faster on the small cell
-        mesh; equality is tested). The coefficients come from
-        :meth:`NeoHookeanKelvinVoigt.coefficients`.
-        """
-        ca = self._cell_arrays()
-        w = self.material.coefficients(self.basis, state, **kv)
-        wt = ca["weight"]
-        G, psi = ca["G"], ca["psi"]
-        Kuu = np.einsum("iaeq,abeq,jbeq,eq->eij", G, np.asarray(w["A"]), G, wt)
-        BG = np.einsum("aeq,iaeq->ieq", np.asarray(w["B"]), G)
-        Kup = np.einsum("ieq,keq,eq->eik", BG, psi, wt)
-        Kpp = -w["inv_kappa"] * np.einsum("keq,leq,eq->ekl", psi, psi, wt)
-        nu, npr = G.shape[0], psi.shape[0]
-        E = Kuu.shape[0]
-        local = np.zeros((E, nu + npr, nu + npr))
-        local[:, :nu, :nu] = Kuu
-        local[:, :nu, nu:] = Kup
-        local[:, nu:, :nu] = np.swapaxes(Kup, 1, 2)
-        local[:, nu:, nu:] = Kpp
-        dofs = ca["dofs"]
-        rows = np.broadcast_to(dofs.T[:, :, None], local.shape)
-        cols = np.broadcast_to(dofs.T[:, None, :], local.shape)
-        N = self.basis.N
-        K = sp.csr_matrix((local.ravel(), (rows.ravel(), cols.ravel())), shape=(N, N))
-        ru = np.einsum("aeq,iaeq,eq->ei", np.asarray(w["P"]), G, wt)
-        rp = np.einsum("keq,eq->ek", psi, (np.asarray(w["J"]) - 1.0 - w["inv_kappa"] * np.asarray(w["p"])) * wt)
-        R = np.bincount(dofs.T.ravel(), weights=np.hstack([ru, rp]).ravel(), minlength=N)
-        return K, R
-
-    def _cell_arrays(self) -> dict:
-        if getattr(self, "_ca", None) is None:
-            from skfem import Basis, ElementTriP1, ElementTriP2, ElementVector
-
-            q = self.basis.quadrature
-            vb = Basis(self.mesh, ElementVector(ElementTriP2()), quadrature=q)
-            pb = Basis(self.mesh, ElementTriP1(), quadrature=q)
-            x = vb.global_coordinates().value
-            nl = vb.Nbfun
-            G = np.empty((nl, 5) + x.shape[1:])
-            for i in range(nl):
-                f = vb.basis[i][0]
-                g = np.asarray(f.grad)
-                G[i, 0], G[i, 1], G[i, 2], G[i, 3] = g[0, 0], g[0, 1], g[1, 0], g[1, 1]
-                G[i, 4] = np.asarray(f)[1] / x[1]
-            self._ca = {
-                "G": G, "psi": np.array([np.asarray(pb.basis[k][0]) for k in range(pb.Nbfun)]),
-                "weight": 2.0 * np.pi * x[1] * vb.dx,
-                "dofs": np.vstack([self.iu[vb.element_dofs], self.ip[pb.element_dofs]]),
-            }
-        return self._ca
 
     def meridian_m(self, state: np.ndarray) -> np.ndarray:
         """(n, 2) meridian of the deformed cell [m], rear → front (the quadratic edges sampled)."""
@@ -519,52 +463,74 @@ def _moved(mesh, displacement):
 # field transfer between fluid meshes (Newton start; u_prev with inertia)
 # -------------------------------------------------------------------------------------
 class FieldTransfer:
-    """Piecewise-linear interpolation of a fluid state of one mesh at arbitrary points.
+    """Interpolation of a fluid state of one mesh at arbitrary points (exact P2 on straight elements).
 
-    Each quadratic triangle is split into four straight sub-triangles through
-    its midside nodes; the P2 nodal values are interpolated linearly on them
-    (O(h²), monotone: no overshoot of the power-law viscosity), the P1
-    pressure on the parent triangles. Points outside the old mesh (the
-    region the cell has left) take the nearest old node's value.
+    The points are located in the straight-sided vertex triangulation
+    (matplotlib's TriFinder); the P2 velocity is evaluated with the
+    quadratic shape functions of the barycentric coordinates of the parent
+    triangle (exact on the straight interior elements; the few curved
+    elements on Γ_c are treated as straight), the P1 pressure linearly.
+    Points outside the old mesh (the region the cell has left) take the value
+    of the nearest old node.
     """
 
     def __init__(self, space: FluidSpace, mesh, z):
         import matplotlib.tri as mtri
 
-        t = mesh.t
-        mids = mesh.dofs.facet_dofs[0][mesh.t2f]  # (3, nel): midsides of edges (0-1), (1-2), (0-2)
-        v0, v1, v2 = t
-        m01, m12, m02 = mids
-        sub = np.hstack([np.vstack([v0, m01, m02]), np.vstack([m01, v1, m12]),
-                         np.vstack([m02, m12, v2]), np.vstack([m01, m12, m02])])
-        X = mesh.doflocs
-        self._tri2 = mtri.Triangulation(X[0], X[1], sub.T)
         nv = mesh.nvertices
-        self._tri1 = mtri.Triangulation(X[0, :nv], X[1, :nv], t.T)
+        X = mesh.doflocs
+        self._t = mesh.t
+        self._nodes6 = np.vstack([mesh.t, mesh.dofs.facet_dofs[0][mesh.t2f]])  # v0 v1 v2 m01 m12 m02
+        self._tri = mtri.Triangulation(X[0, :nv], X[1, :nv], mesh.t.T)
+        self._finder = self._tri.get_trifinder()
+        self._X = X
+        self._nv = nv
         self._velocity = space.node_velocity(z)
         self._pressure = space.vertex_pressure(z)
-        self._nodes = X
 
-    def _interp(self, tri, values, points):
-        import matplotlib.tri as mtri
+    def _locate(self, points):
+        e = self._finder(points[0], points[1])
+        inside = e >= 0
+        ei = np.where(inside, e, 0)
+        t = self._t[:, ei]
+        x0, x1, x2 = self._X[:, t[0]], self._X[:, t[1]], self._X[:, t[2]]
+        d1, d2, dp = x1 - x0, x2 - x0, points - x0
+        det = d1[0] * d2[1] - d1[1] * d2[0]
+        l1 = (dp[0] * d2[1] - dp[1] * d2[0]) / det
+        l2 = (d1[0] * dp[1] - d1[1] * dp[0]) / det
+        lam = np.vstack([1.0 - l1 - l2, l1, l2])
+        return ei, inside, lam
 
-        out = np.empty(points.shape[1])
-        res = mtri.LinearTriInterpolator(tri, values)(points[0], points[1])
-        mask = np.ma.getmaskarray(res)
-        out[~mask] = np.asarray(res)[~mask]
-        if mask.any():
-            from scipy.spatial import cKDTree
+    def _nearest(self, points, candidates):
+        from scipy.spatial import cKDTree
 
-            tree = cKDTree(np.column_stack([tri.x, tri.y]))
-            _, idx = tree.query(points[:, mask].T)
-            out[mask] = values[idx]
-        return out
+        tree = cKDTree(self._X[:, candidates].T)
+        _, idx = tree.query(points.T)
+        return candidates[idx]
 
     def velocity(self, points):
-        return np.vstack([self._interp(self._tri2, self._velocity[k], points) for k in range(2)])
+        """(2, n) velocity [m/s] at points (2, n) [m]."""
+        points = np.asarray(points, float)
+        e, inside, lam = self._locate(points)
+        l0, l1, l2 = lam
+        shape = np.vstack([l0 * (2 * l0 - 1), l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), 4 * l0 * l1, 4 * l1 * l2,
+                           4 * l0 * l2])
+        nodes = self._nodes6[:, e]
+        out = np.einsum("an,kan->kn", shape, self._velocity[:, nodes])
+        if not inside.all():
+            near = self._nearest(points[:, ~inside], np.arange(self._X.shape[1]))
+            out[:, ~inside] = self._velocity[:, near]
+        return out
 
     def pressure(self, points):
-        return self._interp(self._tri1, self._pressure, points)
+        """Pressure [Pa] at points (2, n) [m]."""
+        points = np.asarray(points, float)
+        e, inside, lam = self._locate(points)
+        out = np.einsum("an,an->n", lam, self._pressure[self._t[:, e]])
+        if not inside.all():
+            near = self._nearest(points[:, ~inside], np.arange(self._nv))
+            out[~inside] = self._pressure[near]
+        return out
 
 
 # -------------------------------------------------------------------------------------
@@ -648,7 +614,7 @@ def _solve_step(cell: PassageCell, space: FluidSpace, forms, *, a0: float, solid
         except (ValueError, FloatingPointError) as exc:
             raise StepFailed(f"fluid assembly failed: {exc}", "inverted fluid element")
         try:
-            Ks, Rs = cell.assemble(xs, **kv)
+            Ks, Rs = cell.material.assemble(cell.basis, xs, **kv)
         except InvertedElementError as exc:
             raise StepFailed(str(exc), "inverted cell element")
         r = rows @ Rf
@@ -724,11 +690,11 @@ def _solve_step(cell: PassageCell, space: FluidSpace, forms, *, a0: float, solid
             if _DEBUG:
                 print(f"debug: it {it} alpha {alpha} fresh {fresh} |r| {rn:.2e} du {du:.1e} dp {dp:.1e} dw {dw:.1e} "
                       f"dps {dps:.1e}", flush=True)
-            if alpha == 1.0 and dw <= newton_tol_m and du <= 1e-6 and dp <= 1e-5 and dps <= 1e-5:
+            if alpha == 1.0 and dw <= newton_tol_m and du <= 1e-5 and dp <= 1e-4 and dps <= 1e-4:
                 return StepSolution(cache["xs"], cache["z"], cache["mesh"], cache["basis"], it, hist, cache["corr"],
                                     factorisations)
             # chord iterations while they contract fast; a fresh Jacobian otherwise
-            slow = alpha < 1.0 or (last_step is not None and step_norm > 0.25 * last_step)
+            slow = alpha < 1.0 or (last_step is not None and step_norm > 0.5 * last_step)
             last_step = step_norm
             fresh = False
             A = None
@@ -750,14 +716,17 @@ def _solve_fluid_only(space: FluidSpace, forms, z0: np.ndarray, *, linear_method
     basis = space.basis0
     z = z0.copy()
     stages = []
-    if start_viscosity_pa_s is not None:
+    if start_viscosity_pa_s is not None and not forms.fluid.is_newtonian:
         stages.append(NavierStokesForms(PowerLawFluid.newtonian(start_viscosity_pa_s, forms.fluid.density_kg_m3),
                                         "axisymmetric", inertia=False))
     stages.append(forms)
+    r_ref = None
     for f in stages:
+        r0 = float(np.linalg.norm(f.assemble_residual(basis, z)[space.free]))
+        r_ref = r0 if r_ref is None else r_ref
         res = newton(lambda x: f.assemble_residual(basis, x), lambda x: f.assemble(basis, x)[0], z,
-                     free_dofs=space.free, rtol=1e-10, max_iter=max_iter, linear_method=linear_method,
-                     name="fluid start")
+                     free_dofs=space.free, rtol=1e-10, atol=1e-10 * r_ref, max_iter=max_iter,
+                     linear_method=linear_method, name="fluid start")
         z = res.x
     return z
 
