@@ -38,8 +38,15 @@ def test_available_luts_and_unknown_identifier():
 
 
 def test_no_dclab_table_copied_into_repository():
-    found = [p for p in ROOT.rglob("lut_*.txt") if ".git" not in p.parts]
-    assert found == []
+    """Every table file in the repository is one this project simulated, none is a dclab table."""
+    shipped = {ident: dclab_em.load_lut(ident)[0] for ident in SHIPPED}
+    found = [p for p in ROOT.rglob("lut_*.txt") if ".git" not in p.parts and "venv" not in p.parts]
+    for path in found:
+        table = lutio.read_lut(path)
+        assert "rtdc-analysis" in str(table.meta.get("software", "")), path
+        assert table.identifier not in SHIPPED, path
+        for ident, data in shipped.items():
+            assert table.data.shape != data.shape or not np.allclose(table.data, data), (path, ident)
 
 
 def _table(identifier="TEST-LUT"):

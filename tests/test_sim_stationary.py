@@ -125,7 +125,7 @@ def test_mesh_shares_interface_and_keeps_the_cell_round():
 def test_bad_input_is_refused():
     from rtdc_analysis.sim import simulate
 
-    with pytest.raises(NotImplementedError, match="transient"):
+    with pytest.raises(ValueError, match="viscosity_pa_s"):
         simulate("inflow", 5.0, 1000.0)
     with pytest.raises(ValueError, match="does not fit"):
         simulate("stationary", 11.0, 1000.0)
