@@ -65,9 +65,12 @@ __all__ = [
     "ClosedLoopResult",
     "render_passages",
     "run_closed_loop",
+    "select_record",
     "closed_loop",
     "default_lut",
+    "our_lut",
     "fit_passage_curves",
+    "stationary_emodulus",
     "viscosity_rows",
     "refit_correction",
     "volume_error",
@@ -286,6 +289,39 @@ def default_lut():
         return lut, f"{lut.identifier} (bundled, made by this project's simulator)"
     return None, ("no look-up table: dclab is not installed and no table is bundled, so the "
                   "Young's modulus (and the viscosity) are not computed")
+
+
+def our_lut():
+    """This project's own Young's-modulus table (``rtdc_analysis/data/lut_*.txt``,
+    made by ``rtdc-analysis lut`` from the stationary simulator); FileNotFoundError if
+    the package ships none."""
+    import pathlib
+
+    from rtdc_analysis.io.lut import read_lut
+
+    here = pathlib.Path(__file__).parent
+    bundled = sorted(here.glob("data/lut_*.txt")) + sorted(here.glob("configs/lut_*.txt"))
+    if not bundled:
+        raise FileNotFoundError("this installation bundles no look-up table "
+                                "(rtdc_analysis/data/lut_*.txt)")
+    return read_lut(bundled[0])
+
+
+def _resolve_loop_lut(lut):
+    """(LookupTable or None, note) for the ``lut`` argument of the loop functions:
+    "default" (:func:`default_lut`), "ours" (:func:`our_lut`), None/"none" (no
+    modulus), an identifier, a path or a table."""
+    if lut is None or (isinstance(lut, str) and lut.lower() in ("none", "")):
+        return None, "no look-up table given: E_a and the viscosities are not computed"
+    if isinstance(lut, str) and lut == "default":
+        return default_lut()
+    if isinstance(lut, str) and lut == "ours":
+        t = our_lut()
+        return t, f"{t.identifier} (bundled, made by this project's simulator)"
+    from rtdc_analysis.io.lut import resolve_lut
+
+    t = resolve_lut(lut)
+    return t, t.identifier
 
 
 def kelvin_voigt_passage(radius_um: float = 5.0, tau_s: float = 2e-4, *,
@@ -706,7 +742,7 @@ def closed_loop(passages, settings: ClosedLoopSettings | None = None, *, lut="de
 
     ``passages``: one :class:`Passage` or a list (cycled through
     ``settings.n_cells`` times). ``lut``: "default" (:func:`default_lut`),
-    None (no Young's modulus), a dclab identifier, a path or a
+    "ours" (:func:`our_lut`), None (no Young's modulus), a dclab identifier, a path or a
     :class:`~rtdc_analysis.io.lut.LookupTable`. ``correction``: the
     viscosity regression (default: the seed's, ``relax.PAPER_CORRECTION``).
     """
@@ -718,17 +754,9 @@ def closed_loop(passages, settings: ClosedLoopSettings | None = None, *, lut="de
         passages = [passages]
     s = settings or ClosedLoopSettings()
     notes = []
-    if isinstance(lut, str) and lut == "default":
-        lut_obj, note = default_lut()
-        if lut_obj is None:
-            notes.append(note)
-    elif lut is None:
-        lut_obj = None
-        notes.append("no look-up table given: E_a and the viscosities are not computed")
-    else:
-        from rtdc_analysis.io.lut import resolve_lut
-
-        lut_obj = resolve_lut(lut)
+    lut_obj, note = _resolve_loop_lut(lut)
+    if lut_obj is None:
+        notes.append(note)
     correction = correction or relax.PAPER_CORRECTION
     seconds = {}
     t0 = time.perf_counter()
@@ -851,6 +879,50 @@ def _pool(events, tracks, stack, passages, s, inlet, correction):
     return out
 
 
+def select_record(store, *, run_id: str | None = None, scene: str | None = "inflow",
+                  radius_um: float | None = None, emodulus_pa: float | None = None,
+                  viscosity_pa_s: float | None = None):
+    """The finished run of a reference-curve store by id, or by its parameters.
+
+    ``store``: a path, a :class:`~rtdc_analysis.store.ReferenceStore` or
+    ``"bundled"`` (the package's reference curves). Without ``run_id`` the
+    run of ``scene`` whose radius [µm], modulus [Pa] and viscosity [Pa s]
+    match those given (relative tolerance 1e-9) is returned; none or several
+    matching is an error that lists what the store holds.
+    """
+    from rtdc_analysis.store import ReferenceStore
+
+    if isinstance(store, str) and store == "bundled":
+        from rtdc_analysis.refcurves import reference_store
+
+        st = reference_store()
+    elif isinstance(store, ReferenceStore):
+        st = store
+    else:
+        st = ReferenceStore(store)
+    if run_id:
+        return st.record(run_id)
+    want = {k: v for k, v in (("radius_um", radius_um), ("emodulus_pa", emodulus_pa),
+                              ("viscosity_pa_s", viscosity_pa_s)) if v is not None}
+    hits = []
+    for rec in st.records():
+        p = rec.parameters
+        if scene is not None and p.get("scene") != scene:
+            continue
+        if all(k in p and math.isclose(float(p[k]), float(v), rel_tol=1e-9)
+               for k, v in want.items()):
+            hits.append(rec)
+    if len(hits) != 1:
+        runs = st.runs()
+        cols = [c for c in ("scene", "radius_um", "emodulus_pa", "viscosity_pa_s", "status")
+                if c in runs]
+        held = runs[cols].to_string(index=False) if len(runs) else "(no runs)"
+        what = ", ".join(f"{k} = {v:g}" for k, v in want.items())
+        raise ValueError(f"{len(hits)} finished {scene or ''} runs with {what or 'any parameters'} "
+                         f"in {st.path}; it holds:\n{held}")
+    return hits[0]
+
+
 # ----------------------------------------------------------------------------
 # sweep runner
 # ----------------------------------------------------------------------------
@@ -858,8 +930,8 @@ _SETTINGS_FIELDS = {f.name for f in dataclasses.fields(ClosedLoopSettings)}
 
 
 def run_closed_loop(*, source: str = "analytic", store: str | None = None,
-                    run_id: str | None = None, inlet_x_um: float = 0.0,
-                    radius_um: float = 5.0, tau_s: float | None = None,
+                    run_id: str | None = None, scene: str = "inflow", inlet_x_um: float = 0.0,
+                    radius_um: float | None = None, tau_s: float | None = None,
                     emodulus_pa: float | None = None, viscosity_pa_s: float | None = None,
                     eps1: float | None = None, eps2: float = 0.3, asymmetry: float = 0.04,
                     velocity_m_s: float = 0.17, lut: str | None = "default",
@@ -867,13 +939,18 @@ def run_closed_loop(*, source: str = "analytic", store: str | None = None,
     """Sweep runner ``"closedloop"``: one closed loop, as a dict for the store.
 
     ``source="analytic"``: a :func:`kelvin_voigt_passage` of ``radius_um``
-    with ``tau_s`` (or τ = ``viscosity_pa_s``/``emodulus_pa``; with
+    (default 5 µm) with ``tau_s`` (or τ = ``viscosity_pa_s``/``emodulus_pa``; with
     ``emodulus_pa`` the stationary shape is put on that isoelastic line of
     ``lut``), ``eps1``/``eps2``, ``asymmetry``, ``velocity_m_s``.
-    ``source="store"``: the simulated passage ``run_id`` of the store file
-    ``store`` (its inlet at ``inlet_x_um``). Other keywords are
-    :class:`ClosedLoopSettings` fields (``frame_rate_hz``, ``pixel_size_um``,
-    ``noise_scale``, ``n_cells``, ``seed`` …).
+    ``source="store"``: a simulated passage of the store file ``store`` (a
+    path, relative to the working folder, or ``"bundled"`` for the package's
+    reference curves, :mod:`rtdc_analysis.refcurves`), its inlet at
+    ``inlet_x_um``: the run ``run_id``, or the finished run of ``scene``
+    whose ``radius_um``, ``emodulus_pa`` and ``viscosity_pa_s`` (those given)
+    match. ``lut``: "default", "ours" (this project's table), None, an
+    identifier or a path. Other keywords are :class:`ClosedLoopSettings`
+    fields (``frame_rate_hz``, ``pixel_size_um``, ``noise_scale``,
+    ``n_cells``, ``seed`` …).
 
     Returns ``measures`` (the pooled table, one row per strain measure),
     ``tables['tracks']`` (per track) and a ``summary`` of scalars.
@@ -885,15 +962,9 @@ def run_closed_loop(*, source: str = "analytic", store: str | None = None,
         if key in settings:
             settings[key] = tuple(settings[key])
     s = ClosedLoopSettings(**settings)
-    lut_arg = lut
-    lut_obj = None
-    if lut == "default":
-        lut_obj, _ = default_lut()
-    elif lut not in (None, "none", ""):
-        from rtdc_analysis.io.lut import resolve_lut
-
-        lut_obj = resolve_lut(lut)
+    lut_obj, _ = _resolve_loop_lut(lut)
     if source == "analytic":
+        radius_um = 5.0 if radius_um is None else radius_um
         if tau_s is None:
             if viscosity_pa_s is None or emodulus_pa is None:
                 raise ValueError("give tau_s, or viscosity_pa_s and emodulus_pa")
@@ -902,15 +973,15 @@ def run_closed_loop(*, source: str = "analytic", store: str | None = None,
                                        eps1=eps1, eps2=eps2, asymmetry=asymmetry,
                                        velocity_m_s=velocity_m_s)
     elif source == "store":
-        from rtdc_analysis.store import ReferenceStore
-
-        if not store or not run_id:
-            raise ValueError("source='store' needs store (a store file) and run_id")
-        passage = Passage.from_record(ReferenceStore(store).record(run_id),
-                                      inlet_x_um=inlet_x_um)
+        if not store:
+            raise ValueError("source='store' needs store (a store file, or 'bundled')")
+        record = select_record(store, run_id=run_id, scene=scene, radius_um=radius_um,
+                               emodulus_pa=emodulus_pa, viscosity_pa_s=viscosity_pa_s)
+        passage = Passage.from_record(record, inlet_x_um=inlet_x_um)
+        passage.truth["source_run_id"] = record.run_id
     else:
         raise ValueError(f"source must be 'analytic' or 'store', got {source!r}")
-    res = closed_loop(passage, s, lut=lut_obj if lut_arg not in (None, "none", "") else None)
+    res = closed_loop(passage, s, lut=lut_obj)
     summary = {"n_events": int(len(res.events)), "lut": res.lut, "notes": "; ".join(res.notes),
                **{f"link_{k}": v for k, v in res.link_scores.items()},
                **{f"seconds_{k}": v for k, v in res.seconds.items()},
@@ -968,19 +1039,66 @@ def fit_passage_curves(curve, *, measures: Sequence[str] = tuple(FIT_MEASURES),
     return pd.DataFrame(rows)
 
 
+def stationary_emodulus(measures: pd.DataFrame, lut, *, stationary_x_um: tuple = (250.0, 300.0),
+                        inlet_x_um: float = 0.0) -> tuple:
+    """(E_a [Pa], area [µm²], deform) of the true contours in the stationary region (seed §3.4).
+
+    The mean ``area_um`` and ``deform`` (convex hull, as Shape-In) of the rows
+    with x − ``inlet_x_um`` in ``stationary_x_um`` are looked up in ``lut``
+    (no pixelation correction: simulated contours are exact). NaN when no row
+    lies there or the point is outside the table.
+    """
+    from rtdc_analysis.emodulus import LUTRangeWarning, get_emodulus
+    from rtdc_analysis.io.lut import resolve_lut
+
+    m = pd.DataFrame(measures)
+    for col in ("x_um", "area_um", "deform"):
+        if col not in m:
+            raise ValueError(f"the measures lack {col!r}")
+    x = m["x_um"].to_numpy(float) - inlet_x_um
+    sel = (x >= stationary_x_um[0]) & (x <= stationary_x_um[1])
+    if not sel.any():
+        return float("nan"), float("nan"), float("nan")
+    area = float(m["area_um"].to_numpy(float)[sel].mean())
+    deform = float(m["deform"].to_numpy(float)[sel].mean())
+    table = resolve_lut(lut)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", LUTRangeWarning)
+        e = float(get_emodulus(np.array([area]), np.array([deform]), lut=table,
+                               channel_width_um=table.channel_width_um,
+                               flow_rate_ul_s=table.flow_rate_ul_s)[0])
+    return e, area, deform
+
+
+_VISCOSITY_ROW_COLUMNS = ["run_id", "measure", "radius_um", "emodulus_pa", "eta_true_pa_s",
+                          "tau_a_s", "eta_a_pa_s", "identified", "reason", "eps1", "eps2",
+                          "emodulus_a_pa", "eta_a_lut_pa_s"]
+
+
 def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
                    window_x_um: tuple = (50.0, 300.0), inlet_x_um: float = 0.0,
-                   scene: str | None = "inflow") -> pd.DataFrame:
+                   scene: str | None = "inflow", lut=None,
+                   stationary_x_um: tuple = (250.0, 300.0)) -> pd.DataFrame:
     """η_a = E·τ_a of every simulated run and measure beside the true η (seed Fig. 3.12b).
 
     ``records``: store runs (:class:`~rtdc_analysis.store.RunRecord`, e.g.
     ``ReferenceStore(path).records()``) with parameters ``radius_um``,
     ``emodulus_pa``, ``viscosity_pa_s`` (and ``scene``; only ``scene`` runs
-    are used unless None). E is the simulated modulus (the seed's
-    regression uses r, E and η_a as explanatory variables). Columns:
-    ``run_id``, ``measure``, ``radius_um``, ``emodulus_pa``,
-    ``eta_true_pa_s``, ``tau_a_s``, ``eta_a_pa_s``, ``identified``, ``reason``.
+    are used unless None). ``eta_a_pa_s`` uses the simulated modulus E (the
+    seed's regression uses r, E and η_a as explanatory variables); with a
+    ``lut`` (a table, a path, "ours" or "default") also the apparent modulus
+    ``emodulus_a_pa`` of the stationary true contours
+    (:func:`stationary_emodulus`) and ``eta_a_lut_pa_s`` = E_a·τ_a, as an
+    experiment would compute it. Columns: ``run_id``, ``measure``,
+    ``radius_um``, ``emodulus_pa``, ``eta_true_pa_s``, ``tau_a_s``,
+    ``eta_a_pa_s``, ``identified``, ``reason``, ``eps1``, ``eps2``,
+    ``emodulus_a_pa``, ``eta_a_lut_pa_s``.
     """
+    table = None
+    if lut is not None:
+        table, note = _resolve_loop_lut(lut)
+        if table is None:
+            raise ValueError(note)
     rows = []
     for rec in records:
         p = rec.parameters
@@ -988,20 +1106,23 @@ def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
             continue
         fits = fit_passage_curves(rec.measures, measures=measures, window_x_um=window_x_um,
                                   inlet_x_um=inlet_x_um)
+        e_a = (stationary_emodulus(rec.measures, table, stationary_x_um=stationary_x_um,
+                                   inlet_x_um=inlet_x_um)[0] if table is not None else np.nan)
         for _, f in fits.iterrows():
             e = float(p["emodulus_pa"])
             rows.append({"run_id": rec.run_id, "measure": f["measure"],
                          "radius_um": float(p["radius_um"]), "emodulus_pa": e,
                          "eta_true_pa_s": float(p.get("viscosity_pa_s", np.nan)),
                          "tau_a_s": f["tau_s"], "eta_a_pa_s": e * f["tau_s"],
-                         "identified": bool(f["identified"]), "reason": f["reason"]})
-    return pd.DataFrame(rows, columns=["run_id", "measure", "radius_um", "emodulus_pa",
-                                       "eta_true_pa_s", "tau_a_s", "eta_a_pa_s", "identified",
-                                       "reason"])
+                         "identified": bool(f["identified"]), "reason": f["reason"],
+                         "eps1": f.get("eps1", np.nan), "eps2": f.get("eps2", np.nan),
+                         "emodulus_a_pa": e_a, "eta_a_lut_pa_s": e_a * f["tau_s"]})
+    return pd.DataFrame(rows, columns=_VISCOSITY_ROW_COLUMNS)
 
 
 def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
-                     identified_only: bool = False):
+                     identified_only: bool = False, eta_a_column: str = "eta_a_pa_s",
+                     emodulus_column: str = "emodulus_pa"):
     """Our regression η_true ~ r + E + η_a (seed §3.5) beside the paper's.
 
     ``rows``: :func:`viscosity_rows` (or any table with ``measure``,
@@ -1011,10 +1132,17 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
     ``measure`` rows (the seed uses I²) and a table of the coefficients
     (r [1/µm·Pa s], E [s], η_a [1], intercept [Pa s]) and R², ours and the
     paper's (−5.49e-3, −1.82e-5, 1.12, −0.01; R² = 0.98).
+    ``eta_a_column`` / ``emodulus_column`` choose the explanatory η_a and E
+    (e.g. ``"eta_a_lut_pa_s"`` and ``"emodulus_a_pa"``: the look-up values of
+    :func:`viscosity_rows` instead of the simulated E).
     """
     from rtdc_analysis.relax import PAPER_CORRECTION, fit_correction
 
     sel = rows[rows["measure"] == measure] if "measure" in rows else rows
+    for col in (eta_a_column, emodulus_column):
+        if col not in sel:
+            raise ValueError(f"the rows lack {col!r}")
+    sel = sel.assign(eta_a_pa_s=sel[eta_a_column], emodulus_pa=sel[emodulus_column])
     if identified_only and "identified" in sel:
         sel = sel[sel["identified"].astype(bool)]
     if "eta_true_pa_s" in sel and sel["eta_true_pa_s"].nunique() < 2:

@@ -14,6 +14,10 @@ where a function reproduces one.
 * :func:`measure_curves` — any measure over the channel for many runs
   (seed Fig. 3.6–3.11), :func:`contour_snapshots` — contours along the channel;
 * :func:`viscosity_chart` — apparent against true viscosity (Fig. 3.12b);
+* :func:`relaxation_fits_chart` — simulated I², D_even, D_odd over the time
+  since the inlet with their Kelvin–Voigt fits (Fig. 3.12a);
+* :func:`viscosity_panels` — η_a of the three measures, and η_a(I²) with the
+  regression over radius and Young's modulus (Fig. 3.12b, three panels);
 * :func:`volume_error_chart` — the rotational-volume error (Fig. 3.13);
 * :func:`error_cost_chart` — error against a parameter with the cost beside;
 * :func:`stability_map` — where fits are unidentified, η_corr negative,
@@ -35,6 +39,8 @@ __all__ = [
     "measure_curves",
     "contour_snapshots",
     "viscosity_chart",
+    "relaxation_fits_chart",
+    "viscosity_panels",
     "volume_error_chart",
     "error_cost_chart",
     "stability_map",
@@ -385,6 +391,124 @@ def viscosity_chart(rows: pd.DataFrame, *, corrected: pd.Series | None = None, a
     ax.set_ylabel("apparent viscosity η_a [Pa s]")
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=10)
+    return fig
+
+
+def relaxation_fits_chart(curves: dict, fits: dict, *,
+                          measures: Sequence[str] = ("inert_ratio_sq", "deform_even",
+                                                     "deform_odd"),
+                          window_x_um: tuple = (50.0, 300.0), inlet_x_um: float = 0.0,
+                          title: str = ""):
+    """Simulated strain curves over the time since the inlet with their fits (seed Fig. 3.12a).
+
+    ``curves``: {label: measures table with ``time_s``, ``x_um`` and the strain
+    columns}; ``fits``: {label: table of
+    :func:`rtdc_analysis.closedloop.fit_passage_curves` (one row per
+    measure)}. Dashed: the simulated curve; solid: ε1 + ε2·exp(−t/τ) over the
+    fit window; circles: the fitted samples; grey dashed lines: the channel
+    inlet and outlet.
+    """
+    from rtdc_analysis.closedloop import FIT_MEASURES, _crossing_time
+    from rtdc_analysis.relax import strain_measure
+
+    fig, axes = new_figure(1, len(measures), width_in=4.3 * len(measures), height_in=3.8,
+                           squeeze=False)
+    axes = axes[0]
+    cmap = _cmap("viridis")
+    n = max(1, len(curves) - 1)
+    for k, (label, m) in enumerate(curves.items()):
+        t = m["time_s"].to_numpy(float)
+        x = m["x_um"].to_numpy(float) - inlet_x_um
+        t0 = _crossing_time(t, x, 0.0)
+        t1 = _crossing_time(t, x, 300.0)
+        tt = 1e3 * (t - t0)
+        win = (x >= window_x_um[0]) & (x <= window_x_um[1])
+        col = cmap(k / n)
+        f = fits.get(label)
+        for ax, measure in zip(axes, measures):
+            y = strain_measure(m, measure)
+            ax.plot(tt, y, "--", color=col, lw=0.9)
+            ax.plot(tt[win], y[win], "o", ms=2.5, mfc="none", color=col, alpha=0.6)
+            if f is not None:
+                row = f[f["measure"] == measure]
+                if len(row) and np.isfinite(row["tau_s"].iloc[0]):
+                    r = row.iloc[0]
+                    ts = np.linspace(t[win].min() - t0, t[win].max() - t0, 120)
+                    ax.plot(1e3 * ts, r["eps1"] + r["eps2"] * np.exp(-ts / r["tau_s"]), "-",
+                            color=col, lw=1.6,
+                            label=f"{label}: τ_a = {1e3 * r['tau_s']:.3f} ms")
+            if k == 0 and np.isfinite(t1):
+                for tv in (0.0, 1e3 * (t1 - t0)):
+                    ax.axvline(tv, color="0.6", ls="--", lw=0.8)
+    for ax, measure in zip(axes, measures):
+        ax.set_xlabel("time since the channel inlet t [ms]")
+        ax.set_ylabel(MEASURE_LABELS.get(measure, FIT_MEASURES.get(measure, measure)))
+        ax.legend(fontsize=6)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def viscosity_panels(rows: pd.DataFrame, *, corrected=None, reference: dict | None = None,
+                     eta_a_column: str = "eta_a_pa_s", title: str = ""):
+    """Fig. 3.12b in three panels: η_a of I², D_even, D_odd at the reference cell, then
+    η_a(I²) over the true η coloured by the radius and by Young's modulus.
+
+    ``rows``: :func:`rtdc_analysis.closedloop.viscosity_rows` (``measure``,
+    ``radius_um``, ``emodulus_pa``, ``eta_true_pa_s``, ``eta_a_column``;
+    optional ``eta_a_err_low``/``eta_a_err_high``); ``corrected``: η_corr of
+    the I² rows (same order); ``reference``: the cell of the left panel,
+    default r = 5 µm, E = 1500 Pa.
+    """
+    from rtdc_analysis.closedloop import FIT_MEASURES
+
+    ref = {"radius_um": 5.0, "emodulus_pa": 1500.0, **(reference or {})}
+    fig, axes = new_figure(1, 3, width_in=13.5, height_in=4.2, squeeze=False)
+    axes = axes[0]
+    markers = {"inert_ratio_sq": "o", "deform_even": "s", "deform_odd": "^"}
+    at_ref = np.isclose(rows["radius_um"].to_numpy(float), ref["radius_um"]) & np.isclose(
+        rows["emodulus_pa"].to_numpy(float), ref["emodulus_pa"])
+    for k, (measure, sub) in enumerate(rows[at_ref].groupby("measure", sort=False)):
+        yerr = None
+        if "eta_a_err_low" in sub and "eta_a_err_high" in sub:
+            yerr = np.clip(np.vstack([sub[eta_a_column] - sub["eta_a_err_low"],
+                                      sub["eta_a_err_high"] - sub[eta_a_column]]), 0, None)
+        axes[0].errorbar(sub["eta_true_pa_s"], sub[eta_a_column], yerr=yerr, capsize=2,
+                         fmt=markers.get(measure, "o"), ms=5, color=f"C{k}", lw=0.8,
+                         label=f"η_a from {FIT_MEASURES.get(measure, measure)}")
+    axes[0].set_title(f"r = {ref['radius_um']:g} µm, E = {ref['emodulus_pa'] / 1e3:g} kPa",
+                      fontsize=9)
+    i2 = rows[rows["measure"] == "inert_ratio_sq"].reset_index(drop=True)
+    corr = None if corrected is None else np.asarray(corrected, float)
+    for ax, by, fixed, unit, scale, sym in ((axes[1], "radius_um", "emodulus_pa", "µm", 1.0, "r"),
+                                            (axes[2], "emodulus_pa", "radius_um", "kPa", 1e-3,
+                                             "E")):
+        fixed_val = ref[fixed]
+        sel = np.isclose(i2[fixed].to_numpy(float), fixed_val)
+        values = sorted(i2.loc[sel, by].unique())
+        for k, v in enumerate(values):
+            part = sel & np.isclose(i2[by].to_numpy(float), v)
+            ax.plot(i2.loc[part, "eta_true_pa_s"], i2.loc[part, eta_a_column], "o", ms=5,
+                    color=f"C{k}", label=f"{sym} = {scale * v:g} {unit}")
+            if corr is not None:
+                c = corr[part]
+                ok = c > 0
+                ax.plot(i2.loc[part, "eta_true_pa_s"].to_numpy()[ok], c[ok], "x--", lw=0.8,
+                        color=f"C{k}", label="η_corr" if k == 0 else None)
+        fixed_label = (f"E = {fixed_val / 1e3:g} kPa" if fixed == "emodulus_pa"
+                       else f"r = {fixed_val:g} µm")
+        ax.set_title(f"η_a from I², {fixed_label}", fontsize=9)
+    for ax in axes:
+        lo = np.nanmin(rows["eta_true_pa_s"]) / 2
+        hi = np.nanmax(rows["eta_true_pa_s"]) * 2
+        ax.plot([lo, hi], [lo, hi], "--", color="0.5", lw=1)
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("true cell viscosity η [Pa s]")
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("apparent viscosity η_a = E·τ_a [Pa s]")
+    if title:
+        fig.suptitle(title, fontsize=10)
     return fig
 
 

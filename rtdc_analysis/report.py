@@ -293,6 +293,11 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
     notes = []
     if done.empty:
         return notes
+    if "source" in done and (done["source"] == "store").any():
+        notes += _closed_loop_simulated_charts(done[done["source"] == "store"], out, tag, save)
+        done = done[done["source"] != "store"]
+        if done.empty:
+            return notes
     axes = [p for p in _CAMERA_AXES if p in done and done[p].nunique() > 1]
     taus = sorted(done["truth_tau_s"].dropna().unique()) if "truth_tau_s" in done else [None]
     for param in axes:
@@ -372,6 +377,74 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
     return notes
 
 
+def closed_loop_viscosity_rows(runs: pd.DataFrame) -> pd.DataFrame:
+    """Per simulated passage and strain measure: the closed-loop η_a, E_a and τ over seeds.
+
+    ``runs``: the runs table of a closed-loop store whose passages came from a
+    simulation store (``source = "store"``). Median and 16–84 % over the noise
+    realisations (``seed``) of the pooled fit: ``eta_a_pa_s`` (E_a·τ_a),
+    ``emodulus_a_pa`` (E_a from the LUT), ``tau_a_s``, and the same fit on
+    the true contours at the camera times (``tau_truth_contours_s``); with
+    the truth ``radius_um``, ``emodulus_pa``, ``eta_true_pa_s``.
+    """
+    rows = []
+    for _, r in runs.iterrows():
+        for m in ("inert_ratio_sq", "deform_even", "deform_odd"):
+            if f"{m}_eta_a_rel_error" not in r:
+                continue
+            eta = float(r["truth_viscosity_pa_s"])
+            e = float(r["truth_emodulus_pa"])
+            tau_true = float(r["truth_tau_s"])
+            rows.append({"radius_um": float(r["truth_radius_um"]), "emodulus_pa": e,
+                         "eta_true_pa_s": eta, "measure": m, "seed": r.get("seed", 0),
+                         "eta_a": (1 + float(r[f"{m}_eta_a_rel_error"])) * eta,
+                         "e_a": (1 + float(r[f"{m}_emodulus_rel_error"])) * e,
+                         "tau_a": float(r[f"{m}_tau_s"]),
+                         "tau_tc": (1 + float(r[f"{m}_tau_truth_contours_rel_error"])) * tau_true,
+                         "identified": bool(r[f"{m}_identified"])})
+    tab = pd.DataFrame(rows)
+    if tab.empty:
+        return tab
+    keys = ["radius_um", "emodulus_pa", "eta_true_pa_s", "measure"]
+    g = tab.groupby(keys, sort=False)
+    out = g.agg(eta_a_pa_s=("eta_a", "median"), emodulus_a_pa=("e_a", "median"),
+                tau_a_s=("tau_a", "median"), tau_truth_contours_s=("tau_tc", "median"),
+                n_seeds=("seed", "size"), n_identified=("identified", "sum")).reset_index()
+    out["eta_a_err_low"] = g["eta_a"].quantile(0.16).to_numpy()
+    out["eta_a_err_high"] = g["eta_a"].quantile(0.84).to_numpy()
+    out["eta_a_truth_contours_pa_s"] = out["emodulus_a_pa"] * out["tau_truth_contours_s"]
+    return out
+
+
+def _closed_loop_simulated_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -> list:
+    from rtdc_analysis import closedloop, plots
+
+    notes = []
+    rows = closed_loop_viscosity_rows(runs)
+    if rows.empty:
+        return notes
+    rows.to_csv(out / f"{tag}closedloop_simulated_viscosity.csv", index=False)
+    corrected, note = None, ""
+    try:
+        corr, table = closedloop.refit_correction(rows, emodulus_column="emodulus_a_pa")
+        table.to_csv(out / f"{tag}closedloop_simulated_correction.csv", index=False)
+        i2 = rows[rows["measure"] == "inert_ratio_sq"]
+        corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_a_pa"])
+        note = (f"regression on the closed-loop I² rows: {corr.coef_radius_per_um:.3g}·r "
+                f"{corr.coef_emodulus_per_pa:+.3g}·E_a {corr.coef_eta_a:+.3g}·η_a "
+                f"{corr.intercept_pa_s:+.3g}, R² = {corr.r2:.3f} ({corr.n_samples} passages)")
+    except ValueError as exc:
+        notes.append(f"closed-loop regression not refitted: {exc}")
+    fig = plots.viscosity_panels(rows, corrected=corrected, title="closed loop on the "
+                                 "simulated passages (4 kHz, 0.34 µm/px, noise ×1, 20 cells "
+                                 "pooled; bars: 16–84 % over noise realisations), E_a from "
+                                 f"our LUT\n{note}")
+    save(fig, f"{tag}closedloop_simulated_viscosity.png", "closed loop on simulated passages: "
+         "η_a = E_a·τ_a of I², D_even, D_odd, and I² over r and E, against the true η "
+         "(Fig. 3.12b through a camera)")
+    return notes
+
+
 def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -> list:
     from rtdc_analysis import closedloop, plots
 
@@ -410,24 +483,7 @@ def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, s
                 fig = plots.measure_curves(ce, m, title=title)
                 save(fig, name, f"{title} over the channel (seed Fig. 3.6–3.11)")
     records = list(store.records())
-    rows = closedloop.viscosity_rows(records)
-    if len(rows):
-        corr_note = ""
-        try:
-            corr, table = closedloop.refit_correction(rows)
-            table.to_csv(out / f"{tag}viscosity_correction.csv", index=False)
-            i2 = rows[rows["measure"] == "inert_ratio_sq"]
-            corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
-            corr_note = f"ours: R² = {corr.r2:.3f} on {corr.n_samples} runs"
-        except ValueError as exc:
-            corrected = None
-            notes.append(f"regression not refitted: {exc}")
-        fig = plots.viscosity_chart(rows, corrected=corrected,
-                                    title="simulated curves: η_a = E·τ_a against η (Fig. "
-                                    f"3.12b) {corr_note}")
-        save(fig, f"{tag}viscosity_simulated.png",
-             "apparent viscosity of the simulated curves against the true one (Fig. 3.12b)")
-        rows.to_csv(out / f"{tag}viscosity_simulated.csv", index=False)
+    notes += _fig312_charts(records, out, tag, save)
     vol = closedloop.volume_error_summary(records)
     if len(vol):
         vol.to_csv(out / f"{tag}volume_error.csv", index=False)
@@ -447,6 +503,70 @@ def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, s
         fig = plots.volume_error_chart(errors)
         save(fig, f"{tag}volume_error.png", "rotational-volume error over the channel "
              "(Fig. 3.13)")
+    return notes
+
+
+def _fig312_charts(records, out: pathlib.Path, tag: str, save) -> list:
+    """Seed Fig. 3.12: fits of the simulated inflow curves, η_a against η, our regression."""
+    from rtdc_analysis import closedloop, plots
+
+    notes = []
+    inflow = [r for r in records if r.parameters.get("scene") == "inflow"]
+    if not inflow:
+        return notes
+    try:
+        lut, _ = closedloop._resolve_loop_lut("ours")
+    except FileNotFoundError as exc:
+        lut = None
+        notes.append(f"E_a not looked up: {exc}")
+    rows = closedloop.viscosity_rows(inflow, lut=lut)
+    rows.to_csv(out / f"{tag}viscosity_simulated.csv", index=False)
+    # Fig. 3.12a: the r = 5 µm, E = 1.5 kPa runs (else the most common cell)
+    cells = rows.groupby(["radius_um", "emodulus_pa"]).size()
+    ref = (5.0, 1500.0) if (5.0, 1500.0) in cells.index else cells.idxmax()
+    chosen = sorted((r for r in inflow if np.isclose(r.parameters["radius_um"], ref[0])
+                     and np.isclose(r.parameters["emodulus_pa"], ref[1])),
+                    key=lambda r: float(r.parameters["viscosity_pa_s"]))
+    curves, fits = {}, {}
+    for r in chosen:
+        label = f"η = {float(r.parameters['viscosity_pa_s']):g} Pa s"
+        curves[label] = r.measures
+        fits[label] = closedloop.fit_passage_curves(r.measures)
+    fig = plots.relaxation_fits_chart(
+        curves, fits, title=f"simulated inflow, r = {ref[0]:g} µm, E = {ref[1] / 1e3:g} kPa: "
+        "strain measures and Kelvin–Voigt fits over 50–300 µm (Fig. 3.12a)")
+    save(fig, f"{tag}fig312a_fits.png", "simulated I², D_even, D_odd over the time since "
+         "the inlet with their Kelvin–Voigt fits (Fig. 3.12a)")
+    corrected, corr_note = None, ""
+    for eta_col, e_col, name in (("eta_a_pa_s", "emodulus_pa", ""),
+                                 ("eta_a_lut_pa_s", "emodulus_a_pa", "_lut")):
+        if rows[eta_col].notna().sum() < 5:
+            continue
+        try:
+            corr, table = closedloop.refit_correction(rows, eta_a_column=eta_col,
+                                                      emodulus_column=e_col)
+        except ValueError as exc:
+            notes.append(f"regression{name} not refitted: {exc}")
+            continue
+        table.attrs["n_samples"] = corr.n_samples
+        table.to_csv(out / f"{tag}viscosity_correction{name}.csv", index=False)
+        if not name:
+            i2 = rows[rows["measure"] == "inert_ratio_sq"]
+            corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
+            corr_note = (f"our regression: {corr.coef_radius_per_um:.3g}·r "
+                         f"{corr.coef_emodulus_per_pa:+.3g}·E {corr.coef_eta_a:+.3g}·η_a "
+                         f"{corr.intercept_pa_s:+.3g}, R² = {corr.r2:.3f} ({corr.n_samples} "
+                         "runs; paper: −5.49e-3, −1.82e-5, 1.12, −0.01, R² = 0.98)")
+    fig = plots.viscosity_panels(rows, corrected=corrected, reference={
+        "radius_um": ref[0], "emodulus_pa": ref[1]}, title="simulated inflow: η_a = E·τ_a "
+        f"against the true η (Fig. 3.12b)\n{corr_note}")
+    save(fig, f"{tag}fig312b_viscosity.png", "apparent viscosity of the simulated curves "
+         "against the true one: three measures, then I² over r and E with our regression "
+         "(Fig. 3.12b)")
+    fig = plots.viscosity_chart(rows, corrected=corrected,
+                                title="simulated curves: η_a = E·τ_a against η, all runs")
+    save(fig, f"{tag}viscosity_simulated.png",
+         "apparent viscosity of every simulated inflow run and measure against the true one")
     return notes
 
 

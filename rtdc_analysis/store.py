@@ -51,6 +51,7 @@ __all__ = [
     "ReferenceStore",
     "StoreFormatError",
     "write_run_file",
+    "write_store",
     "read_run_file",
     "verify_run_file",
     "collect",
@@ -263,6 +264,23 @@ def write_run_file(path, record: RunRecord) -> pathlib.Path:
     def fill(h5):
         h5.attrs["code_version"] = record.code_version
         _write_run(h5, record)
+
+    return _atomic_h5(pathlib.Path(path), fill)
+
+
+def write_store(path, records: Iterable[RunRecord]) -> pathlib.Path:
+    """Write several runs into one store file, atomically (e.g. a curated subset of a sweep)."""
+    records = list(records)
+    ids = [r.run_id for r in records]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"duplicate run ids: {sorted({i for i in ids if ids.count(i) > 1})}")
+    versions = sorted({r.code_version for r in records if r.code_version})
+
+    def fill(h5):
+        h5.attrs["code_version"] = "; ".join(versions)
+        h5.attrs["n_runs"] = len(records)
+        for rec in records:
+            _write_run(h5, rec)
 
     return _atomic_h5(pathlib.Path(path), fill)
 
