@@ -1,10 +1,13 @@
 """The demo report: a synthetic dRT-DC measurement analysed end to end, against its truth.
 
-:func:`demo_population` makes 24 cells of known radius, Young's modulus and
-viscosity (12 kinds, two of each) as analytic Kelvin–Voigt passages
-(:func:`rtdc_analysis.closedloop.kelvin_voigt_passage`): each relaxes after
-the channel inlet with τ = η/E and reaches the stationary shape that the
-look-up table assigns to its modulus. :func:`run_demo` renders them as a
+:func:`demo_population` makes the demo's cells. By default they are the
+simulated passages bundled with the package (:mod:`rtdc_analysis.refcurves`:
+r = 5 µm cells of E = 1–3 kPa and η = 0.0625–1 Pa s, simulated by this
+project's axisymmetric transient solver from the inlet reservoir to the end of
+the channel), five cells of each; where that file is missing (or with
+``source="analytic"``) 24 analytic Kelvin–Voigt passages
+(:func:`rtdc_analysis.closedloop.kelvin_voigt_passage`) whose I² relaxes
+after the inlet with τ = η/E exactly. :func:`run_demo` renders them as a
 10 kHz camera recording of the channel from 30 µm before the inlet to 330 µm
 after it (0.34 µm/px, blur and noise like the real recordings), then runs the
 ordinary analysis — segment, track, Kelvin–Voigt fit of I², D_even and D_odd,
@@ -18,6 +21,13 @@ a report folder:
     viscosity.png      recovered against true viscosity per cell
     frame.png          one camera frame with the detected contours
     summary.txt        the printed summary
+
+Besides the true τ = η/E, every cell carries ``tau_curve_s``: the same
+Kelvin–Voigt fit on its true (noise-free, camera-free) I² curve over the same
+window. The difference between the two is the error of the one-dimensional
+Kelvin–Voigt model itself (seed §3.5: η_a is biased even without a camera);
+the difference between ``tau_i2_s`` and ``tau_curve_s`` is the error of the
+imaging chain.
 
 The look-up table is dclab's HE-2D-FEM-22 when dclab is installed, else a
 table bundled with this package; with neither, E_a, the viscosities and the
@@ -46,12 +56,7 @@ DEMO_VISCOSITIES_PA_S = (0.2, 0.6)
 _NO_LUT_EPS1 = {1200.0: 1.7, 1500.0: 1.5, 3000.0: 1.2}
 
 
-def demo_population(lut=None, *, copies: int = 2):
-    """The demo's cells: one passage per (r, E, η) of the demo grid, ``copies`` times.
-
-    Larger cells travel slower (0.17 m/s at r = 5 µm, 0.16 m/s at 6 µm). With
-    a ``lut`` each stationary shape lies on the isoelastic line of its E.
-    """
+def _analytic_population(lut, copies):
     from rtdc_analysis.closedloop import kelvin_voigt_passage
 
     passages = []
@@ -63,6 +68,44 @@ def demo_population(lut=None, *, copies: int = 2):
             p.truth.update(emodulus_pa=e, viscosity_pa_s=eta)  # the intended truth
         passages.append(p)
     return passages * copies
+
+
+#: cells per kind of the default demo (bundled passages: 5 kinds; analytic: 12 kinds)
+DEMO_COPIES = {"bundled": 5, "analytic": 2}
+
+
+def demo_population(lut=None, *, copies: int | None = None, source: str = "auto"):
+    """The demo's cells: one passage per kind, ``copies`` times, each with its truth.
+
+    ``source``: ``"bundled"`` — the simulated passages of
+    :mod:`rtdc_analysis.refcurves` (from x = −40 µm on; true r, E, η of the
+    simulation); ``"analytic"`` — Kelvin–Voigt passages of the demo grid
+    (:data:`DEMO_RADII_UM` × :data:`DEMO_EMODULI_PA` × :data:`DEMO_VISCOSITIES_PA_S`;
+    larger cells travel slower, 0.17 m/s at r = 5 µm, 0.16 m/s at 6 µm; with a
+    ``lut`` each stationary shape lies on the isoelastic line of its E);
+    ``"auto"`` — bundled when the file is installed, else analytic.
+    ``copies`` defaults to :data:`DEMO_COPIES`. Every passage's truth gets
+    ``tau_curve_s``: the Kelvin–Voigt fit of its true I² curve over 50–300 µm.
+    """
+    from rtdc_analysis import closedloop, refcurves
+
+    if source not in ("auto", "bundled", "analytic"):
+        raise ValueError(f"source must be 'auto', 'bundled' or 'analytic', got {source!r}")
+    if source == "auto":
+        source = "bundled" if refcurves.BUNDLED_PATH.exists() else "analytic"
+    n = DEMO_COPIES[source] if copies is None else int(copies)
+    if n < 1:
+        raise ValueError(f"copies must be ≥ 1, got {copies}")
+    if source == "bundled":
+        kinds = refcurves.reference_passages(x_start_um=-40.0)
+        kinds.sort(key=lambda p: (p.truth["emodulus_pa"], p.truth["viscosity_pa_s"]))
+    else:
+        kinds = _analytic_population(lut, 1)
+    for p in kinds:
+        fit = closedloop.fit_passage_curves(p, measures=("inert_ratio_sq",))
+        p.truth["tau_curve_s"] = float(fit["tau_s"].iloc[0])
+        p.truth["demo_source"] = source
+    return kinds * n
 
 
 @dataclasses.dataclass
@@ -99,7 +142,16 @@ def _cell_table(res) -> pd.DataFrame:
                               "tau_ci_high_s": "tau_i2_ci_high_s",
                               "identified": "tau_i2_identified"})
     out["eta_a_rel_error"] = (out["eta_a_pa_s"] - out["eta_true_pa_s"]) / out["eta_true_pa_s"]
+    if "passage" in i2:
+        curve = np.array([t.get("tau_curve_s", np.nan) for t in res.truth], float)
+        idx = i2["passage"].to_numpy(float)
+        ok = np.isfinite(idx) & (idx >= 0)
+        out["tau_curve_s"] = np.where(ok, curve[np.where(ok, idx, 0).astype(int)], np.nan)
     return out.reset_index()
+
+
+_SOURCE_NOTE = {"bundled": "simulated passages bundled with the package",
+                "analytic": "analytic Kelvin–Voigt passages"}
 
 
 def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> str:
@@ -111,7 +163,8 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
         f"{res.stack.frames.shape[1]}×{res.stack.frames.shape[2]} px at "
         f"{s.frame_rate_hz:g} Hz, {s.pixel_size_um:g} µm/px, channel from "
         f"{s.view_x_um[0]:g} to {s.view_x_um[1]:g} µm around the inlet",
-        f"  cells: {s.n_cells} passed, {len(res.events)} sightings, "
+        f"  cells: {s.n_cells} passed ({_SOURCE_NOTE.get(res.truth[0].get('demo_source'), '')}), "
+        f"{len(res.events)} sightings, "
         f"{res.link_scores['n_tracks']} tracks (link precision "
         f"{res.link_scores['precision']:.3f}, recall {res.link_scores['recall']:.3f})",
         f"  look-up table: {lut_note}",
@@ -123,7 +176,13 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
         tau_err = (ok["tau_i2_s"] - ok["tau_true_s"]) / ok["tau_true_s"]
         lines.append(f"    τ error of identified cells: median {100 * np.median(tau_err):+.0f} %, "
                      f"middle half {100 * np.percentile(tau_err, 25):+.0f} … "
-                     f"{100 * np.percentile(tau_err, 75):+.0f} %")
+                     f"{100 * np.percentile(tau_err, 75):+.0f} % against τ = η/E")
+        if "tau_curve_s" in ok and ok["tau_curve_s"].notna().any():
+            model = (ok["tau_curve_s"] - ok["tau_true_s"]) / ok["tau_true_s"]
+            cam = (ok["tau_i2_s"] - ok["tau_curve_s"]) / ok["tau_curve_s"]
+            lines.append(f"      of which the Kelvin–Voigt model itself (fit of the true I² curve, no "
+                         f"camera): median {100 * np.nanmedian(model):+.0f} %; the camera "
+                         f"(segment, track, pooled sightings): median {100 * np.nanmedian(cam):+.0f} %")
     if cells["emodulus_pa"].notna().any():
         e_err = (cells["emodulus_pa"] - cells["emodulus_true_pa"]) / cells["emodulus_true_pa"]
         lines.append(f"  Young's modulus E_a: median error {100 * np.nanmedian(e_err):+.1f} % "
@@ -134,8 +193,8 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
                          f"{100 * np.nanmedian(eta_err):+.0f} %; η_corr (the paper's "
                          f"regression) median {np.nanmedian(ok['eta_corr_pa_s']):.3f} Pa s")
     lines.append("  per kind of cell (identified cells only):")
-    lines.append("     r [µm]  E [kPa]  η [Pa s]  τ true [ms]  τ found [ms]  E_a [kPa]  "
-                 "η_a [Pa s]  η_corr [Pa s]")
+    lines.append("     r [µm]  E [kPa]  η [Pa s]  τ true [ms]  τ curve [ms]  τ found [ms]  "
+                 "E_a [kPa]  η_a [Pa s]  η_corr [Pa s]")
     grp = cells.groupby(["radius_true_um", "emodulus_true_pa", "eta_true_pa_s"])
     for (r, e, eta), g in grp:
         gi = g[g["tau_i2_identified"].astype(bool)]
@@ -145,7 +204,8 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
             v = v[np.isfinite(v)]
             return f"{scale * np.median(v):.3f}" if v.size else "—"
 
-        lines.append(f"     {r:6.1f}  {e / 1e3:7.1f}  {eta:8.2f}  {1e3 * eta / e:11.3f}  "
+        lines.append(f"     {r:6.1f}  {e / 1e3:7.1f}  {eta:8.4g}  {1e3 * eta / e:11.3f}  "
+                     f"{med('tau_curve_s', 1e3, g) if 'tau_curve_s' in g else '—':>12s}  "
                      f"{med('tau_i2_s', 1e3):>12s}  {med('emodulus_pa', 1e-3, g):>9s}  "
                      f"{med('eta_a_pa_s'):>10s}  {med('eta_corr_pa_s'):>13s}")
     for n in res.notes:
@@ -156,11 +216,13 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
     return "\n".join(lines)
 
 
-def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0, copies: int = 2,
-             progress: bool = False, log=print) -> DemoReport:
+def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
+             copies: int | None = None, source: str = "auto", progress: bool = False,
+             log=print) -> DemoReport:
     """Render, analyse and report the demo recording into ``out_dir`` (created).
 
-    ``copies``: cells of each of the 12 kinds (2: 24 cells).
+    ``source``, ``copies``: the cells (:func:`demo_population`; default the
+    bundled simulated passages, 5 cells of each of the 5 kinds).
     """
     from rtdc_analysis import closedloop, plots
 
@@ -170,8 +232,12 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0, copies:
     lut, lut_note = closedloop.default_lut()
     if log:
         log(f"look-up table: {lut_note}")
-        log(f"making {12 * copies} cells of known size, stiffness and viscosity …")
-    passages = demo_population(lut, copies=copies)
+    passages = demo_population(lut, copies=copies, source=source)
+    kind = passages[0].truth.get("demo_source", source)
+    if log:
+        what = ("simulated passages bundled with the package" if kind == "bundled"
+                else "analytic Kelvin–Voigt passages")
+        log(f"{len(passages)} cells of known size, stiffness and viscosity ({what}) …")
     settings = closedloop.ClosedLoopSettings(frame_rate_hz=frame_rate_hz, n_cells=len(passages),
                                              seed=seed)
     if log:
