@@ -297,3 +297,80 @@ def test_closed_loop_on_a_stored_run(tmp_path, passage):
     assert i2["tau_truth_contours_rel_error"] == pytest.approx(0, abs=0.01)
     with pytest.raises(ValueError, match="needs store"):
         cl.run_closed_loop(source="store")
+
+
+# ----------------------------------------------------------------------------
+# simulated passages in a store: selection, E_a of the stationary contours
+# ----------------------------------------------------------------------------
+def _dclab_emodulus_pa(area_um, deform):
+    dclab_emod = pytest.importorskip("dclab.features.emodulus")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return 1e3 * float(dclab_emod.get_emodulus(
+            area_um=np.array([area_um]), deform=np.array([deform]), medium=6.0,
+            channel_width=20.0, flow_rate=0.04, px_um=0, temperature=None,
+            lut_data="HE-2D-FEM-22")[0])
+
+
+def test_stationary_emodulus_agrees_with_dclab(passage, lut):
+    m = passage.measures()
+    e, area, deform = cl.stationary_emodulus(m, lut)
+    x = m["x_um"].to_numpy()
+    sel = (x >= 250) & (x <= 300)
+    assert area == pytest.approx(m["area_um"][sel].mean())
+    assert deform == pytest.approx(m["deform"][sel].mean())
+    assert e == pytest.approx(_dclab_emodulus_pa(area, deform), rel=2e-3)
+    # our own table (made by the simulator) agrees with the COMSOL one within a few per cent
+    ours = cl.stationary_emodulus(m, cl.our_lut())[0]
+    assert ours == pytest.approx(e, rel=0.03)
+    assert np.isnan(cl.stationary_emodulus(m, lut, stationary_x_um=(900.0, 950.0))[0])
+    with pytest.raises(ValueError, match="deform"):
+        cl.stationary_emodulus(m.drop(columns="deform"), lut)
+
+
+def _store_of(tmp_path, passage, params_list):
+    from rtdc_analysis import store
+
+    m = passage.measures()
+    recs = [store.RunRecord(run_id=f"run{i}", runner="simulate", measures=m,
+                            contours=passage.contours_um, parameters=p)
+            for i, p in enumerate(params_list)]
+    return store.write_store(tmp_path / "store.h5", recs)
+
+
+def test_select_record_by_parameters(tmp_path, passage):
+    base = {"scene": "inflow", "radius_um": 5.0, "emodulus_pa": 1500.0}
+    path = _store_of(tmp_path, passage, [{**base, "viscosity_pa_s": 0.3},
+                                         {**base, "viscosity_pa_s": 0.6},
+                                         {**base, "scene": "outflow", "viscosity_pa_s": 0.3}])
+    assert cl.select_record(path, viscosity_pa_s=0.3).run_id == "run0"
+    assert cl.select_record(path, scene="outflow", viscosity_pa_s=0.3).run_id == "run2"
+    assert cl.select_record(path, run_id="run1").parameters["viscosity_pa_s"] == 0.6
+    with pytest.raises(ValueError, match="2 finished inflow runs"):
+        cl.select_record(path, radius_um=5.0)
+    with pytest.raises(ValueError, match="0 finished inflow runs.*0.45"):
+        cl.select_record(path, viscosity_pa_s=0.45)
+    # the runner finds the run by its physical parameters and keeps its truth
+    out = cl.run_closed_loop(source="store", store=str(path), viscosity_pa_s=0.6, n_cells=3,
+                             frame_rate_hz=4000.0, lut=None)
+    assert out["summary"]["truth_viscosity_pa_s"] == 0.6
+    assert out["summary"]["truth_source_run_id"] == "run1"
+
+
+def test_viscosity_rows_with_a_lut_and_the_refit_on_looked_up_moduli(passage, lut):
+    m = passage.measures()
+    recs = [types.SimpleNamespace(run_id=f"r{k}", status="done", measures=m, parameters={
+        "scene": "inflow", "radius_um": 5.0, "emodulus_pa": 1500.0, "viscosity_pa_s": eta})
+        for k, eta in enumerate([0.1, 0.2, 0.3, 0.4, 0.5, 0.6])]
+    rows = cl.viscosity_rows(recs, lut=lut)
+    e_ref = _dclab_emodulus_pa(*cl.stationary_emodulus(m, lut)[1:])
+    np.testing.assert_allclose(rows["emodulus_a_pa"], e_ref, rtol=2e-3)
+    np.testing.assert_allclose(rows["eta_a_lut_pa_s"], rows["emodulus_a_pa"] * rows["tau_a_s"])
+    # the same curve for every η: η_a carries no information, the fit says so (R² = 0)
+    corr, _ = cl.refit_correction(rows, eta_a_column="eta_a_lut_pa_s",
+                                  emodulus_column="emodulus_a_pa")
+    assert corr.r2 == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="lack 'nope'"):
+        cl.refit_correction(rows, eta_a_column="nope")
+    with pytest.raises(ValueError, match="no look-up table"):
+        cl.viscosity_rows(recs, lut="none")

@@ -274,3 +274,27 @@ def test_a_crashing_worker_is_recorded_and_the_sweep_goes_on(tmp_path):
     assert st.loc["crash", "attempts"] == 1 + sweep.ALLOWED_WORKER_DEATHS
     log = (tmp_path / "out" / "logs" / f"{specs[0].run_id}.log").read_text()
     assert "=== driver" in log
+
+
+def test_reduced_grids_are_parts_of_the_papers_grid():
+    """The reduced seed grid, the bundled set and the closed-loop grid are consistent subsets."""
+    here = sweep.pathlib.Path(sweep.__file__).parent / "configs"
+    keys = ["scene", "radius_um", "emodulus_pa", "viscosity_pa_s"]
+    full = sweep.load_config(here / "seed_grid.toml").table()
+    reduced = sweep.load_config(here / "seed_grid_reduced.toml").table()
+    bundled = sweep.load_config(here / "reference_curves.toml").table()
+    loop = sweep.load_config(here / "seed_grid_closedloop.toml").table()
+    in_full = {tuple(r) for r in full[keys].itertuples(index=False)}
+    assert {tuple(r) for r in reduced[keys].itertuples(index=False)} <= in_full
+    assert reduced["run_id"].is_unique and len(reduced) == 23
+    # the bundled runs are the reduced sweep's runs (same ids), so its store can be bundled
+    assert set(bundled["run_id"]) <= set(reduced["run_id"])
+    from rtdc_analysis.refcurves import REFERENCE_SET
+
+    assert {tuple(r) for r in bundled[keys].itertuples(index=False)} == set(REFERENCE_SET)
+    # the closed loop covers every inflow run of the reduced grid, three noise realisations
+    inflow = reduced[reduced["scene"] == "inflow"]
+    cells = {tuple(r) for r in inflow[keys[1:]].itertuples(index=False)}
+    assert {tuple(r) for r in loop[keys[1:]].itertuples(index=False)} == cells
+    assert (loop.groupby(keys[1:]).size() == 3).all()
+    assert set(loop["source"]) == {"store"} and set(loop["lut"]) == {"ours"}
