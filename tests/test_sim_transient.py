@@ -254,6 +254,21 @@ def test_a_stationary_cell_stays_stationary_in_the_channel(stationary_then_outfl
     assert np.max(np.abs(m["volume_change"])) < 1e-9
 
 
+@pytest.mark.slow
+def test_settling_in_the_channel_reaches_the_stationary_scene_shape(stationary_then_outflow_start):
+    """The outflow's fallback start (an elastic cell released in the channel and carried by this
+    transient solver) against the stationary scene's co-moving solver: same D and velocity."""
+    from rtdc_analysis.sim import simulate
+
+    stat, _ = stationary_then_outflow_start
+    res = simulate("outflow", 5.0, 1500.0, 0.1, mesh_level=0, x_start_um=120.0, x_end_um=122.0,
+                   outflow_start="settle")
+    assert res.parameters["outflow_start"].startswith("settled")
+    m0 = res.measures.iloc[0]
+    assert m0["deform"] == pytest.approx(stat.measures["deform"].iloc[0], rel=3e-3)
+    assert m0["velocity_m_s"] == pytest.approx(stat.measures["velocity_m_s"].iloc[0], rel=1e-3)
+
+
 def test_transient_result_keeps_the_passage_contract(stationary_then_outflow_start, tmp_path):
     """What Passage.from_simulation and the sweep store need: per row time, position, velocity,
     true volume, contour measures incl. volume_rot, one camera contour and surface table per row."""

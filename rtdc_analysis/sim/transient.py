@@ -537,6 +537,8 @@ class FieldTransfer:
 # one time step: monolithic Newton of fluid and cell
 # -------------------------------------------------------------------------------------
 _DEBUG = False
+#: a chord (stale-Jacobian) iteration is kept only while it reduces the residual by this factor
+_CHORD_CONTRACTION = 0.25
 _DEBUG_HOOK = None
 
 
@@ -614,7 +616,11 @@ def _solve_step(cell: PassageCell, space: FluidSpace, forms, *, a0: float, solid
         except (ValueError, FloatingPointError) as exc:
             raise StepFailed(f"fluid assembly failed: {exc}", "inverted fluid element")
         try:
-            Ks, Rs = cell.material.assemble(cell.basis, xs, **kv)
+            # the line search needs residuals only: the solid tangent is most of the assembly cost
+            if jacobian:
+                Ks, Rs = cell.material.assemble(cell.basis, xs, **kv)
+            else:
+                Ks, Rs = None, cell.material.assemble_residual(cell.basis, xs, **kv)
         except InvertedElementError as exc:
             raise StepFailed(str(exc), "inverted cell element")
         r = rows @ Rf
@@ -693,8 +699,9 @@ def _solve_step(cell: PassageCell, space: FluidSpace, forms, *, a0: float, solid
             if alpha == 1.0 and dw <= newton_tol_m and du <= 1e-5 and dp <= 1e-4 and dps <= 1e-4:
                 return StepSolution(cache["xs"], cache["z"], cache["mesh"], cache["basis"], it, hist, cache["corr"],
                                     factorisations)
-            # chord iterations while they contract fast; a fresh Jacobian otherwise
-            slow = alpha < 1.0 or (last_step is not None and step_norm > 0.5 * last_step)
+            # chord iterations while the residual contracts fast; a fresh Jacobian otherwise (the power-law
+            # viscosity makes the tangent of the Newton start a poor one: stale chords stagnate)
+            slow = alpha < 1.0 or rn > _CHORD_CONTRACTION * hist[-2]
             last_step = step_norm
             fresh = False
             A = None
@@ -812,6 +819,8 @@ def simulate_passage(
     on_failure: str = "raise",
     progress=None,
     geometry: str = "axisymmetric",
+    outflow_start: str = "auto",
+    _final_state: Optional[dict] = None,
 ):
     """Simulate the transient passage of a Kelvin–Voigt cell (``scene`` = ``"inflow"`` | ``"outflow"``).
 
@@ -860,6 +869,13 @@ def simulate_passage(
     on_failure
         ``"raise"`` (:class:`PassageError` with ``.partial``) or ``"return"``
         (the partial result, ``parameters["complete"] = False``).
+    outflow_start
+        How the outflow's stationary start shape is found: ``"stationary"``
+        (the stationary scene's co-moving solver on the same cell mesh),
+        ``"settle"`` (this transient solver: an elastic cell released in the
+        channel at 0.3 L and carried 60 µm, by when it is stationary: the
+        shape does not depend on η_c, §3.4) or ``"auto"`` (stationary, and
+        settle where the stationary solver fails, e.g. r ≥ 6 µm at 1 kPa).
     progress
         ``None``, ``True`` (one line per stored state) or a callable
         ``progress(info)`` with keys ``x_um``, ``x_start_um``, ``x_end_um``,
@@ -875,6 +891,15 @@ def simulate_passage(
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
     t_wall0 = time.perf_counter()
+    locals_for_settle = dict(
+        channel_width_um=channel_width_um, flow_rate_ul_s=flow_rate_ul_s,
+        fluid_consistency_pa_sn=fluid_consistency_pa_sn, fluid_index=fluid_index,
+        fluid_density_kg_m3=fluid_density_kg_m3, bulk_modulus_pa=bulk_modulus_pa, inertia=inertia,
+        mesh_level=mesh_level, time_tol=time_tol, dt_initial_s=dt_initial_s, dt_max_s=dt_max_s, dt_min_s=dt_min_s,
+        max_travel_radii=max_travel_radii, ramp_steps=ramp_steps, inflow_profile=inflow_profile, chip=chip,
+        roi_um=roi_um, min_wall_gap_fraction=min_wall_gap_fraction, max_steps=max_steps,
+        newton_max_iter=newton_max_iter, coupling_tol=coupling_tol, linear_method=linear_method,
+        radius_um=radius_um, emodulus_pa=emodulus_pa)
     if scene not in PASSAGE_SCENES:
         raise ValueError(f"scene must be one of {PASSAGE_SCENES}, got {scene!r}")
     if geometry != "axisymmetric":
@@ -941,8 +966,24 @@ def simulate_passage(
     solid0 = cell.translation_state(x0_um * 1e-6)
     velocity0 = 0.0
     if scene == "outflow":
-        solid0, velocity0, stat_info = _stationary_start(cell, cell_mesh, material, fluid, Q, R_c_um, a, x0_um,
-                                                         apparent_viscosity, linear_method)
+        if outflow_start not in ("auto", "stationary", "settle"):
+            raise ValueError(f"outflow_start must be 'auto', 'stationary' or 'settle', got {outflow_start!r}")
+        start_error = None
+        if outflow_start in ("auto", "stationary"):
+            try:
+                solid0, velocity0, stat_info = _stationary_start(cell, cell_mesh, material, fluid, Q, R_c_um, a,
+                                                                 x0_um, apparent_viscosity, linear_method,
+                                                                 inertia=inertia)
+                stat_info["outflow_start"] = "stationary scene"
+            except FSIError as exc:
+                if outflow_start == "stationary":
+                    raise
+                start_error = exc
+        if outflow_start == "settle" or start_error is not None:
+            settle_kwargs = {k: v for k, v in locals_for_settle.items()}
+            solid0, velocity0, stat_info = _settled_start(cell, x0_um, settle_kwargs, chip)
+            stat_info["outflow_start"] = "settled in the channel" + (
+                f" (the stationary solver failed: {start_error.reason})" if start_error is not None else "")
         parameters.update(stat_info)
         ramp_time = 0.0
     else:
@@ -1141,6 +1182,11 @@ def simulate_passage(
         dt *= factor
     parameters.update({"steps": steps, "rejected_steps": rejected, "wall_time_s": time.perf_counter() - t_wall0,
                        "reference_volume_um3": ref_volume * 1e18})
+    if _final_state is not None:
+        _final_state.update(solid=states[-1].solid.copy(), velocity_m_s=float(rows[-1]["velocity_m_s"]),
+                            x_um=float(rows[-1]["x_um"]), deform=np.asarray(
+                                measure(contours[-6:], pixel_size_um=1.0)["deform"]), x_tail_um=np.array(
+                                [r["x_um"] for r in rows[-6:]]))
     return _result(scene, parameters, rows, contours, meridians, surfaces, history, measure, complete=True)
 
 
@@ -1179,7 +1225,42 @@ def _result(scene, parameters, rows, contours, meridians, surfaces, history, mea
     return SimulationResult(scene, params, table, list(contours), list(meridians), list(surfaces), list(history))
 
 
-def _stationary_start(cell, cell_mesh, material, fluid, Q, R_c_um, a, x0_um, apparent_viscosity, linear_method):
+#: travel [µm] of the elastic cell released in the channel for the outflow's settled start: it
+#: follows the flow within η_f/μ ≈ 20 µs (≈ 4 µm); D is checked to be stationary at the end
+_SETTLE_DISTANCE_UM = 60.0
+
+
+def _settled_start(cell: PassageCell, x0_um: float, kwargs: dict, chip):
+    """The stationary shape from this solver: an elastic cell released at rest at 0.3 L and carried 60 µm.
+
+    An elastic cell (η_c = 0) follows the channel flow within the fluid's own
+    relaxation time η_f/μ ≈ 20 µs (≈ 4 µm of travel); the last states are
+    checked to be stationary (D changing by < 0.2 % over the last five
+    steps), else FSIError("settling did not become stationary"). Returns
+    (solid state translated to x₀, velocity, parameters to record).
+    """
+    t0 = time.perf_counter()
+    kw = dict(kwargs)
+    radius_um, emodulus_pa = kw.pop("radius_um"), kw.pop("emodulus_pa")
+    x_s = 0.3 * chip.channel_length_um
+    out: dict = {}
+    simulate_passage("inflow", radius_um, emodulus_pa, viscosity_pa_s=0.0, x_start_um=x_s,
+                     x_end_um=x_s + _SETTLE_DISTANCE_UM, on_failure="raise", progress=None, _final_state=out, **kw)
+    D = out["deform"]
+    change = float(np.ptp(D) / max(np.mean(D), 1e-12))
+    if change > 2e-3:
+        raise FSIError(f"the elastic cell released in the channel was not stationary after "
+                       f"{_SETTLE_DISTANCE_UM:g} µm (D varies by {change:.2%} over the last steps)",
+                       "settling did not become stationary")
+    solid = out["solid"].copy()
+    solid[cell.node_dofs[0]] += (x0_um - out["x_um"]) * 1e-6
+    return solid, out["velocity_m_s"], {"stationary_velocity_m_s": out["velocity_m_s"],
+                                        "settling_wall_time_s": time.perf_counter() - t0,
+                                        "settling_deform_change": change}
+
+
+def _stationary_start(cell, cell_mesh, material, fluid, Q, R_c_um, a, x0_um, apparent_viscosity, linear_method,
+                      inertia=False):
     """The stationary scene's state on the same cell mesh, translated to x₀ (the outflow's start).
 
     Returns (solid state, cell velocity [m/s], parameters to record).
@@ -1189,7 +1270,7 @@ def _stationary_start(cell, cell_mesh, material, fluid, Q, R_c_um, a, x0_um, app
     from rtdc_analysis.sim.scenes import pipe_profile
 
     profile, u_mean, u_max = pipe_profile(Q, R_c_um * 1e-6, fluid.n)
-    forms = NavierStokesForms(fluid, "axisymmetric", inertia=False)
+    forms = NavierStokesForms(fluid, "axisymmetric", inertia=inertia)
     co_fluid = CoMovingFluid(cell_mesh.fluid, forms, profile, interface_nodes=cell_mesh.fluid_interface_nodes,
                              linear_method=linear_method)
     st_cell = StationaryCell(cell_mesh.cell, replace(material, viscosity_pa_s=0.0),
