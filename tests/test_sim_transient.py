@@ -343,3 +343,41 @@ def test_cli_simulates_a_short_inflow(tmp_path, capsys):
     assert res.complete and res.scene == "inflow" and res.measures["x_um"].iloc[-1] >= -97.0
     assert "inflow: cell at x" in capsys.readouterr().err
     assert main(["simulate", "inflow", "--radius", "5", "--emodulus", "1500", "-o", str(out)]) == 2
+
+
+# -------------------------------------------------------------------------------------
+# full passages (slow: minutes each)
+# -------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_inflow_passage_ends_in_the_stationary_scene_shape_and_keeps_its_volume():
+    """The whole inflow (x = −100 → 260 µm) on the coarse mesh against the stationary scene's
+    co-moving solver (an independent solver) on the same mesh level: D within 1 % once the cell is
+    stationary (τ = η_c/E = 83 µs ≪ the 1.5 ms in the channel); volume within 0.1 % (seed: 0.32 %);
+    the deformation peaks at the inlet, well above the stationary value (seed Fig. 3.6)."""
+    from rtdc_analysis.sim import simulate
+
+    stat = simulate("stationary", 5.0, 1500.0, mesh_level=0)
+    res = simulate("inflow", 5.0, 1500.0, 0.125, mesh_level=0, x_end_um=260.0)
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    assert np.interp(250.0, x, d) == pytest.approx(stat.deform, rel=0.01)
+    assert np.max(np.abs(m["volume_change"])) < 1e-3
+    assert np.max(np.abs(m["volume_rot"] / m["volume_rot"].iloc[0] - 1.0)) < 1e-3
+    k = int(np.argmax(d))
+    assert -15.0 < x[k] < 15.0 and d[k] > 1.5 * stat.deform
+
+
+@pytest.mark.slow
+def test_outflow_shows_the_second_deformation_peak_behind_the_outlet():
+    """Seed §3.4 / Fig. 3.7: leaving the channel, a low-viscosity cell is compressed by the slowing
+    fluid and its deformation rises again above the stationary value before it relaxes."""
+    from rtdc_analysis.sim import simulate
+
+    res = simulate("outflow", 5.0, 1500.0, 0.1, mesh_level=0, x_end_um=340.0, time_tol=5e-4)
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    behind = (x > 295.0) & (x < 340.0)
+    assert d[behind].max() > 1.2 * d[0]
+    assert np.max(np.abs(m["volume_change"])) < 1e-3
