@@ -76,10 +76,21 @@ __all__ = [
     "volume_error",
     "volume_error_summary",
     "FIT_MEASURES",
+    "SIM_FIT_WINDOW_X_UM",
+    "SIM_STATIONARY_X_UM",
 ]
 
 #: the strain measures of seed §3.5 (relax names) and their table columns
 FIT_MEASURES = {"inert_ratio_sq": "I²", "deform_even": "D_even", "deform_odd": "D_odd"}
+
+#: fit window for simulated passages [µm after the inlet]: the seed's 50 µm start; the end
+#: at 280 µm, not the outlet at 300, because the centroid of a 5 µm cell at x ≥ 270–280 µm
+#: already feels the outlet expansion (I² falls by 2 % at 290 µm and by 17 % at 300 µm in
+#: our runs), which a fit up to 300 µm mistakes for relaxation (τ at the search bound for
+#: fast cells); 250–280 µm changes τ by < 1 %
+SIM_FIT_WINDOW_X_UM = (50.0, 280.0)
+#: region of the relaxed ("stationary") shape for E_a in simulated passages [µm after the inlet]
+SIM_STATIONARY_X_UM = (230.0, 270.0)
 
 #: samples of the polar radius used to interpolate stored contours in time
 _POLAR_SAMPLES = 256
@@ -1039,7 +1050,8 @@ def fit_passage_curves(curve, *, measures: Sequence[str] = tuple(FIT_MEASURES),
     return pd.DataFrame(rows)
 
 
-def stationary_emodulus(measures: pd.DataFrame, lut, *, stationary_x_um: tuple = (250.0, 300.0),
+def stationary_emodulus(measures: pd.DataFrame, lut, *,
+                        stationary_x_um: tuple = SIM_STATIONARY_X_UM,
                         inlet_x_um: float = 0.0) -> tuple:
     """(E_a [Pa], area [µm²], deform) of the true contours in the stationary region (seed §3.4).
 
@@ -1076,9 +1088,9 @@ _VISCOSITY_ROW_COLUMNS = ["run_id", "measure", "radius_um", "emodulus_pa", "eta_
 
 
 def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
-                   window_x_um: tuple = (50.0, 300.0), inlet_x_um: float = 0.0,
+                   window_x_um: tuple = SIM_FIT_WINDOW_X_UM, inlet_x_um: float = 0.0,
                    scene: str | None = "inflow", lut=None,
-                   stationary_x_um: tuple = (250.0, 300.0)) -> pd.DataFrame:
+                   stationary_x_um: tuple = SIM_STATIONARY_X_UM) -> pd.DataFrame:
     """η_a = E·τ_a of every simulated run and measure beside the true η (seed Fig. 3.12b).
 
     ``records``: store runs (:class:`~rtdc_analysis.store.RunRecord`, e.g.
@@ -1089,7 +1101,10 @@ def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
     ``lut`` (a table, a path, "ours" or "default") also the apparent modulus
     ``emodulus_a_pa`` of the stationary true contours
     (:func:`stationary_emodulus`) and ``eta_a_lut_pa_s`` = E_a·τ_a, as an
-    experiment would compute it. Columns: ``run_id``, ``measure``,
+    experiment would compute it. The fit window and the stationary region
+    default to :data:`SIM_FIT_WINDOW_X_UM` and :data:`SIM_STATIONARY_X_UM`
+    (the seed's window ends at the outlet, 300 µm; see there why ours ends
+    earlier). Columns: ``run_id``, ``measure``,
     ``radius_um``, ``emodulus_pa``, ``eta_true_pa_s``, ``tau_a_s``,
     ``eta_a_pa_s``, ``identified``, ``reason``, ``eps1``, ``eps2``,
     ``emodulus_a_pa``, ``eta_a_lut_pa_s``.

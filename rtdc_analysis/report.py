@@ -85,7 +85,9 @@ def demo_population(lut=None, *, copies: int | None = None, source: str = "auto"
     ``lut`` each stationary shape lies on the isoelastic line of its E);
     ``"auto"`` — bundled when the file is installed, else analytic.
     ``copies`` defaults to :data:`DEMO_COPIES`. Every passage's truth gets
-    ``tau_curve_s``: the Kelvin–Voigt fit of its true I² curve over 50–300 µm.
+    ``tau_curve_s``: the Kelvin–Voigt fit of its true I² curve over the fit
+    window (50–300 µm after the inlet; for simulated passages
+    :data:`rtdc_analysis.closedloop.SIM_FIT_WINDOW_X_UM`).
     """
     from rtdc_analysis import closedloop, refcurves
 
@@ -101,8 +103,9 @@ def demo_population(lut=None, *, copies: int | None = None, source: str = "auto"
         kinds.sort(key=lambda p: (p.truth["emodulus_pa"], p.truth["viscosity_pa_s"]))
     else:
         kinds = _analytic_population(lut, 1)
+    window = closedloop.SIM_FIT_WINDOW_X_UM if source == "bundled" else (50.0, 300.0)
     for p in kinds:
-        fit = closedloop.fit_passage_curves(p, measures=("inert_ratio_sq",))
+        fit = closedloop.fit_passage_curves(p, measures=("inert_ratio_sq",), window_x_um=window)
         p.truth["tau_curve_s"] = float(fit["tau_s"].iloc[0])
         p.truth["demo_source"] = source
     return kinds * n
@@ -238,8 +241,12 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
         what = ("simulated passages bundled with the package" if kind == "bundled"
                 else "analytic Kelvin–Voigt passages")
         log(f"{len(passages)} cells of known size, stiffness and viscosity ({what}) …")
+    windows = {}
+    if kind == "bundled":  # simulated passages feel the outlet from ~270 µm on
+        windows = dict(window_x_um=closedloop.SIM_FIT_WINDOW_X_UM,
+                       stationary_x_um=closedloop.SIM_STATIONARY_X_UM)
     settings = closedloop.ClosedLoopSettings(frame_rate_hz=frame_rate_hz, n_cells=len(passages),
-                                             seed=seed)
+                                             seed=seed, **windows)
     if log:
         log(f"rendering {len(passages)} passages at {frame_rate_hz:g} Hz and analysing them "
             "(segment → track → fit → E_a, η_a, η_corr) …")
@@ -275,7 +282,8 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
         stat, lut, pixel_size_um=s.pixel_size_um, color="emodulus_pa" if lut is not None
         else None, lut_note="" if lut is not None else "no look-up table: isoelastic lines "
         "skipped (install dclab for HE-2D-FEM-22)",
-        title="stationary cells (250–300 µm after the inlet)")
+        title=f"stationary cells ({s.stationary_x_um[0]:g}–{s.stationary_x_um[1]:g} µm after "
+        "the inlet)")
     save(fig, "area_deform.png")
 
     tr = res.tracks
@@ -594,13 +602,15 @@ def _fig312_charts(records, out: pathlib.Path, tag: str, save) -> list:
                      and np.isclose(r.parameters["emodulus_pa"], ref[1])),
                     key=lambda r: float(r.parameters["viscosity_pa_s"]))
     curves, fits = {}, {}
+    win = closedloop.SIM_FIT_WINDOW_X_UM
     for r in chosen:
         label = f"η = {float(r.parameters['viscosity_pa_s']):g} Pa s"
         curves[label] = r.measures
-        fits[label] = closedloop.fit_passage_curves(r.measures)
+        fits[label] = closedloop.fit_passage_curves(r.measures, window_x_um=win)
     fig = plots.relaxation_fits_chart(
-        curves, fits, title=f"simulated inflow, r = {ref[0]:g} µm, E = {ref[1] / 1e3:g} kPa: "
-        "strain measures and Kelvin–Voigt fits over 50–300 µm (Fig. 3.12a)")
+        curves, fits, window_x_um=win, title=f"simulated inflow, r = {ref[0]:g} µm, E = "
+        f"{ref[1] / 1e3:g} kPa: strain measures and Kelvin–Voigt fits over {win[0]:g}–{win[1]:g} "
+        "µm after the inlet (Fig. 3.12a)")
     save(fig, f"{tag}fig312a_fits.png", "simulated I², D_even, D_odd over the time since "
          "the inlet with their Kelvin–Voigt fits (Fig. 3.12a)")
     corrected, corr_note = None, ""

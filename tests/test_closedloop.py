@@ -316,7 +316,8 @@ def test_stationary_emodulus_agrees_with_dclab(passage, lut):
     m = passage.measures()
     e, area, deform = cl.stationary_emodulus(m, lut)
     x = m["x_um"].to_numpy()
-    sel = (x >= 250) & (x <= 300)
+    lo, hi = cl.SIM_STATIONARY_X_UM
+    sel = (x >= lo) & (x <= hi)
     assert area == pytest.approx(m["area_um"][sel].mean())
     assert deform == pytest.approx(m["deform"][sel].mean())
     assert e == pytest.approx(_dclab_emodulus_pa(area, deform), rel=2e-3)

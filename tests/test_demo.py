@@ -14,13 +14,14 @@ EXPECTED = {"cells.csv", "events.csv", "area_deform.png", "curves.png", "viscosi
 
 
 def test_demo_end_to_end(tmp_path, monkeypatch, capsys):
+    """The idealised cells (--cells analytic): τ = η/E holds exactly for their shapes."""
     pytest.importorskip("dclab")  # the LUT comes from dclab in this environment
     cwd = tmp_path / "cwd"
     cwd.mkdir()
     monkeypatch.chdir(cwd)
     out = tmp_path / "report"
     t0 = time.perf_counter()
-    assert main(["demo", "-o", str(out)]) == 0
+    assert main(["demo", "-o", str(out), "--cells", "analytic"]) == 0
     seconds = time.perf_counter() - t0
     assert seconds < 120, f"the demo took {seconds:.0f} s (budget: 2 minutes)"
     assert list(cwd.iterdir()) == []  # writes only into the report folder
@@ -60,7 +61,7 @@ def test_demo_without_a_lookup_table(tmp_path, monkeypatch):
     from rtdc_analysis.report import run_demo
 
     monkeypatch.setattr(closedloop, "default_lut", lambda: (None, "no look-up table here"))
-    rep = run_demo(tmp_path / "r", copies=1, log=None)
+    rep = run_demo(tmp_path / "r", copies=1, source="analytic", log=None)
     assert len(rep.cells) == 12
     assert rep.cells["emodulus_pa"].isna().all()
     assert rep.cells["tau_i2_s"].notna().all()
@@ -73,3 +74,73 @@ def test_demo_refuses_a_file_as_folder(tmp_path):
     f = tmp_path / "file"
     f.write_text("x")
     assert main(["demo", "-o", str(f)]) == 2
+
+
+def _kv_fit_scipy(t, y):
+    """Independent Kelvin–Voigt fit (scipy curve_fit) of ε1 + ε2·exp(−t/τ)."""
+    from scipy.optimize import curve_fit
+
+    def f(t, e1, e2, tau):
+        return e1 + e2 * np.exp(-t / tau)
+
+    p, _ = curve_fit(f, t, y, p0=(y[-1], y[0] - y[-1], (t[-1] - t[0]) / 3), maxfev=20000)
+    return p[2]
+
+
+def test_demo_from_the_bundled_simulations(tmp_path, monkeypatch, capsys):
+    """The default demo: cells rendered from the simulated passages bundled with the package.
+
+    References computed here, independently of the code under test: a scipy
+    Kelvin–Voigt fit of each bundled (camera-free) I² curve, and dclab's
+    look-up of each bundled stationary shape.
+    """
+    dclab_emod = pytest.importorskip("dclab.features.emodulus")
+    from rtdc_analysis import refcurves
+
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    out = tmp_path / "report"
+    t0 = time.perf_counter()
+    assert main(["demo", "-o", str(out)]) == 0
+    seconds = time.perf_counter() - t0
+    assert seconds < 120, f"the demo took {seconds:.0f} s (budget: 2 minutes)"
+    assert list(cwd.iterdir()) == []
+    assert {p.name for p in out.iterdir()} == EXPECTED
+    printed = capsys.readouterr().out
+    assert "simulated passages bundled with the package" in printed
+    cells = pd.read_csv(out / "cells.csv")
+    kinds = len(refcurves.REFERENCE_SET)
+    assert len(cells) == 5 * kinds and (cells["n_events"] >= 15).all()
+
+    ref = {}
+    for rec in refcurves.reference_store().records():
+        p, m = rec.parameters, rec.measures
+        x = m["x_um"].to_numpy()
+        t = m["time_s"].to_numpy()
+        t_in = np.interp(0.0, x, t)
+        win = (x >= 50) & (x <= 280)  # closedloop.SIM_FIT_WINDOW_X_UM (outlet felt beyond)
+        tau = _kv_fit_scipy(t[win] - t_in, m["inert_ratio_raw"].to_numpy()[win] ** 2)
+        stat = (x >= 230) & (x <= 270)
+        with np.errstate(all="ignore"):
+            e = 1e3 * float(dclab_emod.get_emodulus(
+                area_um=np.array([m["area_um"][stat].mean()]),
+                deform=np.array([m["deform"][stat].mean()]), medium=6.0, channel_width=20.0,
+                flow_rate=0.04, px_um=0, temperature=None, lut_data="HE-2D-FEM-22")[0])
+        ref[(p["emodulus_pa"], p["viscosity_pa_s"])] = (tau, e)
+    key = list(zip(cells["emodulus_true_pa"], cells["eta_true_pa_s"]))
+    tau_ref = np.array([ref[k][0] for k in key])
+    e_ref = np.array([ref[k][1] for k in key])
+    # the demo's camera-free τ is the same fit as scipy's on the same curve
+    np.testing.assert_allclose(cells["tau_curve_s"], tau_ref, rtol=0.02)
+    # through the camera: identified cells recover the curve's τ, median within 25 %
+    ok = cells["tau_i2_identified"].astype(bool).to_numpy()
+    assert ok.sum() >= 10
+    cam_err = cells["tau_i2_s"].to_numpy()[ok] / tau_ref[ok] - 1
+    assert abs(np.median(cam_err)) < 0.25
+    # E_a through the camera against dclab on the true stationary shape: pixel contours
+    # read the area low, so a few per cent low
+    e_err = cells["emodulus_pa"].to_numpy() / e_ref - 1
+    assert -0.15 < np.nanmedian(e_err) < 0.05
+    np.testing.assert_allclose(cells["eta_a_pa_s"][ok], (cells["emodulus_pa"] * cells["tau_i2_s"])[ok],
+                               rtol=1e-9)
