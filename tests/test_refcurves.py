@@ -131,8 +131,10 @@ def test_bundled_stationary_shapes_lie_near_dclab_isoelastics(bundled):
                 channel_width=20.0, flow_rate=0.04, px_um=0, temperature=None,
                 lut_data="HE-2D-FEM-22")[0])
         tau_over_transit = p["viscosity_pa_s"] / p["emodulus_pa"] / 1.7e-3
-        tol = 0.05 if tau_over_transit < 0.15 else 0.15
-        assert e == pytest.approx(p["emodulus_pa"], rel=tol), rec.parameters
+        if tau_over_transit < 0.15:
+            assert e == pytest.approx(p["emodulus_pa"], rel=0.05), rec.parameters
+        else:  # not yet fully deformed: it looks stiffer than it is, never softer
+            assert p["emodulus_pa"] <= e < 1.25 * p["emodulus_pa"], rec.parameters
 
 
 def test_closed_loop_on_a_bundled_simulated_passage():
