@@ -196,6 +196,7 @@ def test_charts_command_makes_every_figure(tmp_path):
     names = {p.name for p in out.glob("*.png")}
     for must in ("sim_simulation_stability.png", "sim_viscosity_simulated.png",
                  "sim_volume_error.png", "sim_curves_deform_inflow_E1500.png",
+                 "sim_fig312a_fits.png", "sim_fig312b_viscosity.png",
                  "cl_closedloop_error_vs_frame_rate_hz_tau0.3ms.png",
                  "cl_closedloop_stability.png"):
         assert must in names and f"`{must}`" in index
@@ -208,3 +209,31 @@ def test_charts_command_makes_every_figure(tmp_path):
     vol = pd.read_csv(out / "sim_volume_error.csv")
     assert len(vol) == 6 and vol["stationary_max_abs"].notna().all()
     assert main(["charts", str(tmp_path / "nothing"), "-o", str(out)]) == 2
+
+
+def test_charts_of_the_closed_loop_on_simulated_passages(tmp_path):
+    """Closed-loop runs whose passages come from a simulation store: Fig. 3.12b via the camera."""
+    from rtdc_analysis import sweep
+    from rtdc_analysis.cli import main
+    from rtdc_analysis.store import ReferenceStore
+
+    sim = _fake_simulation_store(tmp_path)
+    cfg = sweep.parse_config({"sweep": {"runner": "closedloop", "name": "clsim"},
+                              "defaults": {"source": "store", "store": str(sim), "n_cells": 4,
+                                           "lut": "ours", "frame_rate_hz": 10000.0},
+                              "grid": [{"radius_um": 5.0, "emodulus_pa": [1000.0, 1500.0],
+                                        "seed": [0, 1]}]})
+    rep = sweep.run_sweep(cfg, tmp_path / "clsim", scheduler="sync", progress=False)
+    assert rep.n_done == 4
+    out = tmp_path / "charts"
+    assert main(["charts", str(tmp_path / "clsim"), "-o", str(out)]) == 0
+    assert (out / "closedloop_simulated_viscosity.png").exists()
+    rows = pd.read_csv(out / "closedloop_simulated_viscosity.csv")
+    assert len(rows) == 2 * 3 and (rows["n_seeds"] == 2).all()
+    # the medians are those of the runs' own summaries, η_a = (1 + error)·η per seed
+    runs = ReferenceStore(tmp_path / "clsim" / "store.h5").runs()
+    for (e, m), g in rows.groupby(["emodulus_pa", "measure"]):
+        sub = runs[runs["truth_emodulus_pa"] == e]
+        per_seed = (1 + sub[f"{m}_eta_a_rel_error"]) * sub["truth_viscosity_pa_s"]
+        assert g["eta_a_pa_s"].iloc[0] == pytest.approx(per_seed.median())
+        assert g["eta_a_err_low"].iloc[0] <= g["eta_a_pa_s"].iloc[0] <= g["eta_a_err_high"].iloc[0]
