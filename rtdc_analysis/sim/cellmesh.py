@@ -21,6 +21,7 @@ SI units inside (metres); the builder takes µm.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -52,6 +53,13 @@ class CellChannelMesh:
         Geometry in metres.
     sizes_m
         Element sizes used (``interface``, ``cell``, ``wall``, ``far``).
+    geometry
+        ``"axisymmetric"`` (this module: meridian plane, :class:`skfem.MeshTri2`)
+        or ``"square3d"`` (:mod:`.cellmesh3d`: quarter of a rectangular duct,
+        :class:`skfem.MeshTet2`; ``channel_radius_m`` is then the smaller
+        half-side, and the interface nodes are ordered lexicographically).
+    channel_half_width_m, channel_half_height_m
+        Half-sides of the rectangular duct (``"square3d"`` only).
     """
 
     fluid: object
@@ -64,6 +72,14 @@ class CellChannelMesh:
     upstream_m: float
     downstream_m: float
     sizes_m: dict = field(default_factory=dict)
+    geometry: str = "axisymmetric"
+    channel_half_width_m: Optional[float] = None
+    channel_half_height_m: Optional[float] = None
+
+    @property
+    def dim(self) -> int:
+        """Spatial dimension of the meshes (2 for the meridian plane, 3 for the quarter duct)."""
+        return int(self.fluid.doflocs.shape[0])
 
     @property
     def n_elements(self) -> int:

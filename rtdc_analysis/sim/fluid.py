@@ -292,6 +292,18 @@ def set_velocity(basis, x, where, velocity_m_s) -> np.ndarray:
     return np.unique(np.concatenate(written))
 
 
+def _split_indices(basis):
+    """``basis.split_indices()`` (velocity, pressure DOF indices), computed once per basis."""
+    cached = getattr(basis, "_rtdc_split_indices", None)
+    if cached is None:
+        cached = tuple(basis.split_indices())
+        try:
+            basis._rtdc_split_indices = cached
+        except AttributeError:  # pragma: no cover - slotted basis classes
+            pass
+    return cached
+
+
 def _split_bases(basis):
     """(velocity basis for DOF bookkeeping only, pressure basis), built once per basis.
 
@@ -463,7 +475,7 @@ class NavierStokesForms:
         def field(arr, what):
             arr = np.asarray(arr, dtype=float)
             if arr.ndim == 1:
-                iu = basis.split_indices()[0]
+                iu = _split_indices(basis)[0]
                 if arr.shape[0] != iu.size:
                     raise ValueError(f"{what}: DOF vector of length {arr.shape[0]}, velocity basis has {iu.size}")
                 full = np.zeros(basis.N)
@@ -558,6 +570,23 @@ class NavierStokesForms:
         w = self.coefficients(basis, x, **kwargs)
         pbasis = _split_bases(basis)[1]
         return skfem.asm(self.pressure_schur_form, pbasis, eta=w["eta"])
+
+    def assemble_shape_derivative(self, basis, x):
+        """∂R/∂X: the steady residual's derivative with respect to the mesh node positions.
+
+        CSR matrix of shape (N, d·n_nodes); column ``k·n_nodes + n`` belongs
+        to coordinate k of P2 node n of the (quadratic) mesh. This is the
+        shape derivative an ALE Newton method needs to couple the mesh motion
+        to the flow (:mod:`.fsi`); it is exact (complex-step differentiation
+        of the vectorised element residuals). Steady forms only: no time
+        derivative, frame velocity, body force or depth averaging.
+        """
+        if self.depth_averaged:
+            raise NotImplementedError("the shape derivative is implemented for cartesian and axisymmetric geometry")
+        x = np.asarray(x, dtype=float)
+        if x.shape != (basis.N,):
+            raise ValueError(f"state vector has shape {x.shape}, the basis has {basis.N} DOFs")
+        return _shape_derivative(self, basis, x)
 
     # -- the forms -----------------------------------------------------------------
     def _build_forms(self):
@@ -850,7 +879,7 @@ def _assembly_data(basis):
     import skfem
 
     ub, pb = _split_bases(basis)
-    iu, ip = basis.split_indices()
+    iu, ip = _split_indices(basis)
     scalar = skfem.CellBasis(
         basis.mesh, getattr(skfem, _SCALAR_P2[type(basis.mesh).__name__])(), basis.mapping, quadrature=basis.quadrature
     )
@@ -868,7 +897,8 @@ def _assembly_data(basis):
     per_elem = max(nlu * (nlu + pb.Nbfun), nlu * d * dx.shape[1])
     data = dict(d=d, ns=ns, npr=pb.Nbfun, phi=phi, grad=grad, psi=psi, udofs=udofs, pdofs=pdofs,
                 dx=dx, x=np.asarray(basis.global_coordinates()), N=basis.N,
-                step=max(1, int(_CHUNK_VALUES // per_elem)), pattern=None)
+                step=max(1, int(_CHUNK_VALUES // per_elem)), pattern=None,
+                nodes=np.asarray(scalar.element_dofs), n_nodes=scalar.N)
     try:
         basis._rtdc_assembly_data = data
     except AttributeError:  # pragma: no cover
@@ -986,3 +1016,155 @@ def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
         J = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
         J.has_sorted_indices = True
     return J, R
+
+
+# -- shape derivative (ALE: the residual's dependence on the mesh node positions) ----------------
+
+def _reference_tables(basis):
+    """Scalar P2 / pressure shape functions on the reference element at the basis' quadrature points."""
+    cached = getattr(basis, "_rtdc_reference_tables", None)
+    if cached is not None:
+        return cached
+    import skfem
+
+    scalar = getattr(skfem, _SCALAR_P2[type(basis.mesh).__name__])()
+    pressure = basis.elem.elems[1]
+    Xr, W = basis.X, basis.W
+    ns = _assembly_data(basis)["ns"]
+    npr = _assembly_data(basis)["npr"]
+    phi = np.array([scalar.lbasis(Xr, a)[0] for a in range(ns)])  # (ns, Q)
+    dphi = np.array([scalar.lbasis(Xr, a)[1] for a in range(ns)])  # (ns, dim, Q)
+    psi = np.array([pressure.lbasis(Xr, c)[0] for c in range(npr)])  # (npr, Q)
+    cached = dict(phi=phi, dphi=dphi, psi=psi, W=np.asarray(W))
+    try:
+        basis._rtdc_reference_tables = cached
+    except AttributeError:  # pragma: no cover
+        pass
+    return cached
+
+
+def _inverse_and_det(Jm):
+    """Inverse and determinant of (d, d, ...) matrices, d = 2 or 3, written out (complex-safe)."""
+    d = Jm.shape[0]
+    if d == 2:
+        det = Jm[0, 0] * Jm[1, 1] - Jm[0, 1] * Jm[1, 0]
+        inv = np.empty_like(Jm)
+        inv[0, 0], inv[1, 1] = Jm[1, 1] / det, Jm[0, 0] / det
+        inv[0, 1], inv[1, 0] = -Jm[0, 1] / det, -Jm[1, 0] / det
+        return inv, det
+    a, b, c = Jm[0, 0], Jm[0, 1], Jm[0, 2]
+    dd, e, f = Jm[1, 0], Jm[1, 1], Jm[1, 2]
+    g, h, i = Jm[2, 0], Jm[2, 1], Jm[2, 2]
+    A, B, C = e * i - f * h, -(dd * i - f * g), dd * h - e * g
+    det = a * A + b * B + c * C
+    inv = np.empty_like(Jm)
+    inv[0, 0], inv[1, 0], inv[2, 0] = A / det, B / det, C / det
+    inv[0, 1], inv[1, 1], inv[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
+    inv[0, 2], inv[1, 2], inv[2, 2] = (b * f - c * e) / det, -(a * f - c * dd) / det, (a * e - b * dd) / det
+    return inv, det
+
+
+def _element_residuals(ns_forms, ref, Xe, Ue, Pe):
+    """Local residuals (E, ns·d) and (E, npr) of the steady forms on elements with node positions ``Xe``.
+
+    ``Xe`` (d, E, ns) node coordinates (may be complex: complex-step
+    derivatives), ``Ue`` (d, E, ns) velocity coefficients, ``Pe`` (E, npr).
+    The isoparametric map, the physical gradients, the weight (2πr) and the
+    hoop terms are all recomputed from ``Xe`` here, so the result is the
+    residual of :meth:`NavierStokesForms.assemble_residual` as a function of
+    the mesh node positions.
+    """
+    phi, dphi, psi, W = ref["phi"], ref["dphi"], ref["psi"], ref["W"]
+    d = Xe.shape[0]
+    Jm = np.einsum("iea,ajq->ijeq", Xe, dphi)  # dx_i/dξ_j
+    inv, det = _inverse_and_det(Jm)
+    sign = np.sign(det.real)
+    G = np.einsum("ajq,jieq->aieq", dphi, inv)  # ∂φ_a/∂x_i (ns, d, E, Q)
+    xq = np.einsum("iea,aq->ieq", Xe, phi)
+    dxw = det * sign * W[None, :] * _weight(xq, ns_forms.axisymmetric, None)
+    u = np.einsum("kea,aq->keq", Ue, phi)
+    gu = np.einsum("kea,ajeq->kjeq", Ue, G)
+    p = np.einsum("ec,cq->eq", Pe, psi)
+    S = _sym(gu)
+    g = 2.0 * _sym_inner(gu, gu)
+    axi = ns_forms.axisymmetric
+    if axi:
+        inv_r = 1.0 / xq[1]
+        hoop = u[1] * inv_r
+        g = g + 2.0 * hoop**2
+    fluid = ns_forms.fluid
+    floor = fluid.shear_rate_sq_floor_s2
+    if fluid.is_newtonian:
+        eta = fluid.m_pa_sn + 0.0 * g
+    else:
+        gb = np.where(g.real > floor, g, floor)
+        eta = fluid.m_pa_sn * gb ** (0.5 * (fluid.n - 1.0))
+    ns_, E = phi.shape[0], Xe.shape[1]
+    T = np.empty((ns_, d) + g.shape, dtype=G.dtype)
+    for k in range(d):
+        T[:, k] = S[k, 0] * G[:, 0]
+        for j in range(1, d):
+            T[:, k] += S[k, j] * G[:, j]
+    Dv = G.copy()
+    if axi:
+        T[:, 1] += hoop * phi[:, None, :] * inv_r
+        Dv[:, 1] += phi[:, None, :] * inv_r
+    div_u = np.einsum("iieq->eq", gu) + (u[1] * inv_r if axi else 0.0)
+    ru = np.einsum("akeq,eq->eak", T, 2.0 * eta * dxw) - np.einsum("akeq,eq->eak", Dv, p * dxw)
+    if ns_forms.inertia:
+        acc = np.einsum("kjeq,jeq->keq", gu, u)
+        ru = ru + ns_forms.fluid.density_kg_m3 * np.einsum("aq,keq,eq->eak", phi, acc, dxw)
+    rp = -np.einsum("cq,eq->ec", psi, div_u * dxw)
+    return ru.reshape(E, ns_ * d), rp
+
+
+def _shape_derivative(ns_forms, basis, x, *, complex_step: float = 1e-20):
+    """∂R/∂(node positions) of the steady residual as a CSR matrix (N, d·n_nodes), complex step.
+
+    Column ``k·n_nodes + n`` is the derivative with respect to coordinate k
+    of mesh node n (the P2 nodes of the quadratic mesh = the scalar P2 DOFs).
+    Each element's residual depends only on its own nodes, so perturbing the
+    same local node of every element at once gives one column block of all
+    element matrices per (local node, coordinate): ns·d complex evaluations
+    of the vectorised element residual, exact to round-off (no subtractive
+    cancellation, unlike finite differences).
+    """
+    import scipy.sparse as sp
+
+    A = _assembly_data(basis)
+    ref = _reference_tables(basis)
+    d, nsc, npr, N = A["d"], A["ns"], A["npr"], A["N"]
+    nodes = A["nodes"]  # (ns, E) mesh node of each local scalar function
+    n_nodes = A["n_nodes"]
+    E = nodes.shape[1]
+    doflocs = basis.mesh.doflocs
+    h = complex_step * float(np.max(np.ptp(doflocs, axis=1)))
+    nloc = nsc * d + npr
+    # ~30 complex temporaries of (ns, d, E_c, Q): keep each chunk near _CHUNK_VALUES / 4
+    Q = ref["W"].size
+    step = max(1, int(_CHUNK_VALUES // (4 * nsc * d * Q)))
+    rows_all, cols_all, vals_all = [], [], []
+    for e0 in range(0, E, step):
+        sl = slice(e0, min(E, e0 + step))
+        nd_c = nodes[:, sl]
+        Xe = np.ascontiguousarray(doflocs[:, nd_c].transpose(0, 2, 1)).astype(complex)  # (d, Ec, ns)
+        Ec = Xe.shape[1]
+        Ue = x[A["udofs"][:, sl]].reshape(nsc, d, Ec).transpose(1, 2, 0)
+        Pe = x[A["pdofs"][:, sl]].T
+        local = np.empty((Ec, nloc, nsc * d))
+        for a0 in range(nsc):
+            for m in range(d):
+                Xe[m, :, a0] += 1j * h
+                ru, rp = _element_residuals(ns_forms, ref, Xe, Ue, Pe)
+                Xe[m, :, a0] -= 1j * h
+                local[:, : nsc * d, a0 * d + m] = ru.imag / h
+                local[:, nsc * d:, a0 * d + m] = rp.imag / h
+        gl_rows = np.vstack([A["udofs"][:, sl], A["pdofs"][:, sl]]).T  # (Ec, nloc)
+        # column of (local node a0, coordinate m) = m·n_nodes + node
+        gl_cols = (np.arange(d)[None, None, :] * n_nodes + nd_c.T[:, :, None]).reshape(Ec, nsc * d)
+        rows_all.append(np.repeat(gl_rows, nsc * d, axis=1).ravel())
+        cols_all.append(np.tile(gl_cols, (1, nloc)).ravel())
+        vals_all.append(local.ravel())
+    M = sp.coo_matrix((np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
+                      shape=(N, d * n_nodes)).tocsr()
+    return M

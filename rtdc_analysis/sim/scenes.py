@@ -86,7 +86,9 @@ def simulate(
         The cell's viscosity η_c [Pa s] (Kelvin–Voigt, τ = η_c/E, (3.7)); the
         stationary shape does not depend on it.
     geometry
-        ``"axisymmetric"`` (pipe of the equivalent radius).
+        ``"axisymmetric"`` (pipe of the equivalent radius) or, for the
+        stationary scene, ``"square3d"`` (the square channel in 3D, quarter
+        domain: :func:`rtdc_analysis.sim.stationary3d.simulate_stationary_square3d`).
     **kwargs
         See :func:`simulate_stationary`.
     """
@@ -97,11 +99,12 @@ def simulate(
 
         return simulate_passage(scene, radius_um, emodulus_pa, viscosity_pa_s=viscosity_pa_s, geometry=geometry,
                                 **kwargs)
+    if geometry == "square3d":
+        from rtdc_analysis.sim.stationary3d import simulate_stationary_square3d
+
+        return simulate_stationary_square3d(radius_um, emodulus_pa, viscosity_pa_s=viscosity_pa_s, **kwargs)
     if geometry != "axisymmetric":
-        raise NotImplementedError(
-            f"geometry {geometry!r} is not implemented; the stationary scene is axisymmetric "
-            "(the 3D square channel comes with the 3D-model issue)"
-        )
+        raise ValueError(f"unknown geometry {geometry!r}; choose 'axisymmetric' or 'square3d'")
     return simulate_stationary(radius_um, emodulus_pa, viscosity_pa_s=viscosity_pa_s, **kwargs)
 
 

@@ -172,10 +172,11 @@ class NeoHookeanKelvinVoigt:
 
     def kinematics(self, basis, x_state):
         """(F, p, coordinates) at the quadrature points of the composite basis."""
-        iu, ip, ub, pb = self._split(basis)
-        w = ub.interpolate(np.asarray(x_state)[iu])
-        p = pb.interpolate(np.asarray(x_state)[ip])
-        X = basis.global_coordinates().value
+        from rtdc_analysis.sim.fluid import _assembly_data, _interpolate
+
+        # the shared vectorised interpolation: no vector P2 basis at every quadrature point
+        w, p = _interpolate(basis, np.asarray(x_state, dtype=float))
+        X = _assembly_data(basis)["x"]
         F = full_gradient(np.asarray(w), w.grad, X, self.geometry) + _eye(np.asarray(p).shape)
         return F, np.asarray(p), X
 
@@ -289,17 +290,34 @@ class NeoHookeanKelvinVoigt:
 
         return residual
 
-    def assemble(self, basis, x_state, **kwargs):
-        """(tangent CSR matrix, internal-force/constraint residual) at ``x_state``."""
+    def assemble(self, basis, x_state, *, method: str = "vectorized", **kwargs):
+        """(tangent CSR matrix, internal-force/constraint residual) at ``x_state``.
+
+        ``method="vectorized"`` (default) contracts the state tensors of
+        :meth:`coefficients` with all pairs of local basis functions at once
+        (batched matrix products, chunked over elements; the CSR pattern of
+        :mod:`.fluid`'s Taylor–Hood assembly); ``method="forms"`` assembles the
+        decorated :attr:`jacobian`/:attr:`residual` with ``skfem.asm`` (the
+        reference; both agree to round-off, see the tests). scikit-fem calls a
+        form once per pair, 34² times per P2/P1 tetrahedron, which made the 3D
+        cell slow.
+        """
         import skfem
 
         w = self.coefficients(basis, x_state, **kwargs)
-        return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
+        if method == "forms":
+            return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
+        if method != "vectorized":
+            raise ValueError(f"method must be 'vectorized' or 'forms', got {method!r}")
+        return _assemble_vectorized(self, basis, w, jacobian=True)
 
-    def assemble_residual(self, basis, x_state, **kwargs):
+    def assemble_residual(self, basis, x_state, *, method: str = "vectorized", **kwargs):
         import skfem
 
-        return skfem.asm(self.residual, basis, **self.coefficients(basis, x_state, **kwargs))
+        w = self.coefficients(basis, x_state, **kwargs)
+        if method == "forms":
+            return skfem.asm(self.residual, basis, **w)
+        return _assemble_vectorized(self, basis, w, jacobian=False)[1]
 
     def deformed_volume_m3(self, basis, x_state) -> float:
         """Cell volume ∫ J dV₀ [m³] (2πR weight in the axisymmetric case)."""
@@ -310,3 +328,80 @@ class NeoHookeanKelvinVoigt:
 
 class InvertedElementError(ArithmeticError):
     """A cell element turned inside out (det F ≤ 0): the load step was too large."""
+
+
+def _gradient_component_table(material, d):
+    """For each non-zero gradient entry c = (i, j): the displacement component and the
+    derivative that feed it ((i, j) for i, j < d), or the hoop entry (2, 2) = w_r/R."""
+    table = []
+    for c, (i, j) in enumerate(material.components()):
+        if i < d and j < d:
+            table.append((c, i, j))
+        elif (i, j) == (2, 2) and material.geometry == "axisymmetric":
+            table.append((c, 1, None))
+    return table
+
+
+def _assemble_vectorized(material, basis, w, jacobian=True):
+    """Tangent and residual of :class:`NeoHookeanKelvinVoigt` for all local pairs at once."""
+    import scipy.sparse as sp
+
+    from rtdc_analysis.sim.fluid import _assembly_data, _jacobian_pattern
+
+    A = _assembly_data(basis)
+    d, nsc, npr, N = A["d"], A["ns"], A["npr"], A["N"]
+    E, Q = A["dx"].shape
+    nlu = nsc * d
+    comps = material.components()
+    nc = len(comps)
+    table = _gradient_component_table(material, d)
+    axi = material.geometry == "axisymmetric"
+    P, Am, B = np.asarray(w["P"]), np.asarray(w["A"]), np.asarray(w["B"])
+    Jdet, p, inv_kappa = np.asarray(w["J"]), np.asarray(w["p"]), float(w["inv_kappa"])
+    R = np.zeros(N)
+    if jacobian:
+        pattern = _jacobian_pattern(A)
+        data = np.zeros(pattern["nnz"])
+    step = A["step"]
+    pp_blocks = []
+    for chunk, e0 in enumerate(range(0, E, step)):
+        sl = slice(e0, min(E, e0 + step))
+        phi, G, psi = A["phi"][:, sl], A["grad"][:, :, sl], A["psi"][:, sl]
+        X = A["x"][:, sl]
+        Ec = phi.shape[1]
+        wq = A["dx"][sl] * (2.0 * np.pi * X[1] if axi else 1.0)  # (Ec, Q)
+        # Dc[e, q, (a, k), c]: gradient entry c of the basis function φ_a e_k
+        Dc = np.zeros((Ec, Q, nsc, d, nc))
+        for c, i, j in table:
+            Dc[:, :, :, i, c] = (G[:, j] if j is not None else phi / X[1]).transpose(1, 2, 0)
+        Dc = Dc.reshape(Ec, Q, nlu, nc)
+        Pt = P[:, sl].transpose(1, 2, 0)  # (Ec, Q, nc)
+        ru = np.einsum("eqic,eqc,eq->ei", Dc, Pt, wq)
+        cons = (Jdet[sl] - 1.0 - inv_kappa * p[sl]) * wq
+        rp = np.einsum("ceq,eq->ec", psi, cons)
+        R += np.bincount(A["udofs"][:, sl].T.ravel(), weights=ru.ravel(), minlength=N)
+        R += np.bincount(A["pdofs"][:, sl].T.ravel(), weights=rp.ravel(), minlength=N)
+        if not jacobian:
+            continue
+        At = Am[:, :, sl].transpose(2, 3, 0, 1)  # (Ec, Q, nc, nc)
+        DA = np.matmul(Dc, At) * wq[:, :, None, None]  # (Ec, Q, nlu, nc)
+        left = DA.transpose(0, 2, 1, 3).reshape(Ec, nlu, Q * nc)
+        right = Dc.transpose(0, 1, 3, 2).reshape(Ec, Q * nc, nlu)
+        Kuu = np.matmul(left, right)  # (Ec, nlu, nlu), row = test function
+        BD = np.einsum("eqic,ceq->eqi", Dc, B[:, sl]) * wq[:, :, None]  # (Ec, Q, nlu)
+        Kpu = np.matmul(psi.transpose(1, 0, 2), BD)  # (Ec, npr, nlu)
+        vals = np.concatenate([Kuu.reshape(-1), Kpu.reshape(-1), np.transpose(Kpu, (0, 2, 1)).reshape(-1)])
+        np.add.at(data, pattern["inverse"][chunk], vals)
+        if inv_kappa:
+            pt = psi.transpose(1, 0, 2)
+            Mpp = -inv_kappa * np.matmul(pt * wq[:, None, :], pt.transpose(0, 2, 1))  # (Ec, npr, npr)
+            pdofs = A["pdofs"][:, sl].T
+            pp_blocks.append((np.repeat(pdofs, npr, axis=1).ravel(), np.tile(pdofs, npr).ravel(), Mpp.ravel()))
+    K = None
+    if jacobian:
+        K = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
+        K.has_sorted_indices = True
+        if pp_blocks:
+            r, c, v = (np.concatenate(t) for t in zip(*pp_blocks))
+            K = (K + sp.csr_matrix((v, (r, c)), shape=(N, N))).tocsr()
+    return K, R

@@ -1,0 +1,325 @@
+"""Meshes of a spherical cell on the axis of the square RT-DC channel, quarter domain (seed §3.2.4).
+
+The seed reduces the 3D problem fourfold by the symmetry planes y = 0 (the
+x–z plane) and z = 0 (the x–y plane), (3.16)–(3.17). The quarter domain is the
+box ``[-L_up, L_down] × [0, W/2] × [0, H/2]`` (x along the flow, y across the
+width W, z across the height H, the camera looks along z) holding a quarter
+ball of radius ``a`` centred at the origin, on the channel axis. gmsh's
+OpenCASCADE kernel fragments box and ball, so the fluid and the cell share
+every node on the interface Γ_c (boundary-fitted, as the seed's ALE approach
+requires); a point embedded at the origin gives the cell a node at its centre
+(held axially, as in :mod:`.cellmesh`). The element size grows with the
+distance from Γ_c and is refined towards the walls near the cell, where the
+gap between cell and wall carries the highest shear rates.
+
+The tetrahedra come back as two quadratic scikit-fem meshes
+(:class:`skfem.MeshTet2`) with the midside nodes on Γ_c snapped onto the exact
+sphere, so the undeformed cell is round to the accuracy of the quadratic
+geometry (the reasoning of :mod:`.cellmesh`). Both use the
+:class:`~rtdc_analysis.sim.cellmesh.CellChannelMesh` container with
+``geometry="square3d"``.
+
+Boundary names: fluid ``inlet``, ``outlet``, ``wall`` (y = W/2 and z = H/2),
+``symmetry_y`` (y = 0), ``symmetry_z`` (z = 0), ``interface``; cell
+``symmetry_y``, ``symmetry_z``, ``interface``.
+
+SI units inside (metres); the builder takes µm.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from rtdc_analysis.sim.cellmesh import CellChannelMesh
+
+__all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
+
+FLUID_BOUNDARIES_3D = ("inlet", "outlet", "wall", "symmetry_y", "symmetry_z", "interface")
+CELL_BOUNDARIES_3D = ("symmetry_y", "symmetry_z", "interface")
+
+
+def duct_mesh_sizes_for_level(level: int, radius_um: float, half_width_um: float, half_height_um: float) -> dict:
+    """Element sizes [µm] of the 3D quarter mesh for a level (each level halves every size).
+
+    Level 0 puts 8 element edges on the half circumference of the cell
+    (h = πa/8), level ``k`` 8·2^k. The cell interior and the walls near the
+    cell are ~2× coarser than Γ_c, the fluid far from the cell ~6× (at most a
+    third of the half-width). 3D costs grow as h⁻³, so the levels start
+    coarser than the axisymmetric ones (:func:`.cellmesh.mesh_sizes_for_level`).
+    """
+    if level < 0:
+        raise ValueError(f"mesh level must be ≥ 0, got {level}")
+    n_arc = 8 * 2**level
+    h = np.pi * radius_um / n_arc
+    half = min(half_width_um, half_height_um)
+    gap = max(half - radius_um, 0.05 * half)
+    return {
+        "interface": h,
+        "cell": 2.0 * h,
+        "wall": min(2.0 * h, gap / 1.5),
+        "far": min(6.0 * h, half / 2.0),
+    }
+
+
+def build_cell_duct_mesh(
+    radius_um: float,
+    channel_width_um: float = 20.0,
+    channel_height_um: Optional[float] = None,
+    *,
+    level: int = 1,
+    upstream_um: Optional[float] = None,
+    downstream_um: Optional[float] = None,
+    sizes_um: Optional[dict] = None,
+) -> CellChannelMesh:
+    """Quarter-domain mesh of a spherical cell of radius ``radius_um`` on the axis of a rectangular duct.
+
+    Parameters
+    ----------
+    radius_um
+        Undeformed cell radius a [µm].
+    channel_width_um, channel_height_um
+        Channel cross-section W × H [µm] (height defaults to the width: the
+        20 × 20 µm RT-DC channel).
+    level
+        Mesh level (:func:`duct_mesh_sizes_for_level`); ``sizes_um`` overrides
+        single sizes (keys ``interface``, ``cell``, ``wall``, ``far``).
+    upstream_um, downstream_um
+        Channel length before and after the cell centre [µm]; default 3 W
+        each (benchmarks/README.md, 3D section, for the measured effect).
+    """
+    H = float(channel_width_um if channel_height_um is None else channel_height_um)
+    W = float(channel_width_um)
+    if not (radius_um > 0 and W > 0 and H > 0):
+        raise ValueError(f"sizes must be positive, got cell radius {radius_um} µm, channel {W} × {H} µm")
+    half = 0.5 * min(W, H)
+    if radius_um >= half:
+        raise ValueError(
+            f"a cell of radius {radius_um} µm does not fit into the {W:g} × {H:g} µm channel "
+            f"(half-width {half:g} µm)"
+        )
+    up = 3.0 * W if upstream_um is None else float(upstream_um)
+    down = 3.0 * W if downstream_um is None else float(downstream_um)
+    if up <= 1.5 * radius_um or down <= 1.5 * radius_um:
+        raise ValueError("the channel must extend beyond the cell up- and downstream (> 1.5 cell radii)")
+    sizes = dict(duct_mesh_sizes_for_level(level, radius_um, 0.5 * W, 0.5 * H))
+    if sizes_um:
+        sizes.update(sizes_um)
+
+    p, tets, tet_tag, tris = _gmsh_tetrahedra(radius_um, 0.5 * W, 0.5 * H, up, down, sizes)
+    scale = 1e-6
+    fluid = _submesh(p * scale, tets[:, tet_tag == 1], tris, FLUID_BOUNDARIES_3D)
+    cell = _submesh(p * scale, tets[:, tet_tag == 2], tris, CELL_BOUNDARIES_3D)
+    a = radius_um * scale
+    fluid = _snap_interface(fluid, a)
+    cell = _snap_interface(cell, a)
+
+    f_if = _boundary_p2_nodes(fluid, "interface")
+    c_if = _boundary_p2_nodes(cell, "interface")
+    f_if, c_if = _match_nodes(fluid.doflocs, f_if, cell.doflocs, c_if, 1e-9 * a)
+    centre = np.flatnonzero(np.all(np.abs(cell.doflocs) < 1e-9 * a, axis=0))
+    if centre.size != 1:
+        raise RuntimeError("the cell mesh has no node at its centre")
+    return CellChannelMesh(
+        fluid=fluid,
+        cell=cell,
+        fluid_interface_nodes=f_if,
+        cell_interface_nodes=c_if,
+        cell_centre_node=int(centre[0]),
+        radius_m=a,
+        channel_radius_m=half * scale,
+        upstream_m=up * scale,
+        downstream_m=down * scale,
+        sizes_m={k: v * scale for k, v in sizes.items()},
+        geometry="square3d",
+        channel_half_width_m=0.5 * W * scale,
+        channel_half_height_m=0.5 * H * scale,
+    )
+
+
+def _match_nodes(xf, f_nodes, xc, c_nodes, tol):
+    """Order both interface node lists so that equal positions share an index."""
+    from scipy.spatial import cKDTree
+
+    if f_nodes.size != c_nodes.size:
+        raise RuntimeError("fluid and cell meshes do not share the interface nodes "
+                           f"({f_nodes.size} vs {c_nodes.size})")
+    order = np.lexsort(xf[:, f_nodes][::-1])
+    f_nodes = f_nodes[order]
+    dist, idx = cKDTree(xc[:, c_nodes].T).query(xf[:, f_nodes].T)
+    if np.max(dist) > tol or np.unique(idx).size != idx.size:
+        raise RuntimeError("fluid and cell meshes do not share the interface nodes")
+    return f_nodes, c_nodes[idx]
+
+
+def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
+    """Run gmsh (OpenCASCADE); vertices (3, N) [µm], tets (4, M), region tags, tagged boundary triangles."""
+    import gmsh
+
+    initialised_here = not gmsh.isInitialized()
+    if initialised_here:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("cell_in_duct")
+        occ = gmsh.model.occ
+        box = occ.addBox(-up, 0.0, 0.0, up + down, hw, hh)
+        ball = occ.addSphere(0.0, 0.0, 0.0, a)
+        cut = occ.addBox(-2.0 * a, 0.0, 0.0, 4.0 * a, 2.0 * a, 2.0 * a)
+        quarter, _ = occ.intersect([(3, ball)], [(3, cut)])
+        centre = occ.addPoint(0.0, 0.0, 0.0)
+        occ.fragment([(3, box)], quarter + [(0, centre)])
+        occ.synchronize()
+        vols = [t for _, t in gmsh.model.getEntities(3)]
+        if len(vols) != 2:
+            raise RuntimeError(f"gmsh fragment produced {len(vols)} volumes instead of fluid + cell")
+        com = {v: occ.getCenterOfMass(3, v) for v in vols}
+        cell_vol = min(vols, key=lambda v: np.linalg.norm(com[v]))
+        fluid_vol = [v for v in vols if v != cell_vol][0]
+        gmsh.model.addPhysicalGroup(3, [fluid_vol], 1)
+        gmsh.model.addPhysicalGroup(3, [cell_vol], 2)
+
+        groups = {name: [] for name in ("inlet", "outlet", "wall", "symmetry_y", "symmetry_z", "interface")}
+        tol = 1e-6 * max(up, down)
+        for _, s in gmsh.model.getEntities(2):
+            x0, y0, z0, x1, y1, z1 = gmsh.model.getBoundingBox(2, s)
+            if abs(x1 - x0) < tol and abs(x0 + up) < tol:
+                groups["inlet"].append(s)
+            elif abs(x1 - x0) < tol and abs(x0 - down) < tol:
+                groups["outlet"].append(s)
+            elif abs(y1 - y0) < tol and abs(y0 - hw) < tol or abs(z1 - z0) < tol and abs(z0 - hh) < tol:
+                groups["wall"].append(s)
+            elif abs(y1 - y0) < tol and abs(y0) < tol:
+                groups["symmetry_y"].append(s)
+            elif abs(z1 - z0) < tol and abs(z0) < tol:
+                groups["symmetry_z"].append(s)
+            else:
+                groups["interface"].append(s)
+        if not all(groups.values()):
+            raise RuntimeError(f"gmsh surfaces not classified: {groups}")
+        for i, (name, surfs) in enumerate(groups.items()):
+            gmsh.model.addPhysicalGroup(2, surfs, 10 + i, name)
+
+        field = gmsh.model.mesh.field
+        d_if = field.add("Distance")
+        field.setNumbers(d_if, "SurfacesList", groups["interface"])
+        field.setNumber(d_if, "Sampling", 60)
+        th_if = field.add("Threshold")
+        field.setNumber(th_if, "InField", d_if)
+        field.setNumber(th_if, "SizeMin", sizes["interface"])
+        field.setNumber(th_if, "SizeMax", sizes["far"])
+        field.setNumber(th_if, "DistMin", 0.0)
+        field.setNumber(th_if, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
+        inside = field.add("Threshold")
+        field.setNumber(inside, "InField", d_if)
+        field.setNumber(inside, "SizeMin", sizes["interface"])
+        field.setNumber(inside, "SizeMax", sizes["cell"])
+        field.setNumber(inside, "DistMin", 0.0)
+        field.setNumber(inside, "DistMax", 0.5 * a)
+        cell_only = field.add("Restrict")
+        field.setNumber(cell_only, "InField", inside)
+        field.setNumbers(cell_only, "VolumesList", [cell_vol])
+        fluid_only = field.add("Restrict")
+        field.setNumber(fluid_only, "InField", th_if)
+        field.setNumbers(fluid_only, "VolumesList", [fluid_vol])
+        # walls near the cell: the gap carries the highest shear rates
+        wall_near = field.add("Box")
+        field.setNumber(wall_near, "VIn", sizes["wall"])
+        field.setNumber(wall_near, "VOut", sizes["far"])
+        field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
+        field.setNumber(wall_near, "XMax", a + min(hw, hh))
+        field.setNumber(wall_near, "YMin", -1.0)
+        field.setNumber(wall_near, "YMax", 2.0 * hw)
+        field.setNumber(wall_near, "ZMin", -1.0)
+        field.setNumber(wall_near, "ZMax", 2.0 * hh)
+        field.setNumber(wall_near, "Thickness", min(hw, hh))
+        total = field.add("Min")
+        field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near])
+        field.setAsBackgroundMesh(total)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+        gmsh.option.setNumber("Mesh.Optimize", 1)
+        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
+        gmsh.model.mesh.generate(3)
+
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(tags.size)
+        p = coords.reshape(-1, 3).T.copy()
+        tets, tet_tags = [], []
+        for region, vol in ((1, fluid_vol), (2, cell_vol)):
+            etypes, _, enodes = gmsh.model.mesh.getElements(3, vol)
+            if 4 not in list(etypes):
+                raise RuntimeError("gmsh produced no tetrahedra")
+            conn = index[np.asarray(enodes[list(etypes).index(4)], dtype=np.int64)].reshape(-1, 4).T
+            tets.append(conn)
+            tet_tags.append(np.full(conn.shape[1], region))
+        tris = {}
+        for name, surfs in groups.items():
+            segs = []
+            for s in surfs:
+                etypes, _, enodes = gmsh.model.mesh.getElements(2, s)
+                segs.append(index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T)
+            tris[name] = np.hstack(segs)
+        gmsh.model.remove()
+    finally:
+        if initialised_here:
+            gmsh.finalize()
+    return p, np.hstack(tets), np.concatenate(tet_tags), tris
+
+
+def _facet_keys(facets, n):
+    f = np.sort(facets, axis=0).astype(np.int64)
+    return (f[0] * n + f[1]) * n + f[2]
+
+
+def _submesh(p, tets, tris, names):
+    """MeshTet2 of the given tetrahedra (compact numbering, positive orientation) with named boundaries."""
+    from skfem import MeshTet1, MeshTet2
+
+    used = np.unique(tets)
+    local = -np.ones(p.shape[1], dtype=np.int64)
+    local[used] = np.arange(used.size)
+    t = np.ascontiguousarray(local[tets])
+    x = p[:, used]
+    e1, e2, e3 = (x[:, t[k]] - x[:, t[0]] for k in (1, 2, 3))
+    vol6 = np.einsum("ij,ij->j", np.cross(e1, e2, axis=0), e3)
+    flip = vol6 < 0
+    t[1, flip], t[2, flip] = t[2, flip].copy(), t[1, flip].copy()
+    m1 = MeshTet1(np.ascontiguousarray(x), t)
+    n = used.size
+    keys = _facet_keys(m1.facets, n)
+    order = np.argsort(keys)
+    boundaries = {}
+    for name in names:
+        tri = local[tris[name]]
+        tri = tri[:, np.all(tri >= 0, axis=0)]
+        k = _facet_keys(tri, n)
+        pos = np.searchsorted(keys[order], k)
+        pos = np.clip(pos, 0, keys.size - 1)
+        hit = keys[order][pos] == k
+        boundaries[name] = np.sort(order[pos[hit]]).astype(np.int64)
+    m2 = MeshTet2.from_mesh(m1)
+    return m2.with_boundaries(boundaries)
+
+
+def _snap_interface(mesh, a):
+    """Move the midside nodes of Γ_c onto the sphere of radius ``a``."""
+    from dataclasses import replace
+
+    facets = mesh.boundaries["interface"]
+    edges = np.unique(mesh.f2e[:, facets])
+    nodes = mesh.nvertices + edges
+    doflocs = mesh.doflocs.copy()
+    doflocs[:, nodes] *= a / np.linalg.norm(doflocs[:, nodes], axis=0)
+    return replace(mesh, doflocs=doflocs)
+
+
+def _boundary_p2_nodes(mesh, name):
+    facets = mesh.boundaries[name]
+    vert = np.unique(mesh.facets[:, facets])
+    mid = mesh.nvertices + np.unique(mesh.f2e[:, facets])
+    return np.concatenate([vert, mid]).astype(np.int64)

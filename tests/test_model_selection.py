@@ -1,0 +1,81 @@
+"""Choosing the cheapest adequate stationary model (sim.model_selection).
+
+References inside the tests: dclab's own look-up (get_emodulus on
+HE-2D-FEM-22 / HE-3D-FEM-22) and synthetic maps with known errors.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rtdc_analysis.sim.model_selection import (
+    axisymmetric_error_map, choose_model, fit_deform_correction, table_deform,
+)
+
+
+def _dclab_e_pa(lut, area, deform):
+    from dclab.features.emodulus import get_emodulus
+
+    return 1e3 * np.atleast_1d(get_emodulus(area_um=np.asarray(area), deform=np.asarray(deform), medium=6.0,
+                                         channel_width=20.0, flow_rate=0.04, px_um=0, temperature=None,
+                                         lut_data=lut))
+
+
+def test_table_deform_lies_on_the_isoelastic_dclab_reads_back():
+    area = np.array([50.0, 78.0, 112.0, 150.0])
+    for lut in ("HE-2D-FEM-22", "HE-3D-FEM-22"):
+        e_pa = np.array([3000.0, 1500.0, 1500.0, 3000.0])
+        d = table_deform(lut, area, e_pa)
+        assert np.all(np.isfinite(d))
+        np.testing.assert_allclose(_dclab_e_pa(lut, area, d), e_pa, rtol=0.01)
+
+
+def test_error_map_uses_our_3d_runs_where_given_and_the_3d_table_elsewhere():
+    axi = pd.DataFrame({"radius_um": [5.0, 7.0], "emodulus_pa": [1500.0, 1500.0],
+                        "area_um": [78.25, 154.5], "deform": [0.00823, 0.02131]})
+    ours = pd.DataFrame({"radius_um": [5.0], "emodulus_pa": [1500.0], "area_um": [78.3], "deform": [0.00905]})
+    m = axisymmetric_error_map(axi, ours)
+    assert list(m["reference"]) == ["ours-3d", "HE-3D-FEM-22"]
+    assert m["deform_error"].iloc[0] == pytest.approx(0.00823 / 0.00905 - 1)
+    # the axisymmetric model's reading of our 3D shape, via dclab's HE-2D-FEM-22
+    assert m["emodulus_error"].iloc[0] == pytest.approx(_dclab_e_pa("HE-2D-FEM-22", 78.3, 0.00905)[0] / 1500 - 1,
+                                                        rel=1e-3)
+    d3 = m["deform_3d"].iloc[1]
+    assert _dclab_e_pa("HE-3D-FEM-22", 154.5, d3)[0] == pytest.approx(1500.0, rel=0.01)
+    # the square channel deforms a large cell more than the axisymmetric model (seed Fig. 3.6b)
+    assert m["deform_error"].iloc[1] < 0 and m["emodulus_error"].iloc[1] < 0
+
+
+def _synthetic_map(ratio):
+    r = np.repeat([4.0, 5.0, 6.0, 7.0], 3)
+    e = np.tile([1000.0, 1500.0, 3000.0], 4)
+    d_axi = 0.005 * (r / 5) ** 4 * (1500 / e) ** 2
+    d_3d = d_axi * ratio(r, d_axi)
+    return pd.DataFrame({"radius_um": r, "emodulus_pa": e, "deform_axi": d_axi, "deform_3d": d_3d,
+                         "deform_error": d_axi / d_3d - 1, "emodulus_error": 0.5 * (d_axi / d_3d - 1)})
+
+
+def test_correction_recovers_a_known_law_exactly():
+    m = _synthetic_map(lambda r, d: 1.0 + 0.01 + 0.2 * (r / 10) ** 2 + 3.0 * d)
+    c = fit_deform_correction(m)
+    np.testing.assert_allclose(c.coefficients, (0.01, 0.2, 3.0), atol=1e-9)
+    assert c.max_error < 1e-12 and c.n_points == 12
+    np.testing.assert_allclose(c(m["deform_axi"], m["radius_um"]), m["deform_3d"], rtol=1e-12)
+
+
+def test_choose_model_picks_the_cheapest_that_meets_the_tolerance():
+    # error grows with r: 1 % at 4 µm ... 7 % at 7 µm (in E: half of that)
+    m = _synthetic_map(lambda r, d: 1.0 + 0.02 * (r - 3.5))
+    small = choose_model(4.0, 3000.0, 0.02, m)
+    assert small.model == "axisymmetric" and small.expected_error == pytest.approx(0.5 * 0.01 / 1.01, rel=1e-6)
+    large = choose_model(7.0, 1000.0, 0.02, m)
+    assert large.model == "square3d"
+    corr = fit_deform_correction(m)
+    assert choose_model(7.0, 1000.0, 0.02, m, correction=corr).model == "axisymmetric+correction"
+    assert choose_model(9.0, 1000.0, 0.5, m).model == "square3d"  # outside the map: no extrapolation
+    assert "outside" in choose_model(9.0, 1000.0, 0.5, m).reason
+    with pytest.raises(ValueError, match="tolerance"):
+        choose_model(5.0, 1500.0, -1.0, m)
+    with pytest.raises(ValueError, match="metric"):
+        choose_model(5.0, 1500.0, 0.01, m, metric="volume")
