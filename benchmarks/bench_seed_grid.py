@@ -1,8 +1,9 @@
 """Seed grid: what one simulated passage costs, and seed Fig. 3.12 / 3.13 on our runs.
 
 Part ``convergence`` — cost against accuracy of one inflow passage (r = 5 µm,
-E = 1.5 kPa, η_c = 0.25 Pa s, x = −100 → 300 µm) at mesh_level 0 and 1, the
-same time tolerance: wall time, steps, and the difference of I, D, D_even,
+E = 1.5 kPa, η_c = 0.25 Pa s, x = −100 → 300 µm) at mesh_level 0 and 1
+(time_tol 2e-4) and at level 0 with time_tol 1e-3, against level 1: wall
+time, steps, and the difference of I, D, D_even,
 D_odd, area along the channel, of the Kelvin–Voigt τ fitted on I², D_even,
 D_odd and of E_a from our LUT. The runs are saved in ``--work`` and reused
 (``--rerun`` repeats them: ~3 + 10 min on a free core, 3× more when shared).
@@ -44,18 +45,23 @@ PAPER = {"coef_radius_per_um": -5.49e-3, "coef_emodulus_per_pa": -1.82e-5, "coef
 CELL = dict(radius_um=5.0, emodulus_pa=1500.0, viscosity_pa_s=0.25)
 
 
-def _passage(level: int, work: pathlib.Path, rerun: bool):
+#: (mesh_level, time_tol) of the convergence runs; the first is the sweeps' setting
+SETTINGS = ((0, 2e-4), (1, 2e-4), (0, 1e-3))
+
+
+def _passage(level: int, time_tol: float, work: pathlib.Path, rerun: bool):
     from rtdc_analysis.sim import simulate
     from rtdc_analysis.sim.result import SimulationResult
 
-    path = work / f"inflow_r5_E1500_eta0.25_level{level}.h5"
+    tag = "" if time_tol == 2e-4 else f"_tol{time_tol:g}"
+    path = work / f"inflow_r5_E1500_eta0.25_level{level}{tag}.h5"
     if path.exists() and not rerun:
         return SimulationResult.load(path)
     t0 = time.perf_counter()
     res = simulate("inflow", CELL["radius_um"], CELL["emodulus_pa"],
-                   viscosity_pa_s=CELL["viscosity_pa_s"], mesh_level=level, time_tol=2e-4,
+                   viscosity_pa_s=CELL["viscosity_pa_s"], mesh_level=level, time_tol=time_tol,
                    on_failure="return")
-    print(f"  level {level}: {time.perf_counter() - t0:.0f} s")
+    print(f"  level {level}, time_tol {time_tol:g}: {time.perf_counter() - t0:.0f} s")
     work.mkdir(parents=True, exist_ok=True)
     res.save(path)
     return res
@@ -66,35 +72,45 @@ def part_convergence(work: pathlib.Path, rerun: bool) -> None:
     from rtdc_analysis import plots
 
     print("\n== one inflow passage: mesh_level 0 against 1 (r = 5 µm, E = 1.5 kPa, η = 0.25 Pa s)")
-    runs = {lvl: _passage(lvl, work, rerun) for lvl in (0, 1)}
+    runs = {(lvl, tol): _passage(lvl, tol, work, rerun) for lvl, tol in SETTINGS}
     lut = cl.our_lut()
     rows = []
-    for lvl, r in runs.items():
+    for (lvl, tol), r in runs.items():
         p = r.parameters
-        fits = cl.fit_passage_curves(r.measures).set_index("measure")
+        fits = cl.fit_passage_curves(r.measures,
+                                     window_x_um=cl.SIM_FIT_WINDOW_X_UM).set_index("measure")
         e_a = cl.stationary_emodulus(r.measures, lut)[0]
-        rows.append({"mesh_level": lvl, "cell_dofs": p.get("n_cell_dofs"),
+        rows.append({"setting": f"level {lvl}, tol {tol:g}", "cell_dofs": p.get("n_cell_dofs"),
                      "steps": p.get("steps"), "rejected": p.get("rejected_steps"),
                      "wall_s": p.get("wall_time_s"),
                      "tau_I2_ms": 1e3 * fits.loc["inert_ratio_sq", "tau_s"],
                      "tau_Deven_ms": 1e3 * fits.loc["deform_even", "tau_s"],
                      "tau_Dodd_ms": 1e3 * fits.loc["deform_odd", "tau_s"],
                      "E_a_pa": e_a})
-    tab = pd.DataFrame(rows).set_index("mesh_level")
-    tab.loc["ratio 0/1"] = tab.loc[0] / tab.loc[1]
+    tab = pd.DataFrame(rows).set_index("setting")
+    ref_name = "level 1, tol 0.0002"
+    for name in list(tab.index):
+        if name != ref_name:
+            tab.loc[f"ratio ({name}) / ({ref_name})"] = tab.loc[name] / tab.loc[ref_name]
     print(tab.to_string(float_format=lambda v: f"{v:.4g}"))
-    m0, m1 = runs[0].measures, runs[1].measures
+    fine = runs[(1, 2e-4)].measures
     xs = np.linspace(-80, 295, 400)
-    print("\n  largest |level 0 − level 1| along x = −80 … 295 µm (relative to the level-1 range):")
     diffs = {}
-    for col in ("inert_ratio_raw", "deform", "deform_even", "deform_odd", "area_um",
-                "velocity_m_s"):
-        a = np.interp(xs, m0["x_um"], m0[col])
-        b = np.interp(xs, m1["x_um"], m1[col])
-        diffs[col] = (a, b)
-        span = np.ptp(b) if np.ptp(b) > 0 else 1.0
-        print(f"    {col:16s} {np.max(np.abs(a - b)):.3g}  ({100 * np.max(np.abs(a - b)) / span:.2f} "
-              f"% of its range {np.min(b):.4g} … {np.max(b):.4g})")
+    for (lvl, tol), r in runs.items():
+        if (lvl, tol) == (1, 2e-4):
+            continue
+        m0 = r.measures
+        print(f"\n  largest |(level {lvl}, tol {tol:g}) − ({ref_name})| along x = −80 … 295 µm "
+              "(relative to the reference's range):")
+        for col in ("inert_ratio_raw", "deform", "deform_even", "deform_odd", "area_um",
+                    "velocity_m_s"):
+            a = np.interp(xs, m0["x_um"], m0[col])
+            b = np.interp(xs, fine["x_um"], fine[col])
+            if (lvl, tol) == SETTINGS[0]:
+                diffs[col] = (a, b)
+            span = np.ptp(b) if np.ptp(b) > 0 else 1.0
+            print(f"    {col:16s} {np.max(np.abs(a - b)):.3g}  ({100 * np.max(np.abs(a - b)) / span:.2f} "
+                  f"% of its range {np.min(b):.4g} … {np.max(b):.4g})")
     fig, axes = plots.new_figure(1, 3, width_in=13, height_in=3.8, squeeze=False)
     for ax, col in zip(axes[0], ("inert_ratio_raw", "deform", "deform_odd")):
         a, b = diffs[col]
@@ -104,8 +120,8 @@ def part_convergence(work: pathlib.Path, rerun: bool) -> None:
         ax.set_ylabel(plots.MEASURE_LABELS.get(col, col))
         ax.legend(fontsize=7)
     fig.suptitle(f"one inflow passage, r = 5 µm, E = 1.5 kPa, η = 0.25 Pa s: level 0 "
-                 f"({tab.loc[0, 'wall_s']:.0f} s) against level 1 ({tab.loc[1, 'wall_s']:.0f} s)",
-                 fontsize=10)
+                 f"({tab.loc['level 0, tol 0.0002', 'wall_s']:.0f} s) against level 1 "
+                 f"({tab.loc[ref_name, 'wall_s']:.0f} s), time_tol 2e-4", fontsize=10)
     fig.savefig(HERE / "bench_seed_grid_convergence.png", dpi=120)
 
 
