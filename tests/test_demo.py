@@ -144,3 +144,14 @@ def test_demo_from_the_bundled_simulations(tmp_path, monkeypatch, capsys):
     assert -0.15 < np.nanmedian(e_err) < 0.05
     np.testing.assert_allclose(cells["eta_a_pa_s"][ok], (cells["emodulus_pa"] * cells["tau_i2_s"])[ok],
                                rtol=1e-9)
+
+
+def test_bundled_demo_without_a_lookup_table(tmp_path, monkeypatch):
+    from rtdc_analysis import closedloop
+    from rtdc_analysis.report import run_demo
+
+    monkeypatch.setattr(closedloop, "default_lut", lambda: (None, "no look-up table here"))
+    rep = run_demo(tmp_path / "r", copies=1, source="bundled", log=None)
+    assert len(rep.cells) == 5
+    assert rep.cells["emodulus_pa"].isna().all() and rep.cells["tau_curve_s"].notna().all()
+    assert "no look-up table here" in rep.summary
