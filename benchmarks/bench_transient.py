@@ -109,7 +109,11 @@ def summarise(res, stationary_deform=None) -> dict:
     inlet = (x > -30) & (x < 30)
     if inlet.any() and res.scene == "inflow":
         k = np.flatnonzero(inlet)[np.argmax(d[inlet])]
-        out.update(peak_deform=float(d[k]), peak_x_um=float(x[k]))
+        # the peak between the stored states: vertex of the parabola through the three around it
+        c = np.polyfit(x[k - 1:k + 2] - x[k], d[k - 1:k + 2], 2)
+        x_v = -c[1] / (2 * c[0]) if c[0] < 0 else 0.0
+        out.update(peak_deform=float(np.polyval(c, x_v)), peak_x_um=float(x[k] + x_v),
+                   peak_deform_sampled=float(d[k]))
         after = (x > x[k]) & (x < 250)
         if after.any():
             j = np.flatnonzero(after)[np.argmin(d[after])]
@@ -134,18 +138,24 @@ def summarise(res, stationary_deform=None) -> dict:
 
 
 # -------------------------------------------------------------------------------------
-def convergence():
+def convergence(simulate_missing=True):
     from rtdc_analysis.sim import simulate
 
     eta = 0.125
+    known = {int(k): v for k, v in _load().get("convergence", {}).get("stationary_deform", {}).items()}
     stationary = {}
     for level in sorted({r[1] for r in CONVERGENCE_RUNS}):
+        if level in known:
+            stationary[level] = known[level]
+            continue
         t0 = time.perf_counter()
         stationary[level] = float(simulate("stationary", RADIUS_UM, EMODULUS_PA, mesh_level=level).deform)
         print(f"stationary scene, level {level}: D = {stationary[level]:.6f} ({time.perf_counter() - t0:.0f} s)",
               flush=True)
     rows = []
     for name, level, tol, travel in CONVERGENCE_RUNS:
+        if not simulate_missing and not (CACHE / f"conv_{name}.h5").exists():
+            continue
         res = run_cached(f"conv_{name}", "inflow", RADIUS_UM, EMODULUS_PA, eta, mesh_level=level, time_tol=tol,
                          max_travel_radii=travel)
         row = {"name": name, "mesh_level": level, "time_tol": tol, "max_travel_radii": travel,
@@ -213,7 +223,7 @@ def plot_convergence():
         ax.set_xlabel("wall time [s] (shared 2-core machine)")
         ax.set_ylabel(f"relative error of {label}")
         ax.set_title(label)
-    axes[2].set_title("D at x = 250 µm (vs finest; stationary-scene match in the table)")
+    axes[2].set_title("D at x = 250 µm (stationary-scene match: table)")
     fig.suptitle("Inflow r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s: error against wall time "
                  "(mesh level: square 0, circle 1, triangle 2; dashed: 5 min)")
     fig.tight_layout()
@@ -403,7 +413,12 @@ def stability():
             for E in STABILITY_GRID["emodulus_pa"]:
                 for eta in STABILITY_GRID["viscosity_pa_s"]:
                     name = f"stab_{scene}_r{r:g}_E{E:g}_eta{eta:g}"
-                    res = run_cached(name, scene, r, E, eta, x_start_um=x0, x_end_um=x1, **STABILITY_SETTINGS)
+                    extra = {}
+                    if scene == "outflow" and r >= 6 and E <= 1000:
+                        # the stationary solver fails there after ~500 s (bench_stationary's map): settle at once
+                        extra["outflow_start"] = "settle"
+                    res = run_cached(name, scene, r, E, eta, x_start_um=x0, x_end_um=x1, **STABILITY_SETTINGS,
+                                     **extra)
                     if isinstance(res, dict):
                         row = {"complete": False, "x_end_um": np.nan, "max_deform": np.nan, **res}
                     else:
@@ -471,8 +486,7 @@ def main():
     else:
         data = _load()
         if "convergence" in data:
-            _convergence_table(data["convergence"]["runs"])
-            plot_convergence()
+            convergence(simulate_missing=False)
         if "findings" in data:
             runs = _findings_runs()
             plot_findings(runs, data["findings"]["stationary_deform"])

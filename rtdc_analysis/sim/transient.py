@@ -77,6 +77,31 @@ the states up to the failure in ``partial`` (a :class:`SimulationResult`
 flagged ``complete=False``); ``on_failure="return"`` returns that partial
 result instead.
 
+Recommended production settings (the defaults; ``benchmarks/bench_transient.py
+--part convergence``, r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s, x = −100 → 300 µm,
+measured on the shared 2-core machine at load 4–6, one core):
+
+========================  ======  ========  =========  ==========  =========
+setting                   wall s  peak D    D(250 µm)  τ_a (I²)    |ΔV/V|
+                                  error     vs stat.   error       max
+========================  ======  ========  =========  ==========  =========
+level 0, tol 2e-4          125    0.04 %    −0.03 %    1.0 %       4e-10
+**level 1, tol 2e-4**      193    0.4 %     +0.03 %    0.7 %       6e-11
+level 1, tol 1e-3, 2a      166    2.3 %     +0.04 %    7.3 %       6e-10
+level 1, tol 2.5e-5, a/2   334    0.1 %     +0.03 %    0.02 %      5e-12
+level 2, tol 2e-4          520    0.5 %     −0.02 %    0.7 %       3e-11
+========================  ======  ========  =========  ==========  =========
+
+Errors against the finest mesh plus the time-step correction (level 2 +
+(dt-halved − default) on level 1); "vs stat." is D at x = 250 µm against the
+stationary scene (the independent co-moving solver) on the same mesh; level
+0's small peak error is a cancellation of its mesh and time errors. The
+stationary D itself converges as in the stationary benchmark (level 0 1.1 %,
+level 1 0.17 % from the mesh limit). So for sweeps: ``mesh_level=1,
+time_tol=2e-4, max_travel_radii=1`` (~3 min, peak D and τ_a within ~1 %, the
+stationary end within 0.2 %); ``mesh_level=0`` for maps (2 min, D ~1 % high).
+Pass ``on_failure="return"`` to store a stopped run as a flagged partial result.
+
 SI units inside; µm, µl/s, Pa at the entry point.
 """
 from __future__ import annotations
