@@ -165,10 +165,16 @@ def part_fig312(store_path) -> pd.DataFrame:
                                                    for m, r in ident.iterrows()))
     print("\n  regression η = c_r·r + c_E·E + c_η·η_a(I²) + c_0, ours beside the paper's:")
     out = []
-    for label, eta_col, e_col in (("ours, true E", "eta_a_pa_s", "emodulus_pa"),
-                                  ("ours, E_a from our LUT", "eta_a_lut_pa_s", "emodulus_a_pa")):
+    for label, eta_col, e_col, kw in (
+            ("true E, all runs", "eta_a_pa_s", "emodulus_pa", {}),
+            ("true E, τ not at bound", "eta_a_pa_s", "emodulus_pa", {"drop_at_bound": True}),
+            ("true E, identified τ", "eta_a_pa_s", "emodulus_pa", {"identified_only": True}),
+            ("E_a (our LUT), all runs", "eta_a_lut_pa_s", "emodulus_a_pa", {}),
+            ("E_a (our LUT), τ not at bound", "eta_a_lut_pa_s", "emodulus_a_pa",
+             {"drop_at_bound": True})):
         try:
-            corr, _ = cl.refit_correction(rows, eta_a_column=eta_col, emodulus_column=e_col)
+            corr, _ = cl.refit_correction(rows, eta_a_column=eta_col, emodulus_column=e_col,
+                                          **kw)
         except ValueError as exc:
             print(f"    {label}: not fitted ({exc})")
             continue
@@ -202,6 +208,19 @@ def part_closedloop(cl_store, sim_rows: pd.DataFrame | None) -> pd.DataFrame:
             "eta_a_pa_s", "camera/curve", "camera/true", "spread16-84 %"]
     print(rows[cols].sort_values(["measure", "radius_um", "emodulus_pa", "eta_true_pa_s"])
           .to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+    from rtdc_analysis import closedloop as cl
+
+    rows["identified"] = rows["n_at_bound"] * 2 < rows["n_seeds"]  # "identified": not at bound
+    for only in (False, True):
+        try:
+            corr, _ = cl.refit_correction(rows, emodulus_column="emodulus_a_pa",
+                                          identified_only=only)
+            print(f"  regression on the camera's I² rows ({'τ not at bound' if only else 'all'}): "
+                  f"{corr.coef_radius_per_um:.4g}·r {corr.coef_emodulus_per_pa:+.4g}·E_a "
+                  f"{corr.coef_eta_a:+.4g}·η_a {corr.intercept_pa_s:+.4g}, R² = {corr.r2:.3f}, "
+                  f"n = {corr.n_samples}")
+        except ValueError as exc:
+            print(f"  camera regression not fitted: {exc}")
     print("  E_a camera / true: median "
           f"{np.nanmedian(rows['emodulus_a_pa'] / rows['emodulus_pa']):.3f}")
     return rows

@@ -1004,6 +1004,7 @@ def run_closed_loop(*, source: str = "analytic", store: str | None = None,
             v = row[col]
             summary[f"{row['measure']}_{col}"] = bool(v) if isinstance(v, (bool, np.bool_)) \
                 else float(v)
+        summary[f"{row['measure']}_at_bound"] = _AT_BOUND in str(row.get("reason", ""))
     tracks = res.tracks.copy()
     for col in tracks.columns:
         if tracks[col].dtype == object:
@@ -1135,9 +1136,13 @@ def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
     return pd.DataFrame(rows, columns=_VISCOSITY_ROW_COLUMNS)
 
 
+#: the fit's reason when τ ran to the end of its search range (no measurement of τ at all)
+_AT_BOUND = "edge of the search range"
+
+
 def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
-                     identified_only: bool = False, eta_a_column: str = "eta_a_pa_s",
-                     emodulus_column: str = "emodulus_pa"):
+                     identified_only: bool = False, drop_at_bound: bool = False,
+                     eta_a_column: str = "eta_a_pa_s", emodulus_column: str = "emodulus_pa"):
     """Our regression η_true ~ r + E + η_a (seed §3.5) beside the paper's.
 
     ``rows``: :func:`viscosity_rows` (or any table with ``measure``,
@@ -1147,7 +1152,11 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
     ``measure`` rows (the seed uses I²) and a table of the coefficients
     (r [1/µm·Pa s], E [s], η_a [1], intercept [Pa s]) and R², ours and the
     paper's (−5.49e-3, −1.82e-5, 1.12, −0.01; R² = 0.98).
-    ``eta_a_column`` / ``emodulus_column`` choose the explanatory η_a and E
+    ``identified_only`` keeps the rows whose fit identifies τ (``identified``);
+    ``drop_at_bound`` drops only those whose τ ran to the edge of the search
+    range (``reason``; e.g. a cell relaxed before the window starts), keeping
+    τ's that are merely poorly bounded (longer than half the window, as for
+    η = 1 Pa s). ``eta_a_column`` / ``emodulus_column`` choose the explanatory η_a and E
     (e.g. ``"eta_a_lut_pa_s"`` and ``"emodulus_a_pa"``: the look-up values of
     :func:`viscosity_rows` instead of the simulated E).
     """
@@ -1160,6 +1169,8 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
     sel = sel.assign(eta_a_pa_s=sel[eta_a_column], emodulus_pa=sel[emodulus_column])
     if identified_only and "identified" in sel:
         sel = sel[sel["identified"].astype(bool)]
+    if drop_at_bound and "reason" in sel:
+        sel = sel[~sel["reason"].fillna("").astype(str).str.contains(_AT_BOUND, regex=False)]
     if "eta_true_pa_s" in sel and sel["eta_true_pa_s"].nunique() < 2:
         raise ValueError("the regression needs runs with at least two different true "
                          "viscosities (η is its response)")

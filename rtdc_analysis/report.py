@@ -475,7 +475,8 @@ def closed_loop_viscosity_rows(runs: pd.DataFrame) -> pd.DataFrame:
                          "e_a": (1 + float(r[f"{m}_emodulus_rel_error"])) * e,
                          "tau_a": float(r[f"{m}_tau_s"]),
                          "tau_tc": (1 + float(r[f"{m}_tau_truth_contours_rel_error"])) * tau_true,
-                         "identified": bool(r[f"{m}_identified"])})
+                         "identified": bool(r[f"{m}_identified"]),
+                         "at_bound": bool(r.get(f"{m}_at_bound", False))})
     tab = pd.DataFrame(rows)
     if tab.empty:
         return tab
@@ -483,7 +484,8 @@ def closed_loop_viscosity_rows(runs: pd.DataFrame) -> pd.DataFrame:
     g = tab.groupby(keys, sort=False)
     out = g.agg(eta_a_pa_s=("eta_a", "median"), emodulus_a_pa=("e_a", "median"),
                 tau_a_s=("tau_a", "median"), tau_truth_contours_s=("tau_tc", "median"),
-                n_seeds=("seed", "size"), n_identified=("identified", "sum")).reset_index()
+                n_seeds=("seed", "size"), n_identified=("identified", "sum"),
+                n_at_bound=("at_bound", "sum")).reset_index()
     out["eta_a_err_low"] = g["eta_a"].quantile(0.16).to_numpy()
     out["eta_a_err_high"] = g["eta_a"].quantile(0.84).to_numpy()
     out["eta_a_truth_contours_pa_s"] = out["emodulus_a_pa"] * out["tau_truth_contours_s"]
@@ -500,11 +502,14 @@ def _closed_loop_simulated_charts(runs: pd.DataFrame, out: pathlib.Path, tag: st
     rows.to_csv(out / f"{tag}closedloop_simulated_viscosity.csv", index=False)
     corrected, note = None, ""
     try:
-        corr, table = closedloop.refit_correction(rows, emodulus_column="emodulus_a_pa")
+        # τ of the median seed ran to the search bound: no measurement of η
+        rows["identified"] = rows["n_at_bound"] * 2 < rows["n_seeds"]
+        corr, table = closedloop.refit_correction(rows, emodulus_column="emodulus_a_pa",
+                                                  identified_only=True)
         table.to_csv(out / f"{tag}closedloop_simulated_correction.csv", index=False)
         i2 = rows[rows["measure"] == "inert_ratio_sq"]
         corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_a_pa"])
-        note = (f"regression on the closed-loop I² rows: {corr.coef_radius_per_um:.3g}·r "
+        note = (f"regression on the closed-loop I² rows (τ not at the bound): {corr.coef_radius_per_um:.3g}·r "
                 f"{corr.coef_emodulus_per_pa:+.3g}·E_a {corr.coef_eta_a:+.3g}·η_a "
                 f"{corr.intercept_pa_s:+.3g}, R² = {corr.r2:.3f} ({corr.n_samples} passages)")
     except ValueError as exc:
@@ -614,25 +619,27 @@ def _fig312_charts(records, out: pathlib.Path, tag: str, save) -> list:
     save(fig, f"{tag}fig312a_fits.png", "simulated I², D_even, D_odd over the time since "
          "the inlet with their Kelvin–Voigt fits (Fig. 3.12a)")
     corrected, corr_note = None, ""
+    # every row, and without the fits whose τ ran to the search bound (e.g. a cell relaxed
+    # before the window starts: no measurement of η, and it dominates the least squares)
     for eta_col, e_col, name in (("eta_a_pa_s", "emodulus_pa", ""),
                                  ("eta_a_lut_pa_s", "emodulus_a_pa", "_lut")):
-        if rows[eta_col].notna().sum() < 5:
-            continue
-        try:
-            corr, table = closedloop.refit_correction(rows, eta_a_column=eta_col,
-                                                      emodulus_column=e_col)
-        except ValueError as exc:
-            notes.append(f"regression{name} not refitted: {exc}")
-            continue
-        table.attrs["n_samples"] = corr.n_samples
-        table.to_csv(out / f"{tag}viscosity_correction{name}.csv", index=False)
-        if not name:
-            i2 = rows[rows["measure"] == "inert_ratio_sq"]
-            corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
-            corr_note = (f"our regression: {corr.coef_radius_per_um:.3g}·r "
-                         f"{corr.coef_emodulus_per_pa:+.3g}·E {corr.coef_eta_a:+.3g}·η_a "
-                         f"{corr.intercept_pa_s:+.3g}, R² = {corr.r2:.3f} ({corr.n_samples} "
-                         "runs; paper: −5.49e-3, −1.82e-5, 1.12, −0.01, R² = 0.98)")
+        for only, suffix in ((False, "_all"), (True, "")):
+            if rows[eta_col].notna().sum() < 5:
+                continue
+            try:
+                corr, table = closedloop.refit_correction(
+                    rows, eta_a_column=eta_col, emodulus_column=e_col, drop_at_bound=only)
+            except ValueError as exc:
+                notes.append(f"regression{name}{suffix} not refitted: {exc}")
+                continue
+            table.to_csv(out / f"{tag}viscosity_correction{name}{suffix}.csv", index=False)
+            if not name and only:
+                i2 = rows[rows["measure"] == "inert_ratio_sq"]
+                corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
+                corr_note = (f"our regression (τ not at the search bound): {corr.coef_radius_per_um:.3g}·r "
+                             f"{corr.coef_emodulus_per_pa:+.3g}·E {corr.coef_eta_a:+.3g}·η_a "
+                             f"{corr.intercept_pa_s:+.3g}, R² = {corr.r2:.3f} ({corr.n_samples} "
+                             "runs; paper: −5.49e-3, −1.82e-5, 1.12, −0.01, R² = 0.98)")
     fig = plots.viscosity_panels(rows, corrected=corrected, reference={
         "radius_um": ref[0], "emodulus_pa": ref[1]}, title="simulated inflow: η_a = E·τ_a "
         f"against the true η (Fig. 3.12b)\n{corr_note}")

@@ -375,3 +375,25 @@ def test_viscosity_rows_with_a_lut_and_the_refit_on_looked_up_moduli(passage, lu
         cl.refit_correction(rows, eta_a_column="nope")
     with pytest.raises(ValueError, match="no look-up table"):
         cl.viscosity_rows(recs, lut="none")
+
+
+def test_refit_can_drop_fits_whose_tau_ran_to_the_search_bound():
+    rng = np.random.default_rng(5)
+    n = 30
+    r = rng.choice([3.0, 5.0, 7.0], n)
+    e = rng.choice([1000.0, 1500.0, 3000.0], n)
+    eta_a = rng.uniform(0.05, 1.0, n)
+    eta = -5e-3 * r - 2e-5 * e + 1.1 * eta_a + 0.01
+    rows = pd.DataFrame({"measure": "inert_ratio_sq", "radius_um": r, "emodulus_pa": e,
+                         "eta_a_pa_s": eta_a, "eta_true_pa_s": eta, "identified": True,
+                         "reason": ""})
+    # a fast cell relaxed before the window: τ at the search bound, η_a meaningless
+    runaway = pd.DataFrame({"measure": ["inert_ratio_sq"], "radius_um": [5.0],
+                            "emodulus_pa": [3000.0], "eta_a_pa_s": [80.0],
+                            "eta_true_pa_s": [0.0625], "identified": [False],
+                            "reason": ["τ at the edge of the search range; …"]})
+    both = pd.concat([rows, runaway], ignore_index=True)
+    assert cl.refit_correction(both)[0].r2 < 0.5
+    corr = cl.refit_correction(both, drop_at_bound=True)[0]
+    assert corr.n_samples == n and corr.r2 > 0.999
+    assert corr.coef_eta_a == pytest.approx(1.1, rel=1e-6)
