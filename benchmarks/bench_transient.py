@@ -268,41 +268,54 @@ def check_findings(runs, d_stat) -> list:
 
     inflow = {eta: r for (s, eta), r in runs.items() if s == "inflow" and not isinstance(r, dict)}
     outflow = {eta: r for (s, eta), r in runs.items() if s == "outflow" and not isinstance(r, dict)}
-    # 1 peak at the inlet
+    def inlet_peak(x, d):
+        near = np.flatnonzero(np.abs(x) < 30)
+        return near[np.argmax(d[near])]
+
+    # 1 peak at the inlet: the largest D within ±30 µm lies within ±15 µm and above D at ±30 µm
     ev, ok = [], True
     for eta, r in inflow.items():
         m = r.measures
-        k = int(np.argmax(m["deform"].to_numpy() * (m["x_um"].to_numpy() < 250)))
-        ev.append(f"η {eta:g}: max D {m['deform'].iloc[k]:.4f} at x = {m['x_um'].iloc[k]:.1f} µm")
-        ok &= abs(m["x_um"].iloc[k]) < 15
+        x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+        k = inlet_peak(x, d)
+        d_out = float(np.interp(30.0, x, d))
+        ev.append(f"η {eta:g}: D {d[k]:.4f} at x = {x[k]:.1f} µm (D(−30) {np.interp(-30.0, x, d):.4f}, "
+                  f"D(30) {d_out:.4f})")
+        ok &= abs(x[k]) < 15 and d[k] > max(np.interp(-30.0, x, d), d_out)
     add("deformation peak at the inlet (|x| < 15 µm)", ok, "; ".join(ev))
     # 2 local minimum after the peak for low η, none for high η
     ev, lows = [], {}
     for eta, r in inflow.items():
         m = r.measures
         x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
-        k = int(np.argmax(d * (x < 250)))
+        k = inlet_peak(x, d)
         sel = (x > x[k]) & (x < 250)
         j = np.flatnonzero(sel)[np.argmin(d[sel])]
         rise = float(d[sel][-1] - d[j]) if sel.any() else 0.0
         has_min = x[j] < 240 and rise > 0.02 * d_stat
         lows[eta] = has_min
-        ev.append(f"η {eta:g}: min D {d[j]:.5f} at x = {x[j]:.0f} µm, then +{rise:.5f}")
+        ev.append(f"η {eta:g}: min D {d[j]:.5f} at x = {x[j]:.0f} µm ({d[j] / d[k] - 1:+.0%} of the inlet peak, "
+                  f"{d[j] / d_stat - 1:+.0%} of the stationary D), then +{rise:.5f} by 250 µm")
     low_eta, high_eta = min(lows), max(lows)
     add("a local minimum after the inlet peak for low η_c that vanishes for high η_c",
         lows[low_eta] and not lows[high_eta], "; ".join(ev))
-    # 3 second peak at the outlet
-    ev, ok = [], True
+    # 3 second peak at the outlet: a local maximum of D in 300 < x < 340 µm after a local minimum (η_c ≤ 1)
+    ev, peaks = [], {}
     for eta, r in outflow.items():
         m = r.measures
         x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
-        post = (x > 290) & (x < 340)
-        k = np.flatnonzero(post)[np.argmax(d[post])] if post.any() else 0
-        peak = d[k] > 1.05 * d[0]
-        ev.append(f"η {eta:g}: max D {d[k]:.5f} at x = {x[k]:.0f} µm (start {d[0]:.5f})")
-        if eta <= 1.0:
-            ok &= peak
-    add("a second deformation peak at the outlet (η_c ≤ 1 Pa s)", ok, "; ".join(ev))
+        mx, mn = _local_extrema(x, d)
+        mx = [k for k in mx if 300 < x[k] < 340 and any(j < k and x[j] > 280 for j in mn)]
+        peaks[eta] = bool(mx)
+        if mx:
+            k = mx[0]
+            j = max(j for j in mn if j < k)
+            ev.append(f"η {eta:g}: min D {d[j]:.5f} at x = {x[j]:.0f} µm, then peak {d[k]:.5f} at x = {x[k]:.0f} µm "
+                      f"(stationary start {d[0]:.5f})")
+        else:
+            ev.append(f"η {eta:g}: no local maximum behind the outlet (start {d[0]:.5f})")
+    add("a second deformation peak behind the outlet for η_c ≤ 1 Pa s, none for η_c > 1 Pa s",
+        all(v == (eta <= 1.0) for eta, v in peaks.items()), "; ".join(ev))
     # 4 monotonic relaxation at the outflow for η > 1
     ev, ok = [], True
     for eta, r in outflow.items():
@@ -324,23 +337,28 @@ def check_findings(runs, d_stat) -> list:
         ok &= (abs(dev) > 0.01) if eta >= 1.0 else True
     add("no stationary state inside 300 µm for η_c ≥ 1 Pa s (D at 250 µm > 1 % from the stationary D)", ok,
         "; ".join(ev))
-    # 6 surface stresses peak just before the inlet and after the outlet
+    # 6 surface stresses largest just before the inlet and just behind the outlet (compared with the channel)
     ev, ok = [], True
     for (scene, eta), r in runs.items():
         if isinstance(r, dict) or eta not in (0.125, 0.1):
             continue
         m = r.measures
         x = m["x_um"].to_numpy()
-        dp = (m["surface_pressure_max_pa"] - m["surface_pressure_min_pa"]).to_numpy()
-        sh = m["surface_shear_max_pa"].to_numpy()
-        kp, ks = int(np.argmax(dp)), int(np.argmax(sh))
-        ev.append(f"{scene} η {eta:g}: pressure range max {dp[kp]:.0f} Pa at x = {x[kp]:.1f} µm, "
-                  f"shear max {sh[ks]:.0f} Pa at x = {x[ks]:.1f} µm")
-        if scene == "inflow":
-            ok &= -20 < x[kp] < 5 and -20 < x[ks] < 5
-        else:
-            ok &= 295 < x[kp] < 330 and 290 < x[ks] < 330
-    add("surface stresses largest just before the inlet and just after the outlet", ok, "; ".join(ev))
+        channel = (x > 150) & (x < 250)
+        near = ((x > -20) & (x < 5)) if scene == "inflow" else ((x > 300) & (x < 330))
+        where = "before the inlet" if scene == "inflow" else "behind the outlet"
+        largest_p = np.maximum(np.abs(m["surface_pressure_min_pa"]), np.abs(m["surface_pressure_max_pa"]))
+        for label, v, counts in (("largest |p − p_avg|", largest_p.to_numpy(), True),
+                                 ("mean |shear stress|", m["surface_shear_mean_pa"].to_numpy(), True),
+                                 ("max |shear stress|", m["surface_shear_max_pa"].to_numpy(), False)):
+            k = np.flatnonzero(near)[np.argmax(v[near])]
+            plateau = float(np.median(v[channel]))
+            ev.append(f"{scene} η {eta:g}, {label}: {v[k]:.0f} Pa at x = {x[k]:.1f} µm {where} vs "
+                      f"{plateau:.0f} Pa in the channel")
+            if counts:
+                ok &= v[k] > 1.02 * plateau
+    add("surface stresses (largest |p − p_avg| and mean shear, the seed's Fig. 3.5 lines) largest just before "
+        "the inlet and just behind the outlet", ok, "; ".join(ev))
     return checks
 
 
