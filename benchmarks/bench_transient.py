@@ -422,33 +422,39 @@ def plot_findings(runs, d_stat):
 STABILITY_GRID = {"radius_um": (3.0, 5.0, 7.0), "emodulus_pa": (1000.0, 3000.0), "viscosity_pa_s": (0.03125, 1.0)}
 STABILITY_SETTINGS = {"mesh_level": 0, "time_tol": 1e-3, "max_travel_radii": 2.0}
 STABILITY_PATHS = {"inflow": (-40.0, 60.0), "outflow": (270.0, 360.0)}
+#: beyond the grid: large soft low-viscosity cells (the seed's failing corner, Fig. 3.7 upper right)
+STABILITY_EXTRA = ((8.0, 600.0, 0.03125), (9.0, 1000.0, 0.03125), (9.0, 600.0, 0.03125))
+
+
+def _stability_points():
+    g = STABILITY_GRID
+    pts = [(r, E, eta) for r in g["radius_um"] for E in g["emodulus_pa"] for eta in g["viscosity_pa_s"]]
+    return pts + list(STABILITY_EXTRA)
 
 
 def stability():
     rows = []
     for scene, (x0, x1) in STABILITY_PATHS.items():
-        for r in STABILITY_GRID["radius_um"]:
-            for E in STABILITY_GRID["emodulus_pa"]:
-                for eta in STABILITY_GRID["viscosity_pa_s"]:
-                    name = f"stab_{scene}_r{r:g}_E{E:g}_eta{eta:g}"
-                    extra = {}
-                    if scene == "outflow" and r >= 6 and E <= 1000:
-                        # the stationary solver fails there after ~500 s (bench_stationary's map): settle at once
-                        extra["outflow_start"] = "settle"
-                    res = run_cached(name, scene, r, E, eta, x_start_um=x0, x_end_um=x1, **STABILITY_SETTINGS,
-                                     **extra)
-                    if isinstance(res, dict):
-                        row = {"complete": False, "x_end_um": np.nan, "max_deform": np.nan, **res}
-                    else:
-                        m = res.measures
-                        row = {"complete": res.complete, "failure_reason": res.parameters.get("failure_reason"),
-                               "failure_message": res.parameters.get("failure_message"),
-                               "x_end_um": float(m["x_um"].iloc[-1]), "max_deform": float(m["deform"].max()),
-                               "wall_time_s": res.parameters.get("wall_time_s"),
-                               "outflow_start": res.parameters.get("outflow_start")}
-                    row.update(scene=scene, radius_um=r, emodulus_pa=E, viscosity_pa_s=eta)
-                    rows.append(row)
-                    _save("stability", {"settings": STABILITY_SETTINGS, "paths": STABILITY_PATHS, "points": rows})
+        for r, E, eta in _stability_points():
+            name = f"stab_{scene}_r{r:g}_E{E:g}_eta{eta:g}"
+            extra = {}
+            if scene == "outflow" and r >= 6 and E <= 1000:
+                # the stationary solver fails there after ~500 s (bench_stationary's map): settle at once
+                extra["outflow_start"] = "settle"
+            res = run_cached(name, scene, r, E, eta, x_start_um=x0, x_end_um=x1, **STABILITY_SETTINGS,
+                             **extra)
+            if isinstance(res, dict):
+                row = {"complete": False, "x_end_um": np.nan, "max_deform": np.nan, **res}
+            else:
+                m = res.measures
+                row = {"complete": res.complete, "failure_reason": res.parameters.get("failure_reason"),
+                       "failure_message": res.parameters.get("failure_message"),
+                       "x_end_um": float(m["x_um"].iloc[-1]), "max_deform": float(m["deform"].max()),
+                       "wall_time_s": res.parameters.get("wall_time_s"),
+                       "outflow_start": res.parameters.get("outflow_start")}
+            row.update(scene=scene, radius_um=r, emodulus_pa=E, viscosity_pa_s=eta)
+            rows.append(row)
+            _save("stability", {"settings": STABILITY_SETTINGS, "paths": STABILITY_PATHS, "points": rows})
     for row in rows:
         status = "ok" if row["complete"] else f"STOPPED at x = {row['x_end_um']:.1f} µm: {row['failure_reason']}"
         print(f"{row['scene']:>7} r {row['radius_um']:g} E {row['emodulus_pa']:g} η {row['viscosity_pa_s']:g}: "

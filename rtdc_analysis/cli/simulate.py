@@ -61,6 +61,10 @@ def add_arguments(p):
     p.add_argument("--time-tol", type=float, default=None, metavar="REL",
                    help="inflow/outflow: allowed error of the cell outline per time step, as a fraction of "
                         "the cell radius (default 2e-4; smaller is slower and more accurate)")
+    p.add_argument("--outflow-start", choices=["auto", "stationary", "settle"], default="auto",
+                   help="outflow: how the starting (stationary) shape is found: 'stationary' solves for it directly, "
+                        "'settle' lets a purely elastic cell settle in the channel first (works for large soft "
+                        "cells where the direct solver fails), 'auto' tries the first, then the second (default)")
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -127,8 +131,15 @@ def _run_passage(args, out) -> int:
                   progress=progress, on_failure="return")
     if args.time_tol is not None:
         kwargs["time_tol"] = args.time_tol
+    if args.scene == "outflow":
+        kwargs["outflow_start"] = args.outflow_start
+    from rtdc_analysis.sim.fsi import FSIError
+
     try:
         res = simulate(args.scene, args.radius, args.emodulus, args.viscosity, **kwargs)
+    except FSIError as exc:
+        # the outflow's starting shape could not be found (the passage itself returns partial results)
+        raise CLIError(f"the {args.scene} start failed ({exc.reason}): {exc}") from None
     finally:
         if bar is not None:
             bar.close()
