@@ -13,7 +13,10 @@ Scenes (driven by :func:`simulate_passage`, reached through
     the stationary shape of the stationary scene (:mod:`.scenes`, the same
     cell mesh) placed at x = 250 µm in the channel, with its Kelvin–Voigt
     state at rest (Ṡ_iso = 0), carried through the outlet taper into the wide
-    outlet region (seed §3.4.1, η_c up to 4 Pa s).
+    outlet region (seed §3.4.1, η_c up to 4 Pa s). Where the stationary
+    solver does not converge (large soft cells, e.g. r ≥ 6 µm at 1 kPa) the
+    start is the shape an elastic cell settles into in the channel under this
+    solver (``outflow_start``; the stationary shape does not depend on η_c).
 
 What is modelled, and why no more (measured in ``benchmarks/README.md``,
 "Transient passage"):
