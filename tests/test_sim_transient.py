@@ -317,6 +317,29 @@ def test_failures_stop_with_the_reason_and_keep_partial_results():
     assert any(h.get("reason") == "newton diverged" for h in part.history)
 
 
+def test_a_state_whose_surface_stresses_fail_stops_the_run_with_the_reason(monkeypatch):
+    """skfem raises a bare Exception when it cannot invert a strongly curved surface element (seen for
+    r = 9 µm, E = 600 Pa): the run must stop with a reason and the states before, never crash."""
+    import rtdc_analysis.sim.scenes as scenes
+    from rtdc_analysis.sim.transient import simulate_passage
+
+    real = scenes.surface_stresses
+    calls = {"n": 0}
+
+    def failing_after_the_first(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] > 1:
+            raise Exception("Newton iteration didn't converge up to TOL=1e-12")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(scenes, "surface_stresses", failing_after_the_first)
+    part = simulate_passage("inflow", 5.0, 1500.0, viscosity_pa_s=0.1, mesh_level=0, x_end_um=-95.0,
+                            on_failure="return")
+    assert not part.complete and part.parameters["failure_reason"] == "distorted surface element"
+    assert "too distorted" in part.parameters["failure_message"]
+    assert len(part.measures) == 1 and len(part.surface) == 1
+
+
 def test_bad_input_is_refused():
     from rtdc_analysis.sim import simulate
 

@@ -143,7 +143,9 @@ class PassageError(FSIError):
     Reasons (``reason``): ``"cell touches wall"``, ``"cell leaves the ROI"``,
     ``"time step too small"`` (after repeated ``"newton diverged"``,
     ``"inverted cell element"``, ``"inverted fluid element"``),
-    ``"too many steps"``.
+    ``"too many steps"``, ``"distorted surface element"`` (the surface
+    stresses of an accepted state could not be evaluated: a curved fluid
+    element on a strongly deformed cell).
     """
 
     def __init__(self, message: str, reason: str, history=None, residual_history=None, partial=None):
@@ -1188,8 +1190,14 @@ def simulate_passage(
         xc_pp = cell.centroid_x_m(s_p.solid)
         velocity = a0 * x_new + a1 * x_old + a2 * xc_pp
         states = [s_p, s_n, new]
-        record(new, sol, space, velocity, {"dt_s": dt, "newton_iterations": sol.newton_iterations,
-                                           "error_estimate": err, "mesh_elements": space.fluid_mesh.n_elements})
+        try:
+            record(new, sol, space, velocity, {"dt_s": dt, "newton_iterations": sol.newton_iterations,
+                                               "error_estimate": err, "mesh_elements": space.fluid_mesh.n_elements})
+        except Exception as exc:  # noqa: BLE001 - skfem raises a bare Exception when it cannot invert a curved element
+            x_fail = cell.centroid_x_m(new.solid) * 1e6
+            return fail("distorted surface element",
+                        f"the surface stresses could not be evaluated at x = {x_fail:.2f} µm "
+                        f"(a curved fluid element on the cell surface is too distorted): {exc}")
         transfer = FieldTransfer(space, sol.fluid_mesh, sol.fluid)
         transfer_ramp = ramp_new
         prev_space_positions = cell.interface_positions(new.solid)
