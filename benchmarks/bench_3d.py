@@ -61,7 +61,7 @@ def _have(geometry, level, r, e):
     return any(_key(p) == (geometry, level, r, e) and p.get("status") == "ok" for p in _load()["points"])
 
 
-def run_point(geometry: str, level: int, radius_um: float, emodulus_pa: float) -> dict:
+def run_point(geometry: str, level: int, radius_um: float, emodulus_pa: float, progress: bool = False) -> dict:
     """One stationary point; returns a JSON-able row (status 'ok' or the failure reason)."""
     import resource
 
@@ -73,7 +73,7 @@ def run_point(geometry: str, level: int, radius_um: float, emodulus_pa: float) -
     row = {"geometry": geometry, "mesh_level": level, "radius_um": radius_um, "emodulus_pa": emodulus_pa}
     t0 = time.perf_counter()
     try:
-        res = simulate("stationary", radius_um, emodulus_pa, geometry=geometry, mesh_level=level)
+        res = simulate("stationary", radius_um, emodulus_pa, geometry=geometry, mesh_level=level, progress=progress)
     except FSIError as exc:
         row.update(status=exc.reason, message=str(exc)[:400], wall_time_s=time.perf_counter() - t0)
         return row
@@ -92,6 +92,8 @@ def run_point(geometry: str, level: int, radius_um: float, emodulus_pa: float) -
         coupled_unknowns=int(p.get("coupled_unknowns", 0)),
         factorisation_gb=float(p.get("factorisation_bytes_estimate", 0.0)) / 2**30,
         continuation_steps=list(p.get("continuation_steps", [])),
+        newton_iterations=int(p.get("newton_iterations", p.get("coupling_iterations", 0)) or 0),
+        linear_solve_time_s=float(p.get("linear_solve_time_s", 0.0)),
     )
     return row
 
@@ -202,10 +204,19 @@ def main(argv=None):
     ap.add_argument("--emodulus", type=float, default=1500.0)
     ap.add_argument("--points", type=str, default=None, help="r:E pairs, e.g. 4:3000,5:1500")
     ap.add_argument("--no-isolate", action="store_true")
+    ap.add_argument("--single", action="store_true", help="one point (--radius, --emodulus, --level) in this "
+                    "process with a progress log")
     args = ap.parse_args(argv)
     points = [(r, e) for r in RADII_UM for e in EMODULI_PA]
     if args.points:
         points = [tuple(float(v) for v in s.split(":")) for s in args.points.split(",")]
+    if args.single:
+        geometry = "square3d" if args.part in ("square3d", "refine") else "axisymmetric"
+        row = run_point(geometry, args.level, args.radius, args.emodulus, progress=True)
+        row["refine"] = args.part == "refine"
+        _append(row)
+        print(row)
+        return
     if args.part == "axi":
         sweep("axisymmetric", args.level, points, isolate=not args.no_isolate)
     elif args.part == "square3d":

@@ -79,3 +79,19 @@ def test_choose_model_picks_the_cheapest_that_meets_the_tolerance():
         choose_model(5.0, 1500.0, -1.0, m)
     with pytest.raises(ValueError, match="metric"):
         choose_model(5.0, 1500.0, 0.01, m, metric="volume")
+
+
+def test_default_map_reproduces_the_seed_finding_and_its_axisymmetric_points_match_he_2d():
+    from rtdc_analysis.sim.model_selection import default_error_map
+
+    m = default_error_map()
+    assert (m["reference"] == "ours-3d").sum() >= 8
+    # our axisymmetric points are the seed authors' axisymmetric model (HE-2D-FEM-22) to 1 %
+    np.testing.assert_allclose(_dclab_e_pa("HE-2D-FEM-22", m["area_axi"], m["deform_axi"]), m["emodulus_pa"],
+                               rtol=0.01)
+    # the square channel deforms more (ΔD > 0 everywhere), and the axisymmetric error grows with the
+    # cell radius at fixed stiffness (seed Fig. 3.6b: agreement for small cells, divergence for large ones)
+    assert (m["deform_error"] < 0).all()
+    for e in (1500.0, 3000.0):
+        sel = m[(m["emodulus_pa"] == e) & (m["reference"] == "ours-3d")].sort_values("radius_um")
+        assert abs(sel["deform_error"].iloc[-1]) > abs(sel["deform_error"].iloc[0])

@@ -114,3 +114,62 @@ def test_silhouette_is_the_shadow_not_the_mid_plane(duct_mesh):
     pts, _ = interface_surface_points(duct_mesh.cell, disp)
     assert rear_x == pytest.approx(pts[0].min() * 1e6, abs=2e-3)
     assert rear_x < -5.0 + depth_um - 0.3  # the dimple's bottom (−3.5 µm) is hidden behind its rim
+
+
+# -- the coupled 3D solve on a very coarse quarter duct ------------------------------------------
+@pytest.fixture(scope="module")
+def coarse_3d_cell():
+    from rtdc_analysis.sim import simulate
+
+    # ~8k coupled unknowns: ~25 s on a quiet 2-core machine (the coarsest mesh that still resolves the gap)
+    return simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0, upstream_um=25.0,
+                    downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0})
+
+
+def test_3d_stationary_cell_against_he_3d_fem_22(coarse_3d_cell):
+    from dclab.features.emodulus import get_emodulus
+
+    m = coarse_3d_cell.measures.iloc[0]
+    p = coarse_3d_cell.parameters
+    assert p["geometry"] == "square3d" and coarse_3d_cell.scene == "stationary"
+    e_kpa = float(get_emodulus(area_um=m["area_um"], deform=m["deform"], medium=6.0, channel_width=20.0,
+                               flow_rate=0.04, px_um=0, temperature=None, lut_data="HE-3D-FEM-22"))
+    # coarse mesh: 5 % here (the production level-0 mesh: +1.5 %, benchmarks/README.md)
+    assert e_kpa == pytest.approx(1.5, rel=0.05)
+    # the mixed u–p cell keeps its volume exactly (∫(J − 1) = 0 is one of the P1 pressure equations)
+    assert abs(m["volume_change"]) < 1e-10
+    assert m["volume_um3"] == pytest.approx(4 / 3 * np.pi * 125, rel=2e-3)
+    # faster than the mean flow, slower than the duct's centre line
+    assert p["mean_velocity_m_s"] < m["velocity_m_s"] < p["centre_velocity_m_s"]
+    # the camera contour is the closed, mirror-symmetric silhouette (y → −y)
+    c = coarse_3d_cell.contours[0]
+    assert np.allclose(np.sort(c[:, 1]), np.sort(-c[:, 1]), atol=1e-9)
+
+
+def test_3d_surface_pressure_pushes_from_the_back(coarse_3d_cell):
+    s = coarse_3d_cell.surface[0]
+    front = s[s["theta_rad"] < 0.5]["pressure_pa"].mean()
+    rear = s[s["theta_rad"] > np.pi - 0.5]["pressure_pa"].mean()
+    assert rear > 0 > front
+
+
+def test_3d_needs_a_fitting_cell_and_known_geometry():
+    from rtdc_analysis.sim import simulate
+
+    with pytest.raises(ValueError, match="does not fit"):
+        simulate("stationary", 9.8, 1000.0, geometry="square3d")
+    with pytest.raises(ValueError, match="unknown geometry"):
+        simulate("stationary", 5.0, 1000.0, geometry="hexagonal")
+    with pytest.raises(ValueError, match="memory_limit_gb"):
+        simulate("stationary", 5.0, 1000.0, geometry="square3d", memory_limit_gb=-1)
+
+
+def test_3d_solve_that_would_not_fit_in_memory_stops_with_a_clear_error():
+    from rtdc_analysis.sim import simulate
+    from rtdc_analysis.sim.fsi import FSIError
+
+    with pytest.raises(FSIError, match="GiB") as info:
+        simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0, upstream_um=25.0,
+                 downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0},
+                 memory_limit_gb=0.01)
+    assert info.value.reason == "not enough memory"

@@ -244,13 +244,14 @@ def test_generated_lut_is_read_by_dclab(tmp_path):
 
 
 # -- production size (slow) -------------------------------------------------------------
-_SOFT_LARGE = pytest.mark.xfail(reason="known limit: the partitioned coupling does not converge for r ≥ 6 µm "
-                                       "at E = 1 kPa (benchmarks/README.md, stability map)", strict=False)
+_SOFT_LARGE = pytest.mark.xfail(reason="known limit: the stationary continuation stops near E ≈ 1.2 kPa for "
+                                       "r = 7 µm (mesh levels 1 and 2, with remeshing; benchmarks/README.md)",
+                                strict=False)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("radius_um, emodulus_pa", [
-    (r, e) if not (r >= 6.0 and e == 1000.0) else pytest.param(r, e, marks=_SOFT_LARGE)
+    (r, e) if not (r >= 7.0 and e == 1000.0) else pytest.param(r, e, marks=_SOFT_LARGE)
     for r in (4.0, 5.0, 6.0, 7.0) for e in (1000.0, 1500.0, 3000.0)
 ])
 def test_production_point_matches_he_2d_fem_22_within_2_percent(radius_um, emodulus_pa):

@@ -25,7 +25,7 @@ from typing import Optional
 
 import numpy as np
 
-__all__ = ["CellChannelMesh", "build_cell_channel_mesh", "mesh_sizes_for_level"]
+__all__ = ["CellChannelMesh", "build_cell_channel_mesh", "mesh_sizes_for_level", "remesh_fluid_around"]
 
 #: boundary tags of the fluid mesh
 FLUID_BOUNDARIES = ("inlet", "outlet", "wall", "axis", "interface")
@@ -354,3 +354,144 @@ def _boundary_p2_nodes(mesh, name):
     vert = np.unique(mesh.facets[:, facets])
     mid = np.unique(mesh.dofs.facet_dofs[:, facets])
     return np.concatenate([vert, mid]).astype(np.int64)
+
+
+def remesh_fluid_around(mesh: CellChannelMesh, cell_interface_positions_m: np.ndarray) -> CellChannelMesh:
+    """A new fluid mesh around the *deformed* cell; the cell mesh stays (its reference configuration).
+
+    ``cell_interface_positions_m`` (2, n_interface): the deformed positions of
+    ``mesh.cell_interface_nodes`` [m]. The new fluid boundary Γ_c runs
+    through exactly those points: one straight gmsh segment between
+    consecutive deformed interface vertices (so gmsh adds no node on Γ_c),
+    whose midside node is then put on the cell's deformed midside node — the
+    fluid's quadratic interface edges coincide with the cell's deformed ones
+    and the two meshes still share every interface node. The element sizes
+    are those of ``mesh.sizes_m``. The stationary fluid has no history, so a
+    fresh, well-shaped mesh replaces the ALE-moved one when the latter gets
+    distorted (:func:`rtdc_analysis.sim.fsi.solve_stationary_monolithic`).
+
+    Returns a :class:`CellChannelMesh` whose ``fluid`` is the new mesh (the
+    deformed state is its reference) and whose ``cell`` is ``mesh.cell``.
+    """
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    cell = mesh.cell
+    c_if = np.asarray(mesh.cell_interface_nodes)
+    pos = np.asarray(cell_interface_positions_m, dtype=float)
+    if pos.shape != (2, c_if.size):
+        raise ValueError(f"need (2, {c_if.size}) interface positions, got {pos.shape}")
+    is_vertex = c_if < cell.nvertices
+    # cell_interface_nodes run rear → front (polar angle of the reference positions)
+    verts = c_if[is_vertex]
+    vpos_um = pos[:, is_vertex] * 1e6
+    if abs(vpos_um[1, 0]) > 1e-9 or abs(vpos_um[1, -1]) > 1e-9:
+        raise ValueError("the deformed interface must start and end on the axis (r = 0)")
+    sizes_um = {k: v * 1e6 for k, v in mesh.sizes_m.items()}
+    R = mesh.channel_radius_m * 1e6
+    up, down = mesh.upstream_m * 1e6, mesh.downstream_m * 1e6
+    p, tri, edges = _gmsh_fluid_around(vpos_um, R, up, down, sizes_um, mesh.radius_m * 1e6)
+    fluid, _ = _submesh(p * 1e-6, tri, edges, FLUID_BOUNDARIES)
+    # midside nodes of Γ_c onto the cell's deformed midside nodes (matched by their edge's end points)
+    cell_facets = cell.boundaries["interface"]
+    ends = np.sort(cell.facets[:, cell_facets], axis=0)
+    mids = cell.dofs.facet_dofs[0, cell_facets]
+    node_pos = np.zeros((2, cell.doflocs.shape[1]))
+    node_pos[:, c_if] = pos
+    f_facets = fluid.boundaries["interface"]
+    tree = cKDTree(pos[:, is_vertex].T)
+    dist, vi = tree.query(fluid.doflocs[:, fluid.facets[:, f_facets].ravel()].T)
+    if np.max(dist) > 1e-9 * mesh.radius_m:
+        raise RuntimeError("the remeshed fluid interface does not run through the cell's deformed vertices")
+    fluid_ends = np.sort(verts[vi].reshape(2, -1), axis=0)
+    key = {(int(a), int(b)): int(m) for a, b, m in zip(ends[0], ends[1], mids)}
+    doflocs = fluid.doflocs.copy()
+    f_mids = fluid.dofs.facet_dofs[0, f_facets]
+    for (a, b), fm in zip(fluid_ends.T.tolist(), f_mids):
+        doflocs[:, fm] = node_pos[:, key[(a, b)]]
+    fluid = replace(fluid, doflocs=doflocs)
+    f_if = _boundary_p2_nodes(fluid, "interface")
+    dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(pos.T)
+    if np.max(dist) > 1e-9 * mesh.radius_m or np.unique(idx).size != idx.size:
+        raise RuntimeError("the remeshed fluid does not share the cell's interface nodes")
+    return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if[idx])
+
+
+def _gmsh_fluid_around(vertices_um, R, up, down, sizes, a):
+    """gmsh triangles of the fluid outside a polygonal cell outline (rear → front vertices on/above the axis)."""
+    import gmsh
+
+    initialised_here = not gmsh.isInitialized()
+    if initialised_here:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("fluid_around_cell")
+        geo = gmsh.model.geo
+        vp = [geo.addPoint(float(x), float(y), 0) for x, y in vertices_um.T]
+        in0, out0 = geo.addPoint(-up, 0, 0), geo.addPoint(down, 0, 0)
+        out1, in1 = geo.addPoint(down, R, 0), geo.addPoint(-up, R, 0)
+        interface = [geo.addLine(vp[i], vp[i + 1]) for i in range(len(vp) - 1)]
+        axis_up, axis_down = geo.addLine(in0, vp[0]), geo.addLine(vp[-1], out0)
+        outlet, wall, inlet = geo.addLine(out0, out1), geo.addLine(out1, in1), geo.addLine(in1, in0)
+        loop = geo.addCurveLoop([axis_up] + interface + [axis_down, outlet, wall, inlet])
+        surf = geo.addPlaneSurface([loop])
+        geo.synchronize()
+        for c in interface:
+            gmsh.model.mesh.setTransfiniteCurve(c, 2)
+        groups = {"inlet": [inlet], "outlet": [outlet], "wall": [wall], "axis": [axis_up, axis_down],
+                  "interface": interface}
+        gmsh.model.addPhysicalGroup(2, [surf], 1)
+        for i, (name, curves) in enumerate(groups.items()):
+            gmsh.model.addPhysicalGroup(1, curves, 10 + i, name)
+        field = gmsh.model.mesh.field
+        d_if = field.add("Distance")
+        field.setNumbers(d_if, "CurvesList", interface)
+        field.setNumber(d_if, "Sampling", 20)
+        th_if = field.add("Threshold")
+        field.setNumber(th_if, "InField", d_if)
+        field.setNumber(th_if, "SizeMin", sizes["interface"])
+        field.setNumber(th_if, "SizeMax", sizes["far"])
+        field.setNumber(th_if, "DistMin", 0.0)
+        field.setNumber(th_if, "DistMax", 2.5 * R)
+        d_wall = field.add("Distance")
+        field.setNumbers(d_wall, "CurvesList", [wall])
+        field.setNumber(d_wall, "Sampling", 400)
+        th_wall = field.add("Threshold")
+        field.setNumber(th_wall, "InField", d_wall)
+        field.setNumber(th_wall, "SizeMin", sizes["wall"])
+        field.setNumber(th_wall, "SizeMax", sizes["far"])
+        field.setNumber(th_wall, "DistMin", 0.0)
+        field.setNumber(th_wall, "DistMax", 0.5 * R)
+        d_x = field.add("MathEval")
+        field.setString(d_x, "F", f"{sizes['far']} * Max(0, Fabs(x) - {a + R}) / {R}")
+        wall_near_cell = field.add("Max")
+        field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
+        total = field.add("Min")
+        field.setNumbers(total, "FieldsList", [th_if, wall_near_cell])
+        field.setAsBackgroundMesh(total)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm", 6)
+        gmsh.model.mesh.generate(2)
+        gmsh.model.mesh.optimize("Laplace2D")
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(tags.size)
+        p = coords.reshape(-1, 3)[:, :2].T.copy()
+        _, _, enodes = gmsh.model.mesh.getElements(2, surf)
+        tri = index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T
+        edges = {}
+        for name, curves in groups.items():
+            segs = []
+            for c in curves:
+                _, _, en = gmsh.model.mesh.getElements(1, c)
+                segs.append(index[np.asarray(en[0], dtype=np.int64)].reshape(-1, 2).T)
+            edges[name] = np.hstack(segs)
+        gmsh.model.remove()
+    finally:
+        if initialised_here:
+            gmsh.finalize()
+    return p, tri, edges

@@ -455,7 +455,9 @@ class NavierStokesForms:
         if x.shape != (basis.N,):
             raise ValueError(f"state vector has shape {x.shape}, the basis has {basis.N} DOFs")
         u, p = _interpolate(basis, x)
-        X = np.asarray(basis.global_coordinates())
+        # the quadrature points, the sub-bases and the DOF maps are built once per basis
+        # (_assembly_data); rebuilding them per assembly was the main cost at fine meshes
+        X = _assembly_data(basis)["x"]
         axi = self.axisymmetric
         if axi and np.any(X[1] <= 0):
             raise ValueError("axisymmetric geometry: the mesh must lie in r = x[1] >= 0")

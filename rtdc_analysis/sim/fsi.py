@@ -978,6 +978,8 @@ class _MonolithicSystem:
         self.ref_jacobians = _jacobians(mesh.fluid)
         self.translation = None
         self.n_cell_nodes = cell.mesh.doflocs.shape[1]
+        # cell DOFs at which the fluid mesh is undisplaced (non-zero after a remeshing)
+        self.solid_reference = np.zeros(self.n_s)
 
     def split(self, Y):
         o = self.offsets
@@ -994,7 +996,7 @@ class _MonolithicSystem:
 
     def mesh_displacement(self, xs, D):
         """(d, n_nodes) fluid-node displacement: free entries D, interface = the cell's, zero elsewhere."""
-        flat = self.C_gamma @ xs + self.C_mesh @ np.concatenate(D)
+        flat = self.C_gamma @ (xs - self.solid_reference) + self.C_mesh @ np.concatenate(D)
         return flat.reshape(self.dim, self.n_nodes)
 
     def evaluate(self, Y, *, jacobian: bool = True):
@@ -1024,7 +1026,7 @@ class _MonolithicSystem:
             cs = self.translation
             F[1] = F[1] + cs * lam[0]
             F.append(np.array([cs @ xs]))
-        F.append(self.K_free @ D_all + self.K_gamma @ xs)
+        F.append(self.K_free @ D_all + self.K_gamma @ (xs - self.solid_reference))
         R = np.concatenate(F)
         state = {"z": z, "x": x, "fluid_mesh": fmesh, "fluid_basis": basis, "disp": disp, "Rf": Rf}
         if not jacobian:
@@ -1209,6 +1211,43 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                    "Newton diverged", history, theta_hist)
 
 
+def _mesh_quality(system, fluid_mesh) -> float:
+    """Smallest ratio det(moved) / det(reference) of the fluid element Jacobians (1 = undistorted)."""
+    return float(np.min(_jacobians(fluid_mesh) / system.ref_jacobians))
+
+
+def _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s, history, log):
+    """(mesh, fluid, motion, system, Y) on a fresh fluid mesh around the cell shape of Y."""
+    from rtdc_analysis.sim.cellmesh import remesh_fluid_around
+
+    t0 = time.perf_counter()
+    y, xs, _, _ = system.split(Y)
+    x = system.solid_state(xs)
+    c_if = mesh.cell_interface_nodes
+    positions = mesh.cell.doflocs[:, c_if] + cell.node_displacement(x)[:, c_if]
+    new_mesh = remesh_fluid_around(mesh, positions)
+    new_fluid = CoMovingFluid(new_mesh.fluid, fluid.forms, fluid.profile, interface_nodes=new_mesh.fluid_interface_nodes,
+                              linear_method=fluid.linear_method, intorder=fluid.intorder)
+    new_motion = MeshMotion(new_mesh.fluid, new_mesh.fluid_interface_nodes, linear_method=fluid.linear_method)
+    new_system = _MonolithicSystem(new_mesh, new_fluid, cell, new_motion)
+    new_system.solid_reference = xs.copy()
+    try:
+        y0 = new_fluid.newtonian_start(u_mean_m_s, apparent_viscosity_pa_s)
+        y_new, *_ = new_fluid.solve(new_mesh.fluid, y0, record=False)
+    except ConvergenceError as exc:
+        raise FSIError(f"the flow on the remeshed fluid did not converge: {exc}", "fluid Newton diverged",
+                       history, exc.residual_history) from exc
+    Y_new = np.zeros(new_system.size)
+    Y_new[: new_system.n_y] = y_new
+    o = new_system.offsets
+    Y_new[o[1]:o[2]] = xs
+    history.append({"remeshed": True, "fluid_elements": int(new_mesh.fluid.t.shape[1]),
+                    "time_s": time.perf_counter() - t0})
+    log(f"  remeshed the fluid around the current shape: {new_mesh.fluid.t.shape[1]} triangles "
+        f"({time.perf_counter() - t0:.1f} s)")
+    return new_mesh, new_fluid, new_motion, new_system, Y_new
+
+
 def solve_stationary_monolithic(
     mesh,
     fluid: CoMovingFluid,
@@ -1225,8 +1264,18 @@ def solve_stationary_monolithic(
     memory_limit_bytes: Optional[float] = None,
     linear_method: Optional[str] = None,
     progress: Optional[Callable[[str], None]] = None,
+    remesh_below: Optional[float] = 0.6,
 ) -> FSIState:
     """Stationary fluid–cell state by Newton on the coupled system, with stiffness continuation.
+
+    Remeshing (axisymmetric): the stationary fluid has no history, so when
+    the ALE-moved fluid mesh degrades — its smallest Jacobian ratio (moved /
+    reference, :func:`_mesh_quality`) falls below ``remesh_below`` after a
+    converged continuation step, or a step fails on a moved mesh — a fresh
+    gmsh mesh is built around the current cell shape
+    (:func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`), the flow is
+    re-solved on it and the continuation goes on from there
+    (``remesh_below=None`` switches this off).
 
     Each Newton iteration assembles the fluid (on the moved mesh), its shape
     derivative, the cell and the mesh motion into one sparse system, scales
@@ -1271,6 +1320,8 @@ def solve_stationary_monolithic(
     steps_done = []
     total = 0
     state = None
+    remeshes = 0
+    fresh_mesh = False
     while converged_lam < 1.0:
         lam = min(1.0, converged_lam + step)
         cell.with_material(replace(base_material, emodulus_pa=emodulus_pa / lam))
@@ -1292,6 +1343,18 @@ def solve_stationary_monolithic(
             if exc.reason == "not enough memory":
                 cell.with_material(base_material)
                 raise
+            if (remesh_below is not None and mesh.dim == 2 and state is not None and not fresh_mesh
+                    and _mesh_quality(system, state["fluid_mesh"]) < 0.95):
+                # the ALE-moved mesh may be what stops Newton: retry the step on a fresh fluid mesh
+                # around the last converged shape
+                cell.with_material(replace(base_material, emodulus_pa=emodulus_pa / converged_lam))
+                mesh, fluid, motion, system, Y = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s,
+                                                           apparent_viscosity_pa_s, history, log)
+                remeshes += 1
+                fresh_mesh = True
+                state = None
+                continue
+            fresh_mesh = False
             step *= 0.5
             if step < min_continuation_step:
                 cell.with_material(base_material)
@@ -1302,12 +1365,20 @@ def solve_stationary_monolithic(
                 ) from exc
             continue
         Y, state = Y_new, state_new
+        fresh_mesh = False
         total += its
         converged_lam = lam
         steps_done.append(lam)
-        history.append({"lambda": lam, "converged": True, "iterations": its})
-        log(f"λ={lam:.3f} converged in {its} Newton iterations, U={Y[system.n_y - 1]:.5f} m/s")
+        quality = _mesh_quality(system, state["fluid_mesh"])
+        history.append({"lambda": lam, "converged": True, "iterations": its, "fluid_mesh_quality": quality})
+        log(f"λ={lam:.3f} converged in {its} Newton iterations, U={Y[system.n_y - 1]:.5f} m/s, "
+            f"fluid mesh quality {quality:.2f}")
         step = min(1.0, 1.5 * step)
+        if converged_lam < 1.0 and remesh_below is not None and quality < remesh_below and mesh.dim == 2:
+            mesh, fluid, motion, system, Y = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s,
+                                                       apparent_viscosity_pa_s, history, log)
+            remeshes += 1
+            state = None
 
     cell.with_material(base_material)
     y, xs, _, _ = system.split(Y)

@@ -45,6 +45,7 @@ __all__ = [
     "ModelChoice",
     "choose_model",
     "table_deform",
+    "default_error_map",
 ]
 
 #: typical wall time of one stationary point on the 2-core machine, 1 thread (benchmarks/README.md)
@@ -218,13 +219,51 @@ def choose_model(radius_um: float, emodulus_pa: float, tolerance: float, error_m
         return ModelChoice("square3d", np.nan, f"(r, E) = ({radius_um:g} µm, {emodulus_pa:g} Pa) lies outside the "
                            "error map: no error estimate, so the 3D model", MODEL_COST_S["square3d"])
     if err <= tolerance:
-        return ModelChoice("axisymmetric", err, f"axisymmetric error {100 * err:.2g} % ≤ {100 * tolerance:.2g} %",
+        return ModelChoice("axisymmetric", err, f"axisymmetric error {100 * err:.3g} % ≤ {100 * tolerance:.3g} %",
                            MODEL_COST_S["axisymmetric"])
     if correction is not None and correction.max_error <= tolerance:
         return ModelChoice("axisymmetric+correction", correction.max_error,
-                           f"axisymmetric error {100 * err:.2g} % > {100 * tolerance:.2g} %, the fitted correction's "
-                           f"residual {100 * correction.max_error:.2g} % meets it", MODEL_COST_S["axisymmetric+correction"])
-    return ModelChoice("square3d", 0.0, f"axisymmetric error {100 * err:.2g} % > {100 * tolerance:.2g} %"
+                           f"axisymmetric error {100 * err:.3g} % > {100 * tolerance:.3g} %, the fitted correction's "
+                           f"residual {100 * correction.max_error:.3g} % meets it", MODEL_COST_S["axisymmetric+correction"])
+    return ModelChoice("square3d", 0.0, f"axisymmetric error {100 * err:.3g} % > {100 * tolerance:.3g} %"
                        + ("" if correction is None else
-                          f" and the correction's residual {100 * correction.max_error:.2g} % too"),
+                          f" and the correction's residual {100 * correction.max_error:.3g} % too"),
                        MODEL_COST_S["square3d"])
+
+
+def default_error_map() -> pd.DataFrame:
+    """The error map of our own stationary runs (benchmarks/bench_3d.json, "3D square channel" in
+    benchmarks/README.md): the axisymmetric model at mesh level 1 and, where it converged, the 3D
+    model at level 0; elsewhere HE-3D-FEM-22 stands in (column ``reference``)."""
+    axi = pd.DataFrame(_OUR_AXISYMMETRIC, columns=["radius_um", "emodulus_pa", "area_um", "deform"])
+    sq = pd.DataFrame(_OUR_SQUARE3D, columns=["radius_um", "emodulus_pa", "area_um", "deform"])
+    return axisymmetric_error_map(axi, sq)
+
+
+#: (r µm, E Pa, area_um, deform) of `python benchmarks/bench_3d.py --part axi --level 1`
+_OUR_AXISYMMETRIC = (
+    (4.0, 1000.0, 49.9123, 0.0114314),
+    (4.0, 1500.0, 50.115, 0.0048907),
+    (4.0, 3000.0, 50.2283, 0.0011989),
+    (5.0, 1000.0, 77.8408, 0.0196438),
+    (5.0, 1500.0, 78.2512, 0.0082299),
+    (5.0, 3000.0, 78.4697, 0.0019984),
+    (6.0, 1000.0, 112.3701, 0.0324751),
+    (6.0, 1500.0, 112.8063, 0.0132966),
+    (6.0, 3000.0, 113.0277, 0.003213),
+    (7.0, 1500.0, 154.5205, 0.0213082),
+    (7.0, 3000.0, 154.0804, 0.0051991),
+)
+#: the same of `python benchmarks/bench_3d.py --part square3d --level 0`
+_OUR_SQUARE3D = (
+    (4.0, 1000.0, 49.8795, 0.0120045),
+    (4.0, 1500.0, 50.0909, 0.0051162),
+    (4.0, 3000.0, 50.2127, 0.0012613),
+    (5.0, 1000.0, 77.875, 0.0224242),
+    (5.0, 1500.0, 78.2397, 0.0088448),
+    (5.0, 3000.0, 78.4598, 0.002128),
+    (6.0, 1500.0, 112.8247, 0.0145284),
+    (6.0, 3000.0, 113.0286, 0.0034813),
+    (7.0, 1500.0, 154.2643, 0.024597),
+    (7.0, 3000.0, 154.0051, 0.0058016),
+)

@@ -106,13 +106,15 @@ def simulate_stationary_square3d(
     mesh = build_cell_duct_mesh(radius_um, channel_width_um, level=mesh_level, upstream_um=upstream_um,
                                 downstream_um=downstream_um, sizes_um=sizes_um)
     t_mesh = time.perf_counter() - t_start
+    memory_limit = None if memory_limit_gb is None else memory_limit_gb * 2**30
+    _check_memory_before_assembly(mesh, memory_limit)
     material = NeoHookeanKelvinVoigt(emodulus_pa, bulk_modulus_pa, eta_c, "cartesian")
     co_fluid = CoMovingFluid(mesh.fluid, forms, profile, interface_nodes=mesh.fluid_interface_nodes,
                              linear_method=linear_method)
     cell = StationaryCell(mesh.cell, material, interface_nodes=mesh.cell_interface_nodes,
                           centre_node=mesh.cell_centre_node, linear_method=linear_method)
     motion = MeshMotion(mesh.fluid, mesh.fluid_interface_nodes, linear_method=linear_method)
-    log = print if progress else None
+    log = (lambda msg: print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)) if progress else None
     parameters = {
         "scene": "stationary",
         "geometry": "square3d",
@@ -139,11 +141,13 @@ def simulate_stationary_square3d(
         "coupling": "monolithic",
         "elements": "Taylor-Hood P2/P1 fluid, mixed P2/P1 neo-Hookean cell, quadratic tetrahedra, quarter domain",
     }
-    memory_limit = None if memory_limit_gb is None else memory_limit_gb * 2**30
     try:
         state = solve_stationary_fsi(mesh, co_fluid, cell, motion, emodulus_pa=emodulus_pa, u_mean_m_s=u_mean,
                                      apparent_viscosity_pa_s=duct.apparent_viscosity_pa_s, progress=log,
-                                     coupling="monolithic", tol=newton_tol, memory_limit_bytes=memory_limit)
+                                     coupling="monolithic", tol=newton_tol, memory_limit_bytes=memory_limit,
+                                     # a 3D Newton iteration costs ~10 s: give up on a continuation step after
+                                     # 15 iterations (converging ones take 4-7) and below steps of 1/8
+                                     max_coupling_iter=15, min_continuation_step=1.0 / 8)
     except FSIError as exc:
         exc.parameters = parameters
         raise
@@ -176,6 +180,40 @@ def simulate_stationary_square3d(
     })
     surface = _surface_pressure(co_fluid, state, centroid_x_m)
     return SimulationResult("stationary", parameters, measures, [contour_um], [mid_plane], [surface], state.history)
+
+
+#: measured PARDISO factorisation memory of the coupled 3D system (benchmarks/README.md, 3D section):
+#: 0.137 GiB at mesh level 0 (r = 5 µm; 23,872 DOFs counted by :func:`_coupled_unknowns`, 16,150 free),
+#: 0.49 GiB at level 1 (53,404 counted): bytes ≈ a·N^1.585, extrapolated beyond
+_FACTOR_GIB_AT, _FACTOR_N_AT, _FACTOR_EXPONENT = 0.137, 23872.0, 1.585
+
+
+def _coupled_unknowns(mesh) -> int:
+    """DOFs of the monolithic system before Dirichlet conditions: fluid P2³ + P1, cell P2³ + P1, mesh P2³, U."""
+    nf, nc = mesh.fluid.doflocs.shape[1], mesh.cell.doflocs.shape[1]
+    return int(3 * nf + mesh.fluid.nvertices + 3 * nc + mesh.cell.nvertices + 3 * nf + 1)
+
+
+def _check_memory_before_assembly(mesh, memory_limit_bytes) -> None:
+    """FSIError("not enough memory") when the factorisation would clearly not fit, before assembling.
+
+    The exact check (PARDISO's own analysis) runs before the first
+    factorisation in :func:`rtdc_analysis.sim.fsi.solve_stationary_monolithic`;
+    this estimate only stops meshes so large that the assembly itself would
+    exhaust the memory (2× safety for the matrices next to the factors).
+    """
+    from rtdc_analysis.sim.fsi import FSIError, _available_memory_bytes
+
+    n = _coupled_unknowns(mesh)
+    need = 2.0 * _FACTOR_GIB_AT * (n / _FACTOR_N_AT) ** _FACTOR_EXPONENT * 2**30
+    avail = memory_limit_bytes
+    if avail is None:
+        m = _available_memory_bytes()
+        avail = None if m is None else 0.9 * m
+    if avail is not None and need > avail:
+        raise FSIError(f"the 3D system ({n:,} unknowns) needs about {need / 2**30:.1f} GiB (factorisation and "
+                       f"matrices), more than the {avail / 2**30:.1f} GiB available; use a coarser mesh_level or "
+                       "a machine with more memory", "not enough memory")
 
 
 def _centroid_x(cell, x_state) -> float:
