@@ -481,7 +481,12 @@ def plot_stability():
                 ok = p["complete"]
                 a.scatter(p["emodulus_pa"], p["radius_um"], s=400, marker="o" if ok else "X",
                           c="tab:green" if ok else "tab:red")
-                text = f"D_max {p['max_deform']:.3f}" if ok else f"{p.get('failure_reason')}\nx = {p['x_end_um']:.0f}"
+                if ok:
+                    text = f"D_max {p['max_deform']:.3f}"
+                elif p["x_end_um"] is None or not np.isfinite(p["x_end_um"]):
+                    text = f"start failed:\n{p.get('failure_reason')}"
+                else:
+                    text = f"{p.get('failure_reason')}\nat x = {p['x_end_um']:.0f} µm"
                 a.annotate(text, (p["emodulus_pa"], p["radius_um"]), fontsize=7, xytext=(12, -4),
                            textcoords="offset points")
             a.set_xscale("log")
