@@ -49,7 +49,8 @@ def main():
     if not res.complete:
         print(f"the passage stopped at x = {x[-1]:.1f} µm: {res.parameters['failure_message']}")
     k = int(np.argmax(d))
-    print(f"peak deformation {d[k]:.5f} at x = {x[k]:.1f} µm; D at x = 250 µm: {np.interp(250, x, d):.5f}; "
+    d_250 = f"{np.interp(250, x, d):.5f}" if x[-1] >= 250 else "not reached"
+    print(f"peak deformation {d[k]:.5f} at x = {x[k]:.1f} µm; D at x = 250 µm: {d_250}; "
           f"largest volume change {np.abs(m['volume_change']).max():.1e}; {res.parameters['wall_time_s']:.0f} s")
     i2 = m["inert_ratio_raw"].to_numpy() ** 2
     fit = fit_relaxation_curve(x, i2, t_s=t, window_x_um=(50.0, 250.0))
