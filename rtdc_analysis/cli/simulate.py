@@ -65,6 +65,10 @@ def add_arguments(p):
                    help="outflow: how the starting (stationary) shape is found: 'stationary' solves for it directly, "
                         "'settle' lets a purely elastic cell settle in the channel first (works for large soft "
                         "cells where the direct solver fails), 'auto' tries the first, then the second (default)")
+    p.add_argument("--geometry", choices=["axisymmetric", "square3d"], default="axisymmetric",
+                   help="axisymmetric: the channel as a round pipe of equal pressure drop (fast, default); "
+                        "square3d: the real square channel in 3D (stationary scene only; minutes and GBs, "
+                        "see benchmarks/README.md)")
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -78,6 +82,9 @@ def run(args) -> int:
     if not out.parent.exists():
         raise CLIError(f"output folder {out.parent} does not exist")
     if args.scene != "stationary":
+        if args.geometry != "axisymmetric":
+            raise CLIError(f"the {args.scene} passage is available in the axisymmetric geometry only "
+                           f"(a 3D passage needs a larger machine; see benchmarks/README.md)")
         return _run_passage(args, out)
     from rtdc_analysis.sim import simulate
     from rtdc_analysis.sim.fsi import FSIError
@@ -88,6 +95,7 @@ def run(args) -> int:
             channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate,
             fluid_consistency_pa_sn=args.m, fluid_index=args.n, bulk_modulus_pa=args.bulk_modulus,
             inertia=args.navier_stokes, mesh_level=args.mesh_level, progress=not args.quiet,
+            geometry=args.geometry,
         )
     except FSIError as exc:
         raise CLIError(f"the simulation stopped ({exc.reason}): {exc}") from None
