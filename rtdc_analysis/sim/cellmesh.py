@@ -280,36 +280,49 @@ def _gmsh_triangles(a, R, up, down, sizes):
         field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
         total = field.add("Min")
         field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near_cell])
-        field.setAsBackgroundMesh(total)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: well-shaped triangles
-        gmsh.model.mesh.generate(2)
-        gmsh.model.mesh.optimize("Laplace2D")
-
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
-        index[tags.astype(np.int64)] = np.arange(tags.size)
-        p = coords.reshape(-1, 3)[:, :2].T.copy()
-        tris, tri_tags = [], []
-        for region in (1, 2):
-            etypes, _, enodes = gmsh.model.mesh.getElements(2, fluid_surf if region == 1 else cell_surf)
-            conn = index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T
-            tris.append(conn)
-            tri_tags.append(np.full(conn.shape[1], region))
-        edges = {}
-        for name, curves in groups.items():
-            segs = []
-            for c in curves:
-                _, _, enodes = gmsh.model.mesh.getElements(1, c)
-                segs.append(index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 2).T)
-            edges[name] = np.hstack(segs)
+        p, tris, edges = _generate_triangles(total, (fluid_surf, cell_surf), groups)
+        tri_tags = [np.full(conn.shape[1], region) for region, conn in zip((1, 2), tris)]
         gmsh.model.remove()
     finally:
         if initialised_here:
             gmsh.finalize()
     return p, np.hstack(tris), np.concatenate(tri_tags), edges
+
+
+def _generate_triangles(background_field: int, surfaces, groups: dict):
+    """Mesh the current gmsh model in 2D under ``background_field`` and read it back.
+
+    Frontal-Delaunay (well-shaped triangles) sized only by the background
+    field, then Laplace smoothing. Returns node coordinates (2, N) in the
+    model's units, one (3, T) triangle array per surface of ``surfaces`` and
+    the (2, E) edges of every named curve group of ``groups``, all in one
+    node numbering.
+    """
+    import gmsh
+
+    gmsh.model.mesh.field.setAsBackgroundMesh(background_field)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)
+    gmsh.model.mesh.generate(2)
+    gmsh.model.mesh.optimize("Laplace2D")
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+    index[tags.astype(np.int64)] = np.arange(tags.size)
+    p = coords.reshape(-1, 3)[:, :2].T.copy()
+    tris = []
+    for surf in surfaces:
+        _, _, enodes = gmsh.model.mesh.getElements(2, surf)
+        tris.append(index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T)
+    edges = {}
+    for name, curves in groups.items():
+        segs = []
+        for c in curves:
+            _, _, enodes = gmsh.model.mesh.getElements(1, c)
+            segs.append(index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 2).T)
+        edges[name] = np.hstack(segs)
+    return p, tris, edges
 
 
 def _submesh(p, tri, edges, names):
@@ -470,26 +483,7 @@ def _gmsh_fluid_around(vertices_um, R, up, down, sizes, a):
         field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
         total = field.add("Min")
         field.setNumbers(total, "FieldsList", [th_if, wall_near_cell])
-        field.setAsBackgroundMesh(total)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm", 6)
-        gmsh.model.mesh.generate(2)
-        gmsh.model.mesh.optimize("Laplace2D")
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
-        index[tags.astype(np.int64)] = np.arange(tags.size)
-        p = coords.reshape(-1, 3)[:, :2].T.copy()
-        _, _, enodes = gmsh.model.mesh.getElements(2, surf)
-        tri = index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T
-        edges = {}
-        for name, curves in groups.items():
-            segs = []
-            for c in curves:
-                _, _, en = gmsh.model.mesh.getElements(1, c)
-                segs.append(index[np.asarray(en[0], dtype=np.int64)].reshape(-1, 2).T)
-            edges[name] = np.hstack(segs)
+        p, (tri,), edges = _generate_triangles(total, (surf,), groups)
         gmsh.model.remove()
     finally:
         if initialised_here:

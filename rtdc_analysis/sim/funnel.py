@@ -208,6 +208,8 @@ def mesh_fluid_around_cell(domain: PassageDomain, interface_vertices_m: np.ndarr
     import gmsh
     from skfem import MeshTri1, MeshTri2
 
+    from rtdc_analysis.sim.cellmesh import _generate_triangles
+
     V = np.asarray(interface_vertices_m, float) * 1e6
     M = np.asarray(interface_midsides_m, float) * 1e6
     if V.ndim != 2 or V.shape[0] != 2 or M.shape != (2, V.shape[1] - 1):
@@ -261,26 +263,7 @@ def mesh_fluid_around_cell(domain: PassageDomain, interface_vertices_m: np.ndarr
         corner_tags = [p_wall[k] for k, (x, r) in enumerate(wall[::-1])
                        if min(abs(x), abs(x - domain.channel_length_um)) < 1e-9]
         total = _size_fields(domain, lines, corner_tags, np.hstack([V, M]).T, sizes_um)
-        gmsh.model.mesh.field.setAsBackgroundMesh(total)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm", 6)  # Frontal-Delaunay: well-shaped triangles
-        gmsh.model.mesh.generate(2)
-        gmsh.model.mesh.optimize("Laplace2D")
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
-        index[tags.astype(np.int64)] = np.arange(tags.size)
-        p = coords.reshape(-1, 3)[:, :2].T.copy()
-        _, _, enodes = gmsh.model.mesh.getElements(2, surf)
-        tri = index[np.asarray(enodes[0], dtype=np.int64)].reshape(-1, 3).T
-        edges = {}
-        for name, tgs in lines.items():
-            segs = []
-            for c in tgs:
-                _, _, en = gmsh.model.mesh.getElements(1, c)
-                segs.append(index[np.asarray(en[0], dtype=np.int64)].reshape(-1, 2).T)
-            edges[name] = np.hstack(segs)
+        p, (tri,), edges = _generate_triangles(total, (surf,), lines)
         gmsh.model.remove()
     finally:
         if initialised_here:
