@@ -242,28 +242,9 @@ def _gmsh_triangles(a, R, up, down, sizes):
             gmsh.model.addPhysicalGroup(1, curves, 10 + i, name)
 
         field = gmsh.model.mesh.field
-        d_if = field.add("Distance")
-        field.setNumbers(d_if, "CurvesList", groups["interface"])
-        field.setNumber(d_if, "Sampling", 400)
-        th_if = field.add("Threshold")
-        field.setNumber(th_if, "InField", d_if)
-        field.setNumber(th_if, "SizeMin", sizes["interface"])
-        field.setNumber(th_if, "SizeMax", sizes["far"])
-        field.setNumber(th_if, "DistMin", 0.0)
-        field.setNumber(th_if, "DistMax", 2.5 * R)
-        # inside the cell the stresses are smooth: coarser away from Γ_c
-        inside = field.add("Threshold")
-        field.setNumber(inside, "InField", d_if)
-        field.setNumber(inside, "SizeMin", sizes["interface"])
-        field.setNumber(inside, "SizeMax", sizes["cell"])
-        field.setNumber(inside, "DistMin", 0.0)
-        field.setNumber(inside, "DistMax", 0.5 * a)
-        cell_only = field.add("Restrict")
-        field.setNumber(cell_only, "InField", inside)
-        field.setNumbers(cell_only, "SurfacesList", [cell_surf])
-        fluid_only = field.add("Restrict")
-        field.setNumber(fluid_only, "InField", th_if)
-        field.setNumbers(fluid_only, "SurfacesList", [fluid_surf])
+        cell_only, fluid_only = _interface_size_fields(2, groups["interface"], cell_surf, fluid_surf, sizes,
+                                                       fluid_grading_um=2.5 * R, cell_grading_um=0.5 * a,
+                                                       sampling=400)
         d_wall = field.add("Distance")
         field.setNumbers(d_wall, "CurvesList", groups["wall"])
         field.setNumber(d_wall, "Sampling", 400)
@@ -287,6 +268,43 @@ def _gmsh_triangles(a, R, up, down, sizes):
         if initialised_here:
             gmsh.finalize()
     return p, np.hstack(tris), np.concatenate(tri_tags), edges
+
+
+def _interface_size_fields(dim: int, interface, cell_entity: int, fluid_entity: int, sizes: dict, *,
+                           fluid_grading_um: float, cell_grading_um: float, sampling: int):
+    """gmsh size fields graded from the cell surface Γ_c, one for the cell and one for the fluid.
+
+    ``dim`` is the mesh dimension (2: Γ_c is curves, regions are surfaces;
+    3: Γ_c is surfaces, regions are volumes). The size grows from
+    ``sizes["interface"]`` on Γ_c to ``sizes["far"]`` over
+    ``fluid_grading_um`` in the fluid and to ``sizes["cell"]`` over
+    ``cell_grading_um`` inside the cell (its stresses are smooth there).
+    Returns the tags of the (cell, fluid) restricted fields.
+    """
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    boundary_list, region_list = ("CurvesList", "SurfacesList") if dim == 2 else ("SurfacesList", "VolumesList")
+    d_if = field.add("Distance")
+    field.setNumbers(d_if, boundary_list, list(interface))
+    field.setNumber(d_if, "Sampling", sampling)
+    graded = {}
+    for region, size_max, dist_max in (("fluid", sizes["far"], fluid_grading_um),
+                                        ("cell", sizes["cell"], cell_grading_um)):
+        th = field.add("Threshold")
+        field.setNumber(th, "InField", d_if)
+        field.setNumber(th, "SizeMin", sizes["interface"])
+        field.setNumber(th, "SizeMax", size_max)
+        field.setNumber(th, "DistMin", 0.0)
+        field.setNumber(th, "DistMax", dist_max)
+        graded[region] = th
+    restricted = []
+    for region, entity in (("cell", cell_entity), ("fluid", fluid_entity)):
+        tag = field.add("Restrict")
+        field.setNumber(tag, "InField", graded[region])
+        field.setNumbers(tag, region_list, [entity])
+        restricted.append(tag)
+    return tuple(restricted)
 
 
 def _generate_triangles(background_field: int, surfaces, groups: dict):

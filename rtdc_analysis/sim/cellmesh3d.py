@@ -31,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from rtdc_analysis.sim.cellmesh import CellChannelMesh
+from rtdc_analysis.sim.cellmesh import CellChannelMesh, _interface_size_fields
 
 __all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
 
@@ -201,27 +201,9 @@ def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
             gmsh.model.addPhysicalGroup(2, surfs, 10 + i, name)
 
         field = gmsh.model.mesh.field
-        d_if = field.add("Distance")
-        field.setNumbers(d_if, "SurfacesList", groups["interface"])
-        field.setNumber(d_if, "Sampling", 60)
-        th_if = field.add("Threshold")
-        field.setNumber(th_if, "InField", d_if)
-        field.setNumber(th_if, "SizeMin", sizes["interface"])
-        field.setNumber(th_if, "SizeMax", sizes["far"])
-        field.setNumber(th_if, "DistMin", 0.0)
-        field.setNumber(th_if, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
-        inside = field.add("Threshold")
-        field.setNumber(inside, "InField", d_if)
-        field.setNumber(inside, "SizeMin", sizes["interface"])
-        field.setNumber(inside, "SizeMax", sizes["cell"])
-        field.setNumber(inside, "DistMin", 0.0)
-        field.setNumber(inside, "DistMax", 0.5 * a)
-        cell_only = field.add("Restrict")
-        field.setNumber(cell_only, "InField", inside)
-        field.setNumbers(cell_only, "VolumesList", [cell_vol])
-        fluid_only = field.add("Restrict")
-        field.setNumber(fluid_only, "InField", th_if)
-        field.setNumbers(fluid_only, "VolumesList", [fluid_vol])
+        cell_only, fluid_only = _interface_size_fields(3, groups["interface"], cell_vol, fluid_vol, sizes,
+                                                       fluid_grading_um=2.5 * min(hw, hh) + 0.5 * a,
+                                                       cell_grading_um=0.5 * a, sampling=60)
         # walls near the cell: the gap carries the highest shear rates
         wall_near = field.add("Box")
         field.setNumber(wall_near, "VIn", sizes["wall"])
