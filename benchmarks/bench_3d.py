@@ -142,11 +142,23 @@ def report():
 
     pts = [p for p in _load()["points"] if p.get("status") == "ok"]
     fails = [p for p in _load()["points"] if p.get("status") != "ok"]
-    print("| geometry | level | r µm | E Pa | D | area µm² | table | E from table | error | time s | unknowns | peak GB |")
-    print("| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: |")
+    from rtdc_analysis.emodulus import deformation_floor
+    from rtdc_analysis.emodulus import get_emodulus as our_emodulus
+
+    # HE-3D-FEM-22 gives a rigid sphere D ≈ 1.7e-4 (HE-2D-FEM-22: 5e-6): its contours' artefact.
+    # The last error column compares our D with the table less that floor.
+    floors = {lut: deformation_floor(lut).floor for lut in ("HE-2D-FEM-22", "HE-3D-FEM-22")}
+    print("table floors (D of a rigid sphere):", {k: f"{v:.2e}" for k, v in floors.items()})
+    print("| geometry | level | r µm | E Pa | D | area µm² | table | E from table | error | error, table floor removed "
+          "| time s | unknowns | peak GB |")
+    print("| --- | ---: | ---: | ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: |")
     for p in sorted(pts, key=lambda p: (p["geometry"], p["mesh_level"], p["radius_um"], p["emodulus_pa"])):
+        e_floor = float(our_emodulus(np.array([p["area_um"]]), np.array([p["deform"] + floors[p["lut"]]]),
+                                     lut=p["lut"], pixel_size_um=0)[0])
+        p["lut_error_floor_removed"] = e_floor / p["emodulus_pa"] - 1.0
         print(f"| {p['geometry']} | {p['mesh_level']} | {p['radius_um']:g} | {p['emodulus_pa']:g} | {p['deform']:.5f} | "
               f"{p['area_um']:.2f} | {p['lut']} | {p['lut_emodulus_pa']:.0f} | {100 * p['lut_error']:+.2f} % | "
+              f"{100 * p['lut_error_floor_removed']:+.2f} % | "
               f"{p['wall_time_s']:.0f} | {p.get('coupled_unknowns', 0):,} | {p.get('peak_rss_gb', 0):.2f} |")
     for p in fails:
         print(f"FAILED {p['geometry']} L{p['mesh_level']} r={p['radius_um']} E={p['emodulus_pa']}: {p['status']}")
@@ -159,17 +171,23 @@ def report():
         q = axi[(p["radius_um"], p["emodulus_pa"])]
         d3 = _table_deform("HE-3D-FEM-22", p["area_um"], p["emodulus_pa"])[0]
         d2 = _table_deform("HE-2D-FEM-22", p["area_um"], p["emodulus_pa"])[0]
-        rows.append((p["radius_um"], p["emodulus_pa"], p["mesh_level"], p["deform"] - q["deform"], d3 - d2))
+        floor_gap = floors["HE-3D-FEM-22"] - floors["HE-2D-FEM-22"]
+        rows.append((p["radius_um"], p["emodulus_pa"], p["mesh_level"], p["deform"] - q["deform"], d3 - d2,
+                     d3 - d2 - floor_gap))
     if rows:
-        print("\n| r µm | E Pa | 3D level | ΔD ours (3D − axi) | ΔD tables (HE-3D − HE-2D at our area) |")
-        print("| ---: | ---: | ---: | ---: | ---: |")
-        for r, e, lvl, ours, tab in rows:
-            print(f"| {r:g} | {e:g} | {lvl} | {ours:+.5f} | {tab:+.5f} |")
+        print("\n| r µm | E Pa | 3D level | ΔD ours (3D − axi) | ΔD tables (HE-3D − HE-2D at our area) "
+              "| ΔD tables, floors removed |")
+        print("| ---: | ---: | ---: | ---: | ---: | ---: |")
+        for r, e, lvl, ours, tab, tab_nf in rows:
+            print(f"| {r:g} | {e:g} | {lvl} | {ours:+.5f} | {tab:+.5f} | {tab_nf:+.5f} |")
         fig, ax = plt.subplots(figsize=(5, 4))
         ours = np.array([x[3] for x in rows])
         tab = np.array([x[4] for x in rows])
-        ax.scatter(tab, ours, c=[x[0] for x in rows], cmap="viridis")
-        lim = [min(ours.min(), np.nanmin(tab), 0) * 1.1, max(ours.max(), np.nanmax(tab), 0) * 1.1]
+        tab_nf = np.array([x[5] for x in rows])
+        ax.scatter(tab, ours, c=[x[0] for x in rows], cmap="viridis", marker="o", label="tables as shipped")
+        ax.scatter(tab_nf, ours, c=[x[0] for x in rows], cmap="viridis", marker="x", label="tables, floors removed")
+        ax.legend(fontsize=8)
+        lim = [min(ours.min(), np.nanmin(tab_nf), 0) * 1.1, max(ours.max(), np.nanmax(tab), 0) * 1.1]
         ax.plot(lim, lim, "k--", lw=0.8)
         ax.set_xlabel("ΔD tables: HE-3D-FEM-22 − HE-2D-FEM-22")
         ax.set_ylabel("ΔD ours: 3D − axisymmetric")
@@ -184,8 +202,8 @@ def report():
                                   ("coupled unknowns", "peak memory [GB]", "wall time [s]")):
             for lvl in sorted({p["mesh_level"] for p in three}):
                 sel = [p for p in three if p["mesh_level"] == lvl]
-                ax.scatter([abs(p["lut_error"]) * 100 for p in sel], [p[key] for p in sel], label=f"level {lvl}")
-            ax.set_xlabel("|E from HE-3D-FEM-22 / E − 1| [%]")
+                ax.scatter([abs(p["lut_error_floor_removed"]) * 100 for p in sel], [p[key] for p in sel], label=f"level {lvl}")
+            ax.set_xlabel("|E from HE-3D-FEM-22 (floor removed) / E − 1| [%]")
             ax.set_ylabel(label)
             ax.set_yscale("log")
         axes[0].legend()

@@ -25,6 +25,7 @@ Results are in Pa (dclab returns kPa).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import threading
 import warnings
 
@@ -41,6 +42,8 @@ __all__ = [
     "scale_area_um",
     "scale_emodulus",
     "outside_lut",
+    "DeformationFloor",
+    "deformation_floor",
 ]
 
 
@@ -308,3 +311,57 @@ def get_emodulus(area_um, deform, lut="HE-2D-FEM-22", channel_width_um=20.0,
     emod_kpa = scale_emodulus(emod_kpa, lut.channel_width_um, channel_width_um,
                               lut.flow_rate_ul_s, flow_rate_ul_s, lut.fluid_viscosity_mpa_s, visc)
     return emod_kpa * 1e3
+
+
+@dataclasses.dataclass(frozen=True)
+class DeformationFloor:
+    """The deformation a table assigns to an infinitely stiff cell.
+
+    Attributes
+    ----------
+    floor : float
+        Fitted constant c in D = a(A)/E² + b(A)/E³ + c (dimensionless).
+    rms : float
+        RMS residual of the fit (dimensionless D).
+    n_points : int
+        Table points in the fit window.
+    """
+
+    floor: float
+    rms: float
+    n_points: int
+
+
+def deformation_floor(lut="HE-2D-FEM-22", min_emodulus_kpa: float = 3.0,
+                      max_area_um: float = 120.0) -> DeformationFloor:
+    """Fit the deformation of a table's stiff-cell limit (E → ∞).
+
+    For small strains the cell's outline departs from a circle by a strain
+    ε ∝ 1/E, and D = 1 − 2√(πA)/L (Eq. 3.18) is second order in that departure,
+    so along a line of constant area D = a(A)/E² + b(A)/E³ + c, with a and b
+    quadratic in A. A rigid sphere has D = 0, so the physical floor is c = 0;
+    a nonzero c is an artefact of how the table's contours were measured
+    (a polygon of N points on a circle has D ≈ 1.64/N²). The fit uses the
+    table points with E ≥ ``min_emodulus_kpa`` [kPa] and ``area_um`` ≤
+    ``max_area_um`` [µm²], where the small-strain form holds.
+
+    Returns
+    -------
+    DeformationFloor
+        The fitted c, the fit's RMS residual and the number of points used.
+    """
+    lut = resolve_lut(lut)
+    area, deform, emod = lut.area_um, lut.deform, lut.emodulus_kpa
+    sel = (emod >= min_emodulus_kpa) & (area <= max_area_um)
+    if sel.sum() < 20:
+        raise ValueError(f"only {int(sel.sum())} points of {lut.identifier!r} have "
+                         f"E >= {min_emodulus_kpa} kPa and area_um <= {max_area_um}; "
+                         "widen the window")
+    a = area[sel] / 100.0
+    e = emod[sel]
+    columns = [a ** k / e ** m for k in range(3) for m in (2, 3)]
+    design = np.column_stack(columns + [np.ones_like(a)])
+    coef, *_ = np.linalg.lstsq(design, deform[sel], rcond=None)
+    residual = deform[sel] - design @ coef
+    return DeformationFloor(floor=float(coef[-1]), rms=float(np.sqrt(np.mean(residual ** 2))),
+                            n_points=int(sel.sum()))

@@ -1,6 +1,7 @@
 """Young's modulus look-up against dclab (run on the same inputs) and a real file."""
 from __future__ import annotations
 
+import importlib.resources
 import warnings
 
 import numpy as np
@@ -185,3 +186,57 @@ def test_table_object_path_and_identifier_agree(tmp_path):
         again = emodulus.get_emodulus(area, deform, lut="HE-3D-FEM-22")
     for other in (by_path, by_obj, by_tuple, again):
         np.testing.assert_array_equal(other, by_id)
+
+
+# --- the stiff-cell floor of a table (emodulus.deformation_floor) -----------
+
+def _ellipse_table(n_vertices, floor=0.0):
+    """A table of ellipses of equal area A = πab with strain ε = 0.3/E (E in kPa),
+    measured as N-gons by contour.measure; ``floor`` is added to D."""
+    from rtdc_analysis import contour
+    radius = np.linspace(3.0, 6.5, 8)
+    emod = np.linspace(2.0, 12.0, 11)
+    rr, ee = (v.ravel() for v in np.meshgrid(radius, emod))
+    eps = 0.3 / ee
+    phi = 2 * np.pi * np.arange(n_vertices) / n_vertices
+    shapes = [np.c_[r * (1 + e) * np.cos(phi), r / (1 + e) * np.sin(phi)]
+              for r, e in zip(rr, eps)]
+    m = contour.measure(shapes, 1.0, columns="seed")
+    from rtdc_analysis.io.lut import LookupTable
+    return LookupTable.from_arrays(m["area_um_raw"], m["deform_raw"] + floor, ee,
+                                   identifier="test-ellipses", channel_width_um=20.0,
+                                   flow_rate_ul_s=0.04, fluid_viscosity_mpa_s=6.0)
+
+
+def test_deformation_floor_of_smooth_ellipses_is_zero_and_an_added_floor_is_recovered():
+    fine = emodulus.deformation_floor(_ellipse_table(4096), min_emodulus_kpa=2.0)
+    assert abs(fine.floor) < 5e-6  # the truncated 1/E^4 terms of the exact ellipse
+    shifted = emodulus.deformation_floor(_ellipse_table(4096, floor=1.7e-4), min_emodulus_kpa=2.0)
+    assert shifted.floor - fine.floor == pytest.approx(1.7e-4, rel=1e-9)
+
+
+def test_deformation_floor_of_polygon_contours_is_the_polygon_deformation():
+    """Contours of N vertices give every cell the N-gon's own D: the floor."""
+    n = 96
+    ngon = 1 - np.sqrt(np.pi * n * np.sin(2 * np.pi / n) / 2) / (n * np.sin(np.pi / n))
+    fit = emodulus.deformation_floor(_ellipse_table(n), min_emodulus_kpa=2.0)
+    assert fit.floor == pytest.approx(ngon, rel=0.02)
+    assert 1.6e-4 < ngon < 1.9e-4  # HE-3D-FEM-22's floor is a ~100-gon's
+
+
+def test_deformation_floor_of_shipped_and_our_tables():
+    """HE-3D-FEM-22 assigns a rigid sphere D ≈ 1.7e-4; HE-2D-FEM-22 and ours do not."""
+    he3d = emodulus.deformation_floor("HE-3D-FEM-22")
+    assert 1.5e-4 < he3d.floor < 1.9e-4 and he3d.rms < 2e-5
+    ours = importlib.resources.files("rtdc_analysis") / "data" / "lut_RA-HE-2D-FEM.txt"
+    for lut in ("HE-2D-FEM-22", str(ours)):
+        fit = emodulus.deformation_floor(lut)
+        assert abs(fit.floor) < 2e-5, (lut, fit)
+    # the floor does not depend on the fit window
+    wide = emodulus.deformation_floor("HE-3D-FEM-22", min_emodulus_kpa=2.0, max_area_um=80.0)
+    assert wide.floor == pytest.approx(he3d.floor, rel=0.05)
+
+
+def test_deformation_floor_refuses_an_empty_window():
+    with pytest.raises(ValueError, match="widen the window"):
+        emodulus.deformation_floor("HE-3D-FEM-22", min_emodulus_kpa=100.0)

@@ -42,7 +42,13 @@ def test_error_map_uses_our_3d_runs_where_given_and_the_3d_table_elsewhere():
     assert m["emodulus_error"].iloc[0] == pytest.approx(_dclab_e_pa("HE-2D-FEM-22", 78.3, 0.00905)[0] / 1500 - 1,
                                                         rel=1e-3)
     d3 = m["deform_3d"].iloc[1]
-    assert _dclab_e_pa("HE-3D-FEM-22", 154.5, d3)[0] == pytest.approx(1500.0, rel=0.01)
+    # HE-3D-FEM-22 stands in less its stiff-cell floor (the D it gives a rigid sphere)
+    from rtdc_analysis.emodulus import deformation_floor
+
+    floor = deformation_floor("HE-3D-FEM-22").floor
+    raw = axisymmetric_error_map(axi, ours, remove_table_floor=False)["deform_3d"].iloc[1]
+    assert raw - d3 == pytest.approx(floor, rel=1e-12)
+    assert _dclab_e_pa("HE-3D-FEM-22", 154.5, raw)[0] == pytest.approx(1500.0, rel=0.01)
     # the square channel deforms a large cell more than the axisymmetric model (seed Fig. 3.6b)
     assert m["deform_error"].iloc[1] < 0 and m["emodulus_error"].iloc[1] < 0
 

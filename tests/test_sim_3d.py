@@ -173,3 +173,24 @@ def test_3d_solve_that_would_not_fit_in_memory_stops_with_a_clear_error():
                  downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0},
                  memory_limit_gb=0.01)
     assert info.value.reason == "not enough memory"
+
+
+# -- production mesh (level 0) against HE-3D-FEM-22: slow -----------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("radius_um, emodulus_pa", [(4.0, 3000.0), (5.0, 3000.0), (5.0, 1500.0), (7.0, 1500.0)])
+def test_3d_production_point_against_he_3d_fem_22_without_its_floor(radius_um, emodulus_pa):
+    """Our 3D shape read through HE-3D-FEM-22, less the table's stiff-cell floor, returns E within 3 %.
+
+    The table gives a rigid sphere D ≈ 1.7e-4 (HE-2D-FEM-22 5e-6, a 96-gon 1.8e-4): fitted from the
+    table itself by ``deformation_floor``, not from our runs. Without it the stiff points are 5–8 % off.
+    """
+    from rtdc_analysis.emodulus import deformation_floor, get_emodulus
+    from rtdc_analysis.sim import simulate
+
+    res = simulate("stationary", radius_um, emodulus_pa, geometry="square3d", mesh_level=0)
+    m = res.measures.iloc[0]
+    floor = deformation_floor("HE-3D-FEM-22").floor
+    e_pa = float(get_emodulus(np.array([m["area_um"]]), np.array([m["deform"] + floor]), lut="HE-3D-FEM-22",
+                              pixel_size_um=0)[0])
+    assert e_pa == pytest.approx(emodulus_pa, rel=0.03)
+    assert abs(m["volume_change"]) < 1e-10

@@ -87,7 +87,8 @@ def _lookup_pa(lut, area_um, deform):
 
 def axisymmetric_error_map(axisymmetric: pd.DataFrame, square3d: Optional[pd.DataFrame] = None, *,
                            axisymmetric_lut: str = "HE-2D-FEM-22",
-                           square3d_lut: str = "HE-3D-FEM-22") -> pd.DataFrame:
+                           square3d_lut: str = "HE-3D-FEM-22",
+                           remove_table_floor: bool = True) -> pd.DataFrame:
     """The axisymmetric model's error against the square channel at each of its points.
 
     Parameters
@@ -100,6 +101,11 @@ def axisymmetric_error_map(axisymmetric: pd.DataFrame, square3d: Optional[pd.Dat
         Optional 3D results (same columns) at some of those (r, E).
     axisymmetric_lut, square3d_lut
         Tables standing in for the two models where we have no run.
+    remove_table_floor
+        Subtract the stiff-cell floor of ``square3d_lut`` (the D it gives a
+        rigid sphere, :func:`rtdc_analysis.emodulus.deformation_floor`) from
+        the D read off it; HE-3D-FEM-22's is 1.7e-4, an artefact of its
+        contours (benchmarks/README.md, "3D square channel").
 
     Returns
     -------
@@ -119,6 +125,7 @@ def axisymmetric_error_map(axisymmetric: pd.DataFrame, square3d: Optional[pd.Dat
         for _, row in square3d.iterrows():
             ours[(float(row["radius_um"]), float(row["emodulus_pa"]))] = (float(row["area_um"]), float(row["deform"]))
     d3, a3, ref = [], [], []
+    floor = None
     for _, row in out.iterrows():
         key = (float(row["radius_um"]), float(row["emodulus_pa"]))
         if key in ours:
@@ -127,6 +134,12 @@ def axisymmetric_error_map(axisymmetric: pd.DataFrame, square3d: Optional[pd.Dat
             ref.append("ours-3d")
         else:
             d = float(table_deform(square3d_lut, row["area_axi"], row["emodulus_pa"])[0])
+            if remove_table_floor:
+                if floor is None:
+                    from rtdc_analysis.emodulus import deformation_floor
+
+                    floor = deformation_floor(square3d_lut).floor
+                d -= floor
             a3.append(float(row["area_axi"]))
             d3.append(d)
             ref.append(square3d_lut if np.isfinite(d) else f"outside {square3d_lut}")
