@@ -39,6 +39,40 @@ def test_quarter_mesh_shares_the_interface_and_keeps_the_cell_round(duct_mesh):
     assert m.cell.doflocs[:, m.cell_centre_node] == pytest.approx(np.zeros(3), abs=1e-15)
 
 
+def _fluid_volume_m3(mesh):
+    from skfem import Basis, ElementTetP2, Functional
+
+    return Functional(lambda w: 1.0 + 0.0 * w.x[0]).assemble(Basis(mesh, ElementTetP2(), intorder=4))
+
+
+def test_refilled_fluid_keeps_the_moved_boundary_and_shares_the_deformed_interface(duct_mesh):
+    """Remeshing in 3D: a prolate stretch of the cell (x-only, so every plane of the duct stays in
+    place), then the fluid volume is refilled inside the moved boundary."""
+    from dataclasses import replace
+
+    from rtdc_analysis.sim.cellmesh3d import remesh_duct_fluid_around
+
+    m = duct_mesh
+    X = m.fluid.doflocs
+    s = 6e-6
+    disp = np.zeros_like(X)
+    disp[0] = 0.3 * X[0] * np.exp(-np.sum(X**2, axis=0) / s**2)
+    moved = replace(m.fluid, doflocs=X + disp)
+    new = remesh_duct_fluid_around(m, moved)
+    # the cell's deformed interface nodes are the new fluid's interface nodes, in the same order
+    np.testing.assert_allclose(new.fluid.doflocs[:, new.fluid_interface_nodes],
+                               moved.doflocs[:, m.fluid_interface_nodes], atol=1e-18)
+    assert new.cell is m.cell and new.fluid_interface_nodes.size == m.fluid_interface_nodes.size
+    for name, facets in m.fluid.boundaries.items():
+        assert new.fluid.boundaries[name].size == facets.size, name
+    # same boundary, same volume (isoparametric P2; the flat faces stay in their planes)
+    assert _fluid_volume_m3(new.fluid) == pytest.approx(_fluid_volume_m3(moved), rel=1e-9)
+    # the refill is well shaped: every tetrahedron positively oriented
+    from rtdc_analysis.sim.fsi import _jacobians
+
+    assert np.min(_jacobians(new.fluid)) > 0
+
+
 # -- the shape derivative of the fluid residual (the monolithic Newton's ALE coupling) -----------
 @pytest.mark.parametrize("geometry", ["cartesian", "axisymmetric"])
 def test_shape_derivative_matches_finite_differences(geometry):

@@ -244,8 +244,9 @@ def test_generated_lut_is_read_by_dclab(tmp_path):
 
 
 # -- production size (slow) -------------------------------------------------------------
-_SOFT_LARGE = pytest.mark.xfail(reason="known limit: the stationary continuation stops near E ≈ 1.2 kPa for "
-                                       "r = 7 µm (mesh levels 1 and 2, with remeshing; benchmarks/README.md)",
+_SOFT_LARGE = pytest.mark.xfail(reason="known limit: at mesh level 2 the stationary continuation stops near "
+                                       "E ≈ 1.2 kPa for r = 7 µm, with remeshing (level 1 converges, +0.38 % "
+                                       "against HE-2D-FEM-22; benchmarks/README.md)",
                                 strict=False)
 
 
@@ -265,3 +266,15 @@ def test_production_point_matches_he_2d_fem_22_within_2_percent(radius_um, emodu
                          flow_rate=0.04, px_um=0, temperature=None, lut_data="HE-2D-FEM-22")
     assert float(e_kpa) == pytest.approx(emodulus_pa / 1e3, rel=0.02)
     assert abs(m["volume_change"]) < 1e-3
+
+
+@pytest.mark.slow
+def test_soft_large_corner_converges_at_the_default_mesh_level():
+    """r = 7 µm at 1 kPa (D ≈ 0.05), the corner that stops at level 2, converges at level 1."""
+    from rtdc_analysis.emodulus import get_emodulus
+    from rtdc_analysis.sim import simulate
+
+    m = simulate("stationary", 7.0, 1000.0, mesh_level=1).measures.iloc[0]
+    e_pa = get_emodulus(np.array([m["area_um"]]), np.array([m["deform"]]), lut="HE-2D-FEM-22", pixel_size_um=0)
+    assert float(e_pa[0]) == pytest.approx(1000.0, rel=0.02)
+    assert abs(m["volume_change"]) < 1e-10

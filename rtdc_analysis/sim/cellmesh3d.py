@@ -33,7 +33,8 @@ import numpy as np
 
 from rtdc_analysis.sim.cellmesh import CellChannelMesh, _interface_size_fields
 
-__all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
+__all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "remesh_duct_fluid_around",
+           "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
 
 FLUID_BOUNDARIES_3D = ("inlet", "outlet", "wall", "symmetry_y", "symmetry_z", "interface")
 CELL_BOUNDARIES_3D = ("symmetry_y", "symmetry_z", "interface")
@@ -305,3 +306,127 @@ def _boundary_p2_nodes(mesh, name):
     vert = np.unique(mesh.facets[:, facets])
     mid = mesh.nvertices + np.unique(mesh.f2e[:, facets])
     return np.concatenate([vert, mid]).astype(np.int64)
+
+
+def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelMesh:
+    """Fresh fluid tetrahedra inside the boundary of the ALE-moved fluid mesh; the cell mesh stays.
+
+    ``moved_fluid`` is ``mesh.fluid`` with the current mesh displacement
+    applied (its interface runs through the deformed cell's P2 nodes). Its
+    boundary triangles — Γ_c, the symmetry planes, walls, inlet and outlet —
+    are kept exactly as gmsh discrete surfaces, and only the volume is
+    tetrahedralised again (graded from Γ_c and refined near the walls as in
+    :func:`build_cell_duct_mesh`). The midside nodes of Γ_c are put back on
+    the moved mesh's (the deformed cell's) curved ones, so fluid and cell
+    still share every interface node. The 3D counterpart of
+    :func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`: the stationary
+    fluid has no history, so a well-shaped mesh may replace a distorted one.
+
+    Returns a :class:`CellChannelMesh` whose ``fluid`` is the new mesh (the
+    deformed state is its reference) and whose ``cell`` is ``mesh.cell``.
+    """
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
+    fl = moved_fluid
+    nv = fl.nvertices
+    x_um = fl.doflocs[:, :nv] * 1e6
+    tris = {name: fl.facets[:, fl.boundaries[name]] for name in FLUID_BOUNDARIES_3D}
+    sizes_um = {k: v * 1e6 for k, v in mesh.sizes_m.items()}
+    hw, hh = mesh.channel_half_width_m * 1e6, mesh.channel_half_height_m * 1e6
+    p, tets, new_tris = _gmsh_fill_boundary(x_um, tris, sizes_um, mesh.radius_m * 1e6, hw, hh)
+    fluid = _submesh(p * 1e-6, tets, new_tris, FLUID_BOUNDARIES_3D)
+    # midside nodes of Γ_c: onto the moved mesh's, matched by the edge's end points
+    old_key = {}
+    if_edges_old = np.unique(fl.f2e[:, fl.boundaries["interface"]])
+    for e in if_edges_old:
+        a, b = sorted(int(v) for v in fl.edges[:, e])
+        old_key[(a, b)] = nv + int(e)
+    tree = cKDTree(x_um.T)
+    dist, old_of_new = tree.query(fluid.doflocs[:, :fluid.nvertices].T * 1e6)
+    doflocs = fluid.doflocs.copy()
+    if_edges_new = np.unique(fluid.f2e[:, fluid.boundaries["interface"]])
+    for e in if_edges_new:
+        a, b = sorted(int(old_of_new[v]) for v in fluid.edges[:, e])
+        doflocs[:, fluid.nvertices + e] = fl.doflocs[:, old_key[(a, b)]]
+    fluid = replace(fluid, doflocs=doflocs)
+    f_if = _boundary_p2_nodes(fluid, "interface")
+    target = fl.doflocs[:, mesh.fluid_interface_nodes]
+    dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(target.T)
+    if np.max(dist) > 1e-9 * mesh.radius_m or np.unique(idx).size != idx.size:
+        raise RuntimeError("the remeshed fluid does not share the cell's interface nodes")
+    return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if[idx])
+
+
+def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh):
+    """Tetrahedralise the volume inside the closed boundary triangulation ``tris`` (named, vertex indices
+    into ``x_um``), keeping it; returns vertices (3, N) [µm], tets (4, M) and the named boundary triangles
+    in the new numbering."""
+    import gmsh
+
+    initialised_here = not gmsh.isInitialized()
+    if initialised_here:
+        gmsh.initialize(interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("fluid_refill")
+        nodes = np.unique(np.concatenate([t.ravel() for t in tris.values()]))
+        surfaces = {}
+        for name, tri in tris.items():
+            s = gmsh.model.addDiscreteEntity(2)
+            if not surfaces:  # node tags are global; classify every boundary node on the first surface
+                gmsh.model.mesh.addNodes(2, s, (nodes + 1).tolist(), x_um[:, nodes].T.ravel().tolist())
+            gmsh.model.mesh.addElementsByType(s, 2, [], (tri.T.ravel() + 1).tolist())
+            surfaces[name] = s
+        loop = gmsh.model.geo.addSurfaceLoop(list(surfaces.values()))
+        vol = gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        field = gmsh.model.mesh.field
+        d_if = field.add("Distance")
+        field.setNumbers(d_if, "SurfacesList", [surfaces["interface"]])
+        th = field.add("Threshold")
+        field.setNumber(th, "InField", d_if)
+        field.setNumber(th, "SizeMin", sizes["interface"])
+        field.setNumber(th, "SizeMax", sizes["far"])
+        field.setNumber(th, "DistMin", 0.0)
+        field.setNumber(th, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
+        wall_near = field.add("Box")
+        field.setNumber(wall_near, "VIn", sizes["wall"])
+        field.setNumber(wall_near, "VOut", sizes["far"])
+        field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
+        field.setNumber(wall_near, "XMax", a + min(hw, hh))
+        field.setNumber(wall_near, "YMin", -1.0)
+        field.setNumber(wall_near, "YMax", 2.0 * hw)
+        field.setNumber(wall_near, "ZMin", -1.0)
+        field.setNumber(wall_near, "ZMax", 2.0 * hh)
+        field.setNumber(wall_near, "Thickness", min(hw, hh))
+        total = field.add("Min")
+        field.setNumbers(total, "FieldsList", [th, wall_near])
+        field.setAsBackgroundMesh(total)
+        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+        gmsh.option.setNumber("Mesh.Optimize", 1)
+        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
+        gmsh.model.mesh.generate(3)
+        tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(tags.size)
+        p = coords.reshape(-1, 3).T.copy()
+        etypes, _, enodes = gmsh.model.mesh.getElements(3, vol)
+        if 4 not in list(etypes):
+            raise RuntimeError("gmsh produced no tetrahedra")
+        tets = index[np.asarray(enodes[list(etypes).index(4)], dtype=np.int64)].reshape(-1, 4).T
+        new_tris = {}
+        for name, s in surfaces.items():
+            etypes, _, enodes = gmsh.model.mesh.getElements(2, s)
+            new_tris[name] = index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T
+            if new_tris[name].shape[1] != tris[name].shape[1]:
+                raise RuntimeError(f"gmsh changed the {name} triangulation while refilling the fluid")
+        gmsh.model.remove()
+    finally:
+        if initialised_here:
+            gmsh.finalize()
+    return p, tets, new_tris

@@ -1218,14 +1218,19 @@ def _mesh_quality(system, fluid_mesh) -> float:
 
 def _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s, history, log):
     """(mesh, fluid, motion, system, Y) on a fresh fluid mesh around the cell shape of Y."""
-    from rtdc_analysis.sim.cellmesh import remesh_fluid_around
-
     t0 = time.perf_counter()
-    y, xs, _, _ = system.split(Y)
-    x = system.solid_state(xs)
-    c_if = mesh.cell_interface_nodes
-    positions = mesh.cell.doflocs[:, c_if] + cell.node_displacement(x)[:, c_if]
-    new_mesh = remesh_fluid_around(mesh, positions)
+    y, xs, _, D = system.split(Y)
+    if mesh.dim == 2:
+        from rtdc_analysis.sim.cellmesh import remesh_fluid_around
+
+        x = system.solid_state(xs)
+        c_if = mesh.cell_interface_nodes
+        positions = mesh.cell.doflocs[:, c_if] + cell.node_displacement(x)[:, c_if]
+        new_mesh = remesh_fluid_around(mesh, positions)
+    else:
+        from rtdc_analysis.sim.cellmesh3d import remesh_duct_fluid_around
+
+        new_mesh = remesh_duct_fluid_around(mesh, _moved(mesh.fluid, system.mesh_displacement(xs, D)))
     new_fluid = CoMovingFluid(new_mesh.fluid, fluid.forms, fluid.profile, interface_nodes=new_mesh.fluid_interface_nodes,
                               linear_method=fluid.linear_method, intorder=fluid.intorder)
     new_motion = MeshMotion(new_mesh.fluid, new_mesh.fluid_interface_nodes, linear_method=fluid.linear_method)
@@ -1243,7 +1248,7 @@ def _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s,
     Y_new[o[1]:o[2]] = xs
     history.append({"remeshed": True, "fluid_elements": int(new_mesh.fluid.t.shape[1]),
                     "time_s": time.perf_counter() - t0})
-    log(f"  remeshed the fluid around the current shape: {new_mesh.fluid.t.shape[1]} triangles "
+    log(f"  remeshed the fluid around the current shape: {new_mesh.fluid.t.shape[1]} elements "
         f"({time.perf_counter() - t0:.1f} s)")
     return new_mesh, new_fluid, new_motion, new_system, Y_new
 
@@ -1265,17 +1270,23 @@ def solve_stationary_monolithic(
     linear_method: Optional[str] = None,
     progress: Optional[Callable[[str], None]] = None,
     remesh_below: Optional[float] = 0.6,
+    remesh_3d: bool = False,
 ) -> FSIState:
     """Stationary fluid–cell state by Newton on the coupled system, with stiffness continuation.
 
-    Remeshing (axisymmetric): the stationary fluid has no history, so when
+    Remeshing: the stationary fluid has no history, so when
     the ALE-moved fluid mesh degrades — its smallest Jacobian ratio (moved /
     reference, :func:`_mesh_quality`) falls below ``remesh_below`` after a
     converged continuation step, or a step fails on a moved mesh — a fresh
     gmsh mesh is built around the current cell shape
-    (:func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`), the flow is
+    (:func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`; in 3D the
+    boundary triangulation is kept and the volume refilled,
+    :func:`rtdc_analysis.sim.cellmesh3d.remesh_duct_fluid_around`), the flow is
     re-solved on it and the continuation goes on from there
-    (``remesh_below=None`` switches this off).
+    (``remesh_below=None`` switches this off). In 3D it is off unless
+    ``remesh_3d``: the refill keeps the moved boundary triangulation, whose
+    distortion on the symmetry planes remains (measured: r = 6 µm, 1 kPa,
+    level 0 stops at 2000 Pa with it and at 1320 Pa without).
 
     Each Newton iteration assembles the fluid (on the moved mesh), its shape
     derivative, the cell and the mesh motion into one sparse system, scales
@@ -1343,7 +1354,7 @@ def solve_stationary_monolithic(
             if exc.reason == "not enough memory":
                 cell.with_material(base_material)
                 raise
-            if (remesh_below is not None and mesh.dim == 2 and state is not None and not fresh_mesh
+            if (remesh_below is not None and (mesh.dim == 2 or remesh_3d) and state is not None and not fresh_mesh
                     and _mesh_quality(system, state["fluid_mesh"]) < 0.95):
                 # the ALE-moved mesh may be what stops Newton: retry the step on a fresh fluid mesh
                 # around the last converged shape
@@ -1374,7 +1385,7 @@ def solve_stationary_monolithic(
         log(f"λ={lam:.3f} converged in {its} Newton iterations, U={Y[system.n_y - 1]:.5f} m/s, "
             f"fluid mesh quality {quality:.2f}")
         step = min(1.0, 1.5 * step)
-        if converged_lam < 1.0 and remesh_below is not None and quality < remesh_below and mesh.dim == 2:
+        if converged_lam < 1.0 and remesh_below is not None and quality < remesh_below and (mesh.dim == 2 or remesh_3d):
             mesh, fluid, motion, system, Y = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s,
                                                        apparent_viscosity_pa_s, history, log)
             remeshes += 1
