@@ -47,7 +47,7 @@ def _fluid_volume_m3(mesh):
 
 def test_refilled_fluid_keeps_the_moved_boundary_and_shares_the_deformed_interface(duct_mesh):
     """Remeshing in 3D: a prolate stretch of the cell (x-only, so every plane of the duct stays in
-    place), then the fluid volume is refilled inside the moved boundary."""
+    place), then the fluid is meshed afresh around the deformed cell surface."""
     from dataclasses import replace
 
     from rtdc_analysis.sim.cellmesh3d import remesh_duct_fluid_around
@@ -63,8 +63,12 @@ def test_refilled_fluid_keeps_the_moved_boundary_and_shares_the_deformed_interfa
     np.testing.assert_allclose(new.fluid.doflocs[:, new.fluid_interface_nodes],
                                moved.doflocs[:, m.fluid_interface_nodes], atol=1e-18)
     assert new.cell is m.cell and new.fluid_interface_nodes.size == m.fluid_interface_nodes.size
-    for name, facets in m.fluid.boundaries.items():
-        assert new.fluid.boundaries[name].size == facets.size, name
+    # Γ_c keeps its triangles; the flat faces are triangulated afresh
+    assert new.fluid.boundaries["interface"].size == m.fluid.boundaries["interface"].size
+    assert all(new.fluid.boundaries[name].size > 0 for name in m.fluid.boundaries)
+    for name, k in (("symmetry_y", 1), ("symmetry_z", 2)):
+        nodes = np.unique(new.fluid.facets[:, new.fluid.boundaries[name]])
+        assert np.all(new.fluid.doflocs[k, nodes] == 0.0), name
     # same boundary, same volume (isoparametric P2; the flat faces stay in their planes)
     assert _fluid_volume_m3(new.fluid) == pytest.approx(_fluid_volume_m3(moved), rel=1e-9)
     # the refill is well shaped: every tetrahedron positively oriented

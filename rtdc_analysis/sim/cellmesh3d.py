@@ -313,8 +313,9 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
 
     ``moved_fluid`` is ``mesh.fluid`` with the current mesh displacement
     applied (its interface runs through the deformed cell's P2 nodes). Its
-    boundary triangles — Γ_c, the symmetry planes, walls, inlet and outlet —
-    are kept exactly as gmsh discrete surfaces, and only the volume is
+    triangles on Γ_c are kept exactly (a gmsh discrete surface); the flat
+    faces — symmetry planes, walls, inlet and outlet — are triangulated
+    afresh through Γ_c's outline on the symmetry planes, and the volume is
     tetrahedralised again (graded from Γ_c and refined near the walls as in
     :func:`build_cell_duct_mesh`). The midside nodes of Γ_c are put back on
     the moved mesh's (the deformed cell's) curved ones, so fluid and cell
@@ -335,7 +336,16 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     tris = {name: fl.facets[:, fl.boundaries[name]] for name in FLUID_BOUNDARIES_3D}
     sizes_um = {k: v * 1e6 for k, v in mesh.sizes_m.items()}
     hw, hh = mesh.channel_half_width_m * 1e6, mesh.channel_half_height_m * 1e6
-    p, tets, new_tris = _gmsh_fill_boundary(x_um, tris, sizes_um, mesh.radius_m * 1e6, hw, hh)
+    p, tets, new_tris = _gmsh_fill_boundary(x_um, tris, sizes_um, mesh.radius_m * 1e6, hw, hh,
+                                            mesh.upstream_m * 1e6, mesh.downstream_m * 1e6)
+    # gmsh meshes a flat face in its parametrisation: put its nodes back onto the exact plane
+    up, down = mesh.upstream_m * 1e6, mesh.downstream_m * 1e6
+    for name, k, value in (("symmetry_y", 1, 0.0), ("symmetry_z", 2, 0.0), ("inlet", 0, -up), ("outlet", 0, down)):
+        p[k, np.unique(new_tris[name])] = value
+    wall = np.unique(new_tris["wall"])
+    for k, value in ((1, hw), (2, hh)):
+        on = wall[np.abs(p[k, wall] - value) < 1e-6 * value]
+        p[k, on] = value
     fluid = _submesh(p * 1e-6, tets, new_tris, FLUID_BOUNDARIES_3D)
     # midside nodes of Γ_c: onto the moved mesh's, matched by the edge's end points
     old_key = {}
@@ -345,12 +355,20 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
         old_key[(a, b)] = nv + int(e)
     tree = cKDTree(x_um.T)
     dist, old_of_new = tree.query(fluid.doflocs[:, :fluid.nvertices].T * 1e6)
-    doflocs = fluid.doflocs.copy()
+    # the tets were built on Γ_c's straight triangles; curving only Γ_c's midside nodes can turn a thin
+    # neighbour inside out, so the curving is spread into the fluid by the ALE extension (its
+    # stiffening keeps the small elements at Γ_c nearly rigid)
+    from rtdc_analysis.sim.fsi import MeshMotion
+
+    f_if = _boundary_p2_nodes(fluid, "interface")
+    curving = np.zeros((3, fluid.doflocs.shape[1]))
     if_edges_new = np.unique(fluid.f2e[:, fluid.boundaries["interface"]])
     for e in if_edges_new:
         a, b = sorted(int(old_of_new[v]) for v in fluid.edges[:, e])
-        doflocs[:, fluid.nvertices + e] = fl.doflocs[:, old_key[(a, b)]]
-    fluid = replace(fluid, doflocs=doflocs)
+        node = fluid.nvertices + e
+        curving[:, node] = fl.doflocs[:, old_key[(a, b)]] - fluid.doflocs[:, node]
+    spread = MeshMotion(fluid, f_if).extend(curving[:, f_if])
+    fluid = replace(fluid, doflocs=fluid.doflocs + spread)
     f_if = _boundary_p2_nodes(fluid, "interface")
     target = fl.doflocs[:, mesh.fluid_interface_nodes]
     dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(target.T)
@@ -359,10 +377,11 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if[idx])
 
 
-def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh):
-    """Tetrahedralise the volume inside the closed boundary triangulation ``tris`` (named, vertex indices
-    into ``x_um``), keeping it; returns vertices (3, N) [µm], tets (4, M) and the named boundary triangles
-    in the new numbering."""
+def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh, up, down):
+    """Fluid tetrahedra of the quarter duct around the cell surface ``tris["interface"]`` (vertex indices
+    into ``x_um`` [µm]), which is kept as it is. The flat faces (symmetry planes, walls, inlet, outlet)
+    are triangulated afresh, their edges on Γ_c running through Γ_c's vertices. Returns vertices
+    (3, N) [µm], tets (4, M) and the named boundary triangles in the new numbering."""
     import gmsh
 
     initialised_here = not gmsh.isInitialized()
@@ -371,62 +390,145 @@ def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh):
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("fluid_refill")
-        nodes = np.unique(np.concatenate([t.ravel() for t in tris.values()]))
-        surfaces = {}
-        for name, tri in tris.items():
+        tri_if = tris["interface"]
+        nodes = np.unique(tri_if)
+        tol = 1e-9 * a
+        x = x_um
+        on_axis = nodes[(np.abs(x[1, nodes]) < tol) & (np.abs(x[2, nodes]) < tol)]
+        if on_axis.size != 2:
+            raise RuntimeError(f"the cell surface meets the channel axis in {on_axis.size} vertices, not 2")
+        rear, front = sorted(on_axis.tolist(), key=lambda v: x[0, v])
+
+        def outline(k):  # Γ_c's vertices in the plane x_k = 0, rear → front (by the angle from the rear)
+            v = nodes[np.abs(x[k, nodes]) < tol]
+            other = 2 if k == 1 else 1
+            centre = 0.5 * (x[0, rear] + x[0, front])
+            ang = np.arctan2(np.abs(x[other, v]), -(x[0, v] - centre))
+            return v[np.argsort(ang)]
+
+        geo = gmsh.model.geo
+        pt = {}
+
+        def point(v):
+            if v not in pt:
+                pt[v] = geo.addPoint(*(float(c) for c in x[:, v]))
+            return pt[v]
+
+        def chain(vs):
+            return [geo.addLine(point(int(p)), point(int(q))) for p, q in zip(vs[:-1], vs[1:])]
+
+        out_y, out_z = outline(1), outline(2)
+        if out_y[0] != rear or out_y[-1] != front or out_z[0] != rear or out_z[-1] != front:
+            raise RuntimeError("the cell outline on a symmetry plane does not run from the rear to the front")
+        c_y, c_z = chain(out_y), chain(out_z)
+        P = {key: geo.addPoint(*xyz) for key, xyz in {
+            "i0": (-up, 0, 0), "iy": (-up, hw, 0), "iz": (-up, 0, hh), "iyz": (-up, hw, hh),
+            "o0": (down, 0, 0), "oy": (down, hw, 0), "oz": (down, 0, hh), "oyz": (down, hw, hh)}.items()}
+        L = lambda p, q: geo.addLine(P[p] if isinstance(p, str) else p, P[q] if isinstance(q, str) else q)
+        axis_up, axis_down = L("i0", point(rear)), L(point(front), "o0")
+        i_y, i_z, i_yz, i_zy = L("i0", "iy"), L("i0", "iz"), L("iy", "iyz"), L("iz", "iyz")
+        o_y, o_z, o_yz, o_zy = L("o0", "oy"), L("o0", "oz"), L("oy", "oyz"), L("oz", "oyz")
+        x_y, x_z, x_yz = L("iy", "oy"), L("iz", "oz"), L("iyz", "oyz")
+        plane = lambda curves: geo.addPlaneSurface([geo.addCurveLoop(curves)])
+        flat = {
+            # z = 0 (x–y plane): axis, Γ_c outline, axis, outlet edge, wall edge, inlet edge
+            "symmetry_z": plane([axis_up] + c_z + [axis_down, o_y, -x_y, -i_y]),
+            "symmetry_y": plane([axis_up] + c_y + [axis_down, o_z, -x_z, -i_z]),
+            "inlet": plane([i_y, i_yz, -i_zy, -i_z]),
+            "outlet": plane([o_y, o_yz, -o_zy, -o_z]),
+            "wall_y": plane([x_y, o_yz, -x_yz, -i_yz]),
+            "wall_z": plane([x_z, o_zy, -x_yz, -i_zy]),
+        }
+        geo.synchronize()
+        for c in c_y + c_z:
+            gmsh.model.mesh.setTransfiniteCurve(c, 2)
+        s_if = gmsh.model.addDiscreteEntity(2)
+        tag0 = 10**7  # the discrete surface's node tags, apart from those gmsh gives the flat faces
+        gmsh.model.mesh.addNodes(2, s_if, (nodes + tag0).tolist(), x[:, nodes].T.ravel().tolist())
+        gmsh.model.mesh.addElementsByType(s_if, 2, [], (tri_if.T.ravel() + tag0).tolist())
+        surfaces = dict(flat, interface=s_if)
+        _size_field(s_if, sizes, a, hw, hh)
+        gmsh.model.mesh.generate(2)
+        # the flat faces' nodes on Γ_c's outline coincide with the discrete surface's: merge them
+        gmsh.model.mesh.removeDuplicateNodes()
+        X, faces = _read_triangles(surfaces)
+        gmsh.model.remove()
+        if faces["interface"].shape[1] != tri_if.shape[1]:
+            raise RuntimeError("gmsh changed the cell surface's triangulation while remeshing the fluid")
+        faces["wall"] = np.hstack([faces.pop("wall_y"), faces.pop("wall_z")])
+        # a volume bounded by discrete surfaces keeps their triangles exactly
+        gmsh.model.add("fluid_refill_volume")
+        used = np.unique(np.concatenate([f.ravel() for f in faces.values()]))
+        discrete = {}
+        for name in FLUID_BOUNDARIES_3D:
             s = gmsh.model.addDiscreteEntity(2)
-            if not surfaces:  # node tags are global; classify every boundary node on the first surface
-                gmsh.model.mesh.addNodes(2, s, (nodes + 1).tolist(), x_um[:, nodes].T.ravel().tolist())
-            gmsh.model.mesh.addElementsByType(s, 2, [], (tri.T.ravel() + 1).tolist())
-            surfaces[name] = s
-        loop = gmsh.model.geo.addSurfaceLoop(list(surfaces.values()))
-        vol = gmsh.model.geo.addVolume([loop])
+            if not discrete:  # node tags are global; classify every boundary node on the first surface
+                gmsh.model.mesh.addNodes(2, s, (used + 1).tolist(), X[:, used].T.ravel().tolist())
+            gmsh.model.mesh.addElementsByType(s, 2, [], (faces[name].T.ravel() + 1).tolist())
+            discrete[name] = s
+        vol = gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(list(discrete.values()))])
         gmsh.model.geo.synchronize()
-        field = gmsh.model.mesh.field
-        d_if = field.add("Distance")
-        field.setNumbers(d_if, "SurfacesList", [surfaces["interface"]])
-        th = field.add("Threshold")
-        field.setNumber(th, "InField", d_if)
-        field.setNumber(th, "SizeMin", sizes["interface"])
-        field.setNumber(th, "SizeMax", sizes["far"])
-        field.setNumber(th, "DistMin", 0.0)
-        field.setNumber(th, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
-        wall_near = field.add("Box")
-        field.setNumber(wall_near, "VIn", sizes["wall"])
-        field.setNumber(wall_near, "VOut", sizes["far"])
-        field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
-        field.setNumber(wall_near, "XMax", a + min(hw, hh))
-        field.setNumber(wall_near, "YMin", -1.0)
-        field.setNumber(wall_near, "YMax", 2.0 * hw)
-        field.setNumber(wall_near, "ZMin", -1.0)
-        field.setNumber(wall_near, "ZMax", 2.0 * hh)
-        field.setNumber(wall_near, "Thickness", min(hw, hh))
-        total = field.add("Min")
-        field.setNumbers(total, "FieldsList", [th, wall_near])
-        field.setAsBackgroundMesh(total)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm3D", 1)
-        gmsh.option.setNumber("Mesh.Optimize", 1)
-        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
+        _size_field(discrete["interface"], sizes, a, hw, hh)
         gmsh.model.mesh.generate(3)
-        tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
-        index[tags.astype(np.int64)] = np.arange(tags.size)
-        p = coords.reshape(-1, 3).T.copy()
+        p, new_tris = _read_triangles(discrete)
         etypes, _, enodes = gmsh.model.mesh.getElements(3, vol)
         if 4 not in list(etypes):
             raise RuntimeError("gmsh produced no tetrahedra")
+        tags, _, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+        index[tags.astype(np.int64)] = np.arange(tags.size)
         tets = index[np.asarray(enodes[list(etypes).index(4)], dtype=np.int64)].reshape(-1, 4).T
-        new_tris = {}
-        for name, s in surfaces.items():
-            etypes, _, enodes = gmsh.model.mesh.getElements(2, s)
-            new_tris[name] = index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T
-            if new_tris[name].shape[1] != tris[name].shape[1]:
-                raise RuntimeError(f"gmsh changed the {name} triangulation while refilling the fluid")
         gmsh.model.remove()
     finally:
         if initialised_here:
             gmsh.finalize()
     return p, tets, new_tris
+
+
+def _read_triangles(surfaces: dict):
+    """All mesh nodes (3, N) of the current gmsh model and each named surface's triangles (3, n_k) in
+    that numbering."""
+    import gmsh
+
+    tags, coords, _ = gmsh.model.mesh.getNodes()
+    index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
+    index[tags.astype(np.int64)] = np.arange(tags.size)
+    faces = {}
+    for name, s in surfaces.items():
+        etypes, _, enodes = gmsh.model.mesh.getElements(2, s)
+        faces[name] = index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T
+    return coords.reshape(-1, 3).T.copy(), faces
+
+
+def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: float) -> None:
+    """Background size [µm] graded from Γ_c and refined at the walls near the cell (:func:`_gmsh_tetrahedra`)."""
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    d_if = field.add("Distance")
+    field.setNumbers(d_if, "SurfacesList", [interface_surface])
+    th = field.add("Threshold")
+    field.setNumber(th, "InField", d_if)
+    field.setNumber(th, "SizeMin", sizes["interface"])
+    field.setNumber(th, "SizeMax", sizes["far"])
+    field.setNumber(th, "DistMin", 0.0)
+    field.setNumber(th, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
+    wall_near = field.add("Box")
+    field.setNumber(wall_near, "VIn", sizes["wall"])
+    field.setNumber(wall_near, "VOut", sizes["far"])
+    field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
+    field.setNumber(wall_near, "XMax", a + min(hw, hh))
+    field.setNumber(wall_near, "YMin", -1.0)
+    field.setNumber(wall_near, "YMax", 2.0 * hw)
+    field.setNumber(wall_near, "ZMin", -1.0)
+    field.setNumber(wall_near, "ZMax", 2.0 * hh)
+    field.setNumber(wall_near, "Thickness", min(hw, hh))
+    total = field.add("Min")
+    field.setNumbers(total, "FieldsList", [th, wall_near])
+    field.setAsBackgroundMesh(total)
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
+    gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm3D", 1)
+    gmsh.option.setNumber("Mesh.Optimize", 1)
+    gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)

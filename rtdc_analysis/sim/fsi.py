@@ -171,6 +171,14 @@ def _orientation_kept(reference_jacobians: np.ndarray, mesh) -> bool:
     return bool(np.min(_jacobians(mesh) * np.sign(reference_jacobians[:, :1])) > 0.0)
 
 
+def _worst_element_location(reference_jacobians: np.ndarray, mesh) -> str:
+    """Where the most inverted element of a moved mesh is: its centroid [µm], for error messages."""
+    signed = np.min(_jacobians(mesh) * np.sign(reference_jacobians[:, :1]), axis=1)
+    worst = int(np.argmin(signed))
+    centre = mesh.doflocs[:, mesh.t[:, worst]].mean(axis=1) * 1e6
+    return "(centroid at " + ", ".join(f"{c:.2f}" for c in centre) + " µm)"
+
+
 def _wall_gap_m(mesh, surface_positions: np.ndarray) -> float:
     """Smallest distance [m] of the deformed cell surface (d, n) to the channel wall."""
     if getattr(mesh, "geometry", "axisymmetric") == "square3d":
@@ -1006,7 +1014,7 @@ class _MonolithicSystem:
         disp = self.mesh_displacement(xs, D)
         fmesh = _moved(self.mesh.fluid, disp)
         if not _orientation_kept(self.ref_jacobians, fmesh):
-            raise InvertedElementError("inverted fluid element")
+            raise InvertedElementError(f"inverted fluid element {_worst_element_location(self.ref_jacobians, fmesh)}")
         basis = fluid.basis_on(fmesh)
         z = fluid.full_state(y)
         x = self.solid_state(xs)
@@ -1179,6 +1187,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
             return Y, state, it, theta_hist
         alpha = 1.0
         reason = None
+        last_inverted = ""
         try:
             for _ in range(10):
                 Y_try = Y + alpha * dY
@@ -1187,6 +1196,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                     theta = float(np.linalg.norm(fac.solve(-rr * R_try))) / max(norm_dZ, 1e-300)
                 except InvertedElementError as exc:
                     reason = "inverted cell element" if "cell" in str(exc) else "inverted fluid element"
+                    last_inverted = f" (smallest trial step: {exc})"
                     theta = np.inf
                 except (ArithmeticError, ValueError, np.linalg.LinAlgError):
                     theta = np.inf
@@ -1195,7 +1205,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                 alpha *= 0.5
             else:
                 raise FSIError(f"λ = {lam:.4f}: no damped Newton step passed the monotonicity test in "
-                               f"iteration {it}", reason or "Newton diverged", history, theta_hist)
+                               f"iteration {it}{last_inverted}", reason or "Newton diverged", history, theta_hist)
         finally:
             fac.free()
         rel = max(float(alpha * np.linalg.norm(dY[b]) / max(np.linalg.norm(Y_try[b]), 1e-300)) for b in blocks)
@@ -1217,7 +1227,8 @@ def _mesh_quality(system, fluid_mesh) -> float:
 
 
 def _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s, history, log):
-    """(mesh, fluid, motion, system, Y) on a fresh fluid mesh around the cell shape of Y."""
+    """(mesh, fluid, motion, system, Y) on a fresh fluid mesh around the cell shape of Y; None when the
+    fresh mesh is not valid (an element inside out somewhere)."""
     t0 = time.perf_counter()
     y, xs, _, D = system.split(Y)
     if mesh.dim == 2:
@@ -1231,6 +1242,10 @@ def _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s,
         from rtdc_analysis.sim.cellmesh3d import remesh_duct_fluid_around
 
         new_mesh = remesh_duct_fluid_around(mesh, _moved(mesh.fluid, system.mesh_displacement(xs, D)))
+    if not _orientation_kept(_jacobians(new_mesh.fluid), new_mesh.fluid):  # an element with both signs
+        history.append({"remeshed": False, "reason": "the new fluid mesh has an inverted element"})
+        log("  remeshing gave an inverted element; going on with the moved mesh")
+        return None
     new_fluid = CoMovingFluid(new_mesh.fluid, fluid.forms, fluid.profile, interface_nodes=new_mesh.fluid_interface_nodes,
                               linear_method=fluid.linear_method, intorder=fluid.intorder)
     new_motion = MeshMotion(new_mesh.fluid, new_mesh.fluid_interface_nodes, linear_method=fluid.linear_method)
@@ -1284,9 +1299,10 @@ def solve_stationary_monolithic(
     :func:`rtdc_analysis.sim.cellmesh3d.remesh_duct_fluid_around`), the flow is
     re-solved on it and the continuation goes on from there
     (``remesh_below=None`` switches this off). In 3D it is off unless
-    ``remesh_3d``: the refill keeps the moved boundary triangulation, whose
-    distortion on the symmetry planes remains (measured: r = 6 µm, 1 kPa,
-    level 0 stops at 2000 Pa with it and at 1320 Pa without).
+    ``remesh_3d``: measured at r = 6 µm, 1 kPa, level 0, it does not move the
+    limit (the continuation stops at 1208–1455 Pa with it, 1455 Pa without),
+    because the elements that invert lie in the thin cell–wall gap above the
+    cell, which the new mesh resolves no better than the old.
 
     Each Newton iteration assembles the fluid (on the moved mesh), its shape
     derivative, the cell and the mesh motion into one sparse system, scales
@@ -1359,12 +1375,13 @@ def solve_stationary_monolithic(
                 # the ALE-moved mesh may be what stops Newton: retry the step on a fresh fluid mesh
                 # around the last converged shape
                 cell.with_material(replace(base_material, emodulus_pa=emodulus_pa / converged_lam))
-                mesh, fluid, motion, system, Y = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s,
-                                                           apparent_viscosity_pa_s, history, log)
-                remeshes += 1
-                fresh_mesh = True
-                state = None
-                continue
+                fresh = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s, history, log)
+                if fresh is not None:
+                    mesh, fluid, motion, system, Y = fresh
+                    remeshes += 1
+                    fresh_mesh = True
+                    state = None
+                    continue
             fresh_mesh = False
             step *= 0.5
             if step < min_continuation_step:
@@ -1386,10 +1403,11 @@ def solve_stationary_monolithic(
             f"fluid mesh quality {quality:.2f}")
         step = min(1.0, 1.5 * step)
         if converged_lam < 1.0 and remesh_below is not None and quality < remesh_below and (mesh.dim == 2 or remesh_3d):
-            mesh, fluid, motion, system, Y = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s,
-                                                       apparent_viscosity_pa_s, history, log)
-            remeshes += 1
-            state = None
+            fresh = _remeshed(mesh, fluid, cell, system, Y, u_mean_m_s, apparent_viscosity_pa_s, history, log)
+            if fresh is not None:
+                mesh, fluid, motion, system, Y = fresh
+                remeshes += 1
+                state = None
 
     cell.with_material(base_material)
     y, xs, _, _ = system.split(Y)
