@@ -1140,7 +1140,7 @@ def _pardiso_memory_bytes(A) -> Optional[float]:
 
 def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float, tol: float, max_iter: int,
                        method: str, memory_limit_bytes: Optional[float], history: list, linear_log: list,
-                       log: Callable[[str], None]):
+                       log: Callable[[str], None], reuse_below: float = 0.2):
     """Damped Newton on the coupled system from Y; returns (Y, state, iterations, history of θ).
 
     Damping by Deuflhard's natural monotonicity test, which — unlike a
@@ -1149,7 +1149,15 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
     accepted when the simplified Newton correction at the trial point,
     Δ̄ = −J⁻¹R(Y + αΔY) with the same factorisation, is smaller than
     (1 − α/4)‖ΔY‖ (norms in the column-scaled unknowns); otherwise α is
-    halved, and a trial that inverts an element counts as failed.
+    halved, and a trial that inverts an element counts as failed. Trial
+    points need only the residual.
+
+    Factorisation reuse: once a full step contracts by θ < ``reuse_below``
+    (Newton is in its quadratic range), the next correction is that Δ̄ —
+    a simplified Newton step with the factorisation in hand — instead of a
+    new Jacobian and factorisation (in 3D these are ~90 % of an iteration).
+    A reused step that fails the monotonicity test falls back to a fresh
+    Jacobian at the same point. ``reuse_below=0`` gives plain Newton.
     """
     blocks = system.blocks()
     try:
@@ -1158,42 +1166,54 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
         raise FSIError(f"λ = {lam:.4f}: {exc} at the start", "inverted fluid element", history) from exc
     theta_hist = []
     memory_need = None
-    for it in range(1, max_iter + 1):
-        rr, cc = _equilibrated(A)
-        As = (sp.diags(rr) @ A @ sp.diags(cc)).tocsr()
-        if memory_need is None:
-            memory_need = _check_memory(As, method, memory_limit_bytes, history, system.dim)
-        t_lin = time.perf_counter()
-        try:
-            fac = factorize(As, method)
-            dZ = fac.solve(-rr * R)
-        except np.linalg.LinAlgError as exc:
-            raise FSIError(f"λ = {lam:.4f}: linear solve failed in Newton iteration {it}: {exc}",
-                           "Newton diverged", history, theta_hist) from exc
-        linear_log.append({"unknowns": int(A.shape[0]), "entries": int(A.nnz), "estimated_bytes": memory_need,
-                           "time_s": time.perf_counter() - t_lin})
-        dY = cc * dZ
-        norm_dZ = float(np.linalg.norm(dZ))
-        full_rel = max(float(np.linalg.norm(dY[b]) / max(np.linalg.norm((Y + dY)[b]), 1e-300)) for b in blocks)
-        if full_rel <= tol:
-            # the correction is below the tolerance: take it undamped and stop (a monotonicity
-            # test at round-off level would reject any step)
-            fac.free()
-            Y = Y + dY
-            R, _, state = system.evaluate(Y, jacobian=False)
-            history.append({"lambda": lam, "iteration": it, "theta": 0.0, "step": 1.0,
-                            "relative_change": full_rel, "velocity_m_s": float(Y[system.n_y - 1])})
-            log(f"  λ={lam:.3f} Newton {it}: final correction, max relative change {full_rel:.2e}")
-            return Y, state, it, theta_hist
-        alpha = 1.0
-        reason = None
-        last_inverted = ""
-        try:
-            for _ in range(10):
+    fac = None
+    dZ_next = None
+    it = 0
+    try:
+        while it < max_iter:
+            it += 1
+            reused = fac is not None
+            if not reused:
+                if A is None:
+                    R, A, state = system.evaluate(Y)
+                rr, cc = _equilibrated(A)
+                As = (sp.diags(rr) @ A @ sp.diags(cc)).tocsr()
+                if memory_need is None:
+                    memory_need = _check_memory(As, method, memory_limit_bytes, history, system.dim)
+                t_lin = time.perf_counter()
+                try:
+                    fac = factorize(As, method)
+                    dZ = fac.solve(-rr * R)
+                except np.linalg.LinAlgError as exc:
+                    raise FSIError(f"λ = {lam:.4f}: linear solve failed in Newton iteration {it}: {exc}",
+                                   "Newton diverged", history, theta_hist) from exc
+                linear_log.append({"unknowns": int(A.shape[0]), "entries": int(A.nnz),
+                                   "estimated_bytes": memory_need, "time_s": time.perf_counter() - t_lin})
+                del As
+            else:
+                dZ = dZ_next
+            dY = cc * dZ
+            norm_dZ = float(np.linalg.norm(dZ))
+            full_rel = max(float(np.linalg.norm(dY[b]) / max(np.linalg.norm((Y + dY)[b]), 1e-300)) for b in blocks)
+            if full_rel <= tol:
+                # the correction is below the tolerance: take it undamped and stop (a monotonicity
+                # test at round-off level would reject any step)
+                Y = Y + dY
+                R, _, state = system.evaluate(Y, jacobian=False)
+                history.append({"lambda": lam, "iteration": it, "theta": 0.0, "step": 1.0,
+                                "relative_change": full_rel, "velocity_m_s": float(Y[system.n_y - 1]),
+                                "reused_factorisation": reused})
+                log(f"  λ={lam:.3f} Newton {it}: final correction, max relative change {full_rel:.2e}")
+                return Y, state, it, theta_hist
+            alpha = 1.0
+            reason = None
+            last_inverted = ""
+            for _ in range(1 if reused else 10):
                 Y_try = Y + alpha * dY
                 try:
-                    R_try, A_try, state_try = system.evaluate(Y_try)
-                    theta = float(np.linalg.norm(fac.solve(-rr * R_try))) / max(norm_dZ, 1e-300)
+                    R_try, _, state_try = system.evaluate(Y_try, jacobian=False)
+                    dZ_bar = fac.solve(-rr * R_try)
+                    theta = float(np.linalg.norm(dZ_bar)) / max(norm_dZ, 1e-300)
                 except InvertedElementError as exc:
                     reason = "inverted cell element" if "cell" in str(exc) else "inverted fluid element"
                     last_inverted = f" (smallest trial step: {exc})"
@@ -1204,19 +1224,33 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                     break
                 alpha *= 0.5
             else:
+                if reused:
+                    # the old factorisation no longer contracts: a fresh Jacobian at the same point
+                    fac.free()
+                    fac, A = None, None
+                    it -= 1
+                    continue
                 raise FSIError(f"λ = {lam:.4f}: no damped Newton step passed the monotonicity test in "
                                f"iteration {it}{last_inverted}", reason or "Newton diverged", history, theta_hist)
-        finally:
+            rel = max(float(alpha * np.linalg.norm(dY[b]) / max(np.linalg.norm(Y_try[b]), 1e-300)) for b in blocks)
+            Y, R, state = Y_try, R_try, state_try
+            A = None
+            theta_hist.append(theta)
+            history.append({"lambda": lam, "iteration": it, "theta": theta, "step": alpha,
+                            "relative_change": rel, "velocity_m_s": float(Y[system.n_y - 1]),
+                            "reused_factorisation": reused})
+            log(f"  λ={lam:.3f} Newton {it}: step {alpha:g}, contraction θ = {theta:.2e}, "
+                f"max relative change {rel:.2e}, {Y.size:,} unknowns" + (" (reused factorisation)" if reused else ""))
+            if rel <= tol and alpha == 1.0:
+                return Y, state, it, theta_hist
+            if alpha == 1.0 and theta < reuse_below:
+                dZ_next = dZ_bar
+            else:
+                fac.free()
+                fac = None
+    finally:
+        if fac is not None:
             fac.free()
-        rel = max(float(alpha * np.linalg.norm(dY[b]) / max(np.linalg.norm(Y_try[b]), 1e-300)) for b in blocks)
-        Y, R, A, state = Y_try, R_try, A_try, state_try
-        theta_hist.append(theta)
-        history.append({"lambda": lam, "iteration": it, "theta": theta, "step": alpha,
-                        "relative_change": rel, "velocity_m_s": float(Y[system.n_y - 1])})
-        log(f"  λ={lam:.3f} Newton {it}: step {alpha:g}, contraction θ = {theta:.2e}, "
-            f"max relative change {rel:.2e}, {A.shape[0]:,} unknowns")
-        if rel <= tol and alpha == 1.0:
-            return Y, state, it, theta_hist
     raise FSIError(f"λ = {lam:.4f}: Newton did not converge in {max_iter} iterations",
                    "Newton diverged", history, theta_hist)
 
