@@ -205,27 +205,7 @@ def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
         cell_only, fluid_only = _interface_size_fields(3, groups["interface"], cell_vol, fluid_vol, sizes,
                                                        fluid_grading_um=2.5 * min(hw, hh) + 0.5 * a,
                                                        cell_grading_um=0.5 * a, sampling=60)
-        # walls near the cell: the gap carries the highest shear rates
-        wall_near = field.add("Box")
-        field.setNumber(wall_near, "VIn", sizes["wall"])
-        field.setNumber(wall_near, "VOut", sizes["far"])
-        field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
-        field.setNumber(wall_near, "XMax", a + min(hw, hh))
-        field.setNumber(wall_near, "YMin", -1.0)
-        field.setNumber(wall_near, "YMax", 2.0 * hw)
-        field.setNumber(wall_near, "ZMin", -1.0)
-        field.setNumber(wall_near, "ZMax", 2.0 * hh)
-        field.setNumber(wall_near, "Thickness", min(hw, hh))
-        total = field.add("Min")
-        field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near])
-        field.setAsBackgroundMesh(total)
-        gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm", 6)
-        gmsh.option.setNumber("Mesh.Algorithm3D", 1)
-        gmsh.option.setNumber("Mesh.Optimize", 1)
-        gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
+        _background_size([cell_only, fluid_only], sizes, a, hw, hh)
         gmsh.model.mesh.generate(3)
 
         tags, coords, _ = gmsh.model.mesh.getNodes()
@@ -501,7 +481,7 @@ def _read_triangles(surfaces: dict):
 
 
 def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: float) -> None:
-    """Background size [µm] graded from Γ_c and refined at the walls near the cell (:func:`_gmsh_tetrahedra`)."""
+    """Background size [µm] of the refilled fluid: graded from Γ_c, refined at the walls near the cell."""
     import gmsh
 
     field = gmsh.model.mesh.field
@@ -513,6 +493,16 @@ def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: fl
     field.setNumber(th, "SizeMax", sizes["far"])
     field.setNumber(th, "DistMin", 0.0)
     field.setNumber(th, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
+    _background_size([th], sizes, a, hw, hh)
+
+
+def _background_size(fields: list, sizes: dict, a: float, hw: float, hh: float) -> None:
+    """The minimum of ``fields`` and the wall refinement near the cell as gmsh's background size, and
+    the tetrahedral meshing options (sizes from the field only)."""
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    # walls near the cell: the gap carries the highest shear rates
     wall_near = field.add("Box")
     field.setNumber(wall_near, "VIn", sizes["wall"])
     field.setNumber(wall_near, "VOut", sizes["far"])
@@ -524,11 +514,12 @@ def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: fl
     field.setNumber(wall_near, "ZMax", 2.0 * hh)
     field.setNumber(wall_near, "Thickness", min(hw, hh))
     total = field.add("Min")
-    field.setNumbers(total, "FieldsList", [th, wall_near])
+    field.setNumbers(total, "FieldsList", list(fields) + [wall_near])
     field.setAsBackgroundMesh(total)
     gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+    gmsh.option.setNumber("Mesh.Algorithm", 6)
     gmsh.option.setNumber("Mesh.Algorithm3D", 1)
     gmsh.option.setNumber("Mesh.Optimize", 1)
     gmsh.option.setNumber("Mesh.OptimizeNetgen", 1)
