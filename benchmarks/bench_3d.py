@@ -185,7 +185,9 @@ def report():
         tab = np.array([x[4] for x in rows])
         tab_nf = np.array([x[5] for x in rows])
         ax.scatter(tab, ours, c=[x[0] for x in rows], cmap="viridis", marker="o", label="tables as shipped")
-        ax.scatter(tab_nf, ours, c=[x[0] for x in rows], cmap="viridis", marker="x", label="tables, floors removed")
+        sc = ax.scatter(tab_nf, ours, c=[x[0] for x in rows], cmap="viridis", marker="x",
+                        label="tables, floors removed")
+        fig.colorbar(sc, ax=ax, label="cell radius r [µm]")
         ax.legend(fontsize=8)
         lim = [min(ours.min(), np.nanmin(tab_nf), 0) * 1.1, max(ours.max(), np.nanmax(tab), 0) * 1.1]
         ax.plot(lim, lim, "k--", lw=0.8)
