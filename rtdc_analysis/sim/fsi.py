@@ -1178,6 +1178,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                     R, A, state = system.evaluate(Y)
                 rr, cc = _equilibrated(A)
                 As = (sp.diags(rr) @ A @ sp.diags(cc)).tocsr()
+                A = None  # only the scaled copy is factorised: do not hold both while PARDISO works
                 if memory_need is None:
                     memory_need = _check_memory(As, method, memory_limit_bytes, history, system.dim)
                 t_lin = time.perf_counter()
@@ -1187,7 +1188,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                 except np.linalg.LinAlgError as exc:
                     raise FSIError(f"λ = {lam:.4f}: linear solve failed in Newton iteration {it}: {exc}",
                                    "Newton diverged", history, theta_hist) from exc
-                linear_log.append({"unknowns": int(A.shape[0]), "entries": int(A.nnz),
+                linear_log.append({"unknowns": int(As.shape[0]), "entries": int(As.nnz),
                                    "estimated_bytes": memory_need, "time_s": time.perf_counter() - t_lin})
                 del As
             else:

@@ -193,6 +193,10 @@ class SaddlePoint:
         )
 
 
+#: matrices with more stored entries are remembered by pypardiso as a hash, not a copy
+_PARDISO_COPY_LIMIT_NNZ = 10_000_000
+
+
 class Factorization:
     """A factorised matrix; ``solve(b)`` reuses it. Create with :func:`factorize`."""
 
@@ -212,7 +216,9 @@ class Factorization:
         else:
             from pypardiso import PyPardisoSolver
 
-            self._solver = PyPardisoSolver()
+            # pypardiso keeps a copy of A to recognise it in solve(); for big systems a hash of it
+            # does (a copy of a 3D Jacobian is ~1 GB)
+            self._solver = PyPardisoSolver(size_limit_storage=_PARDISO_COPY_LIMIT_NNZ)
             self._A = sp.csr_matrix(A)
             self._A.sort_indices()
             self._solver.factorize(self._A)
