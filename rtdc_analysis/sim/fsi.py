@@ -1169,11 +1169,15 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
     fac = None
     dZ_next = None
     it = 0
+    n_jacobians = 0
     try:
-        while it < max_iter:
+        # max_iter bounds the Newton steps with a fresh Jacobian; steps with a reused
+        # factorisation cost a residual and a solve, and are bounded by 3·max_iter in all
+        while n_jacobians < max_iter and it < 3 * max_iter:
             it += 1
             reused = fac is not None
             if not reused:
+                n_jacobians += 1
                 if A is None:
                     R, A, state = system.evaluate(Y)
                 rr, cc = _equilibrated(A)
@@ -1229,7 +1233,6 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
                     # the old factorisation no longer contracts: a fresh Jacobian at the same point
                     fac.free()
                     fac, A = None, None
-                    it -= 1
                     continue
                 raise FSIError(f"λ = {lam:.4f}: no damped Newton step passed the monotonicity test in "
                                f"iteration {it}{last_inverted}", reason or "Newton diverged", history, theta_hist)
@@ -1252,7 +1255,7 @@ def _monolithic_newton(system: "_MonolithicSystem", Y: np.ndarray, *, lam: float
     finally:
         if fac is not None:
             fac.free()
-    raise FSIError(f"λ = {lam:.4f}: Newton did not converge in {max_iter} iterations",
+    raise FSIError(f"λ = {lam:.4f}: Newton did not converge in {it} iterations ({n_jacobians} Jacobians)",
                    "Newton diverged", history, theta_hist)
 
 
