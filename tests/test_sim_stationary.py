@@ -278,3 +278,23 @@ def test_soft_large_corner_converges_at_the_default_mesh_level():
     e_pa = get_emodulus(np.array([m["area_um"]]), np.array([m["deform"]]), lut="HE-2D-FEM-22", pixel_size_um=0)
     assert float(e_pa[0]) == pytest.approx(1000.0, rel=0.02)
     assert abs(m["volume_change"]) < 1e-10
+
+
+def test_newton_factorisation_reuse_gives_the_plain_newton_result_with_fewer_factorisations(monkeypatch):
+    """The simplified steps with a reused factorisation converge to the same state as plain Newton."""
+    from rtdc_analysis.sim import fsi, simulate
+
+    def run(reuse_below):
+        monkeypatch.setitem(fsi._monolithic_newton.__kwdefaults__, "reuse_below", reuse_below)
+        res = simulate("stationary", 5.0, 1500.0, mesh_level=0)
+        steps = [h for h in res.history if isinstance(h, dict) and "iteration" in h]
+        return res.measures.iloc[0], steps
+
+    plain, plain_steps = run(0.0)
+    reuse, reuse_steps = run(0.2)
+    assert reuse["deform"] == pytest.approx(plain["deform"], rel=1e-8)
+    assert reuse["area_um"] == pytest.approx(plain["area_um"], rel=1e-10)
+    assert not any(h.get("reused_factorisation") for h in plain_steps)
+    fresh = [h for h in reuse_steps if not h.get("reused_factorisation")]
+    assert any(h.get("reused_factorisation") for h in reuse_steps)
+    assert len(fresh) < len(plain_steps)
