@@ -48,8 +48,9 @@ __all__ = [
     "default_error_map",
 ]
 
-#: typical wall time of one stationary point on the 2-core machine, 1 thread (benchmarks/README.md)
-MODEL_COST_S = {"axisymmetric": 10.0, "axisymmetric+correction": 10.0, "square3d": 120.0}
+#: typical wall time [s] of one stationary point on the 2-core machine, 1 thread, at the default mesh
+#: level 1 (benchmarks/README.md, 3D section: axisymmetric 3–16 s, square3d 65–70 s for r = 5 µm)
+MODEL_COST_S = {"axisymmetric": 10.0, "axisymmetric+correction": 10.0, "square3d": 70.0}
 
 _METRICS = ("emodulus_error", "deform_error")
 
