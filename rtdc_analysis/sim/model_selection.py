@@ -48,9 +48,10 @@ __all__ = [
     "default_error_map",
 ]
 
-#: typical wall time [s] of one stationary point on the 2-core machine, 1 thread, at the default mesh
-#: level 1 (benchmarks/README.md, 3D section: axisymmetric 3–16 s, square3d 65–70 s for r = 5 µm)
-MODEL_COST_S = {"axisymmetric": 10.0, "axisymmetric+correction": 10.0, "square3d": 70.0}
+#: typical wall time [s] of one stationary point on the 2-core machine, 1 thread, at each model's
+#: default mesh (benchmarks/README.md, 3D section: axisymmetric level 1 3–16 s, square3d level 0
+#: 19–60 s; level 1 65–70 s)
+MODEL_COST_S = {"axisymmetric": 10.0, "axisymmetric+correction": 10.0, "square3d": 30.0}
 
 _METRICS = ("emodulus_error", "deform_error")
 
