@@ -31,3 +31,19 @@ def test_cli_stationary_square3d_agrees_with_dclab_he_3d_fem_22(tmp_path):
     e_kpa = emodulus.get_emodulus(area_um=m["area_um"], deform=m["deform"], medium=6.0, channel_width=20.0,
                                   flow_rate=0.04, px_um=0, temperature=None, lut_data="HE-3D-FEM-22")
     assert float(e_kpa) * 1e3 == pytest.approx(1500.0, rel=0.03)
+
+
+def test_cli_saves_the_last_converged_shape_of_a_stopped_run(tmp_path, capsys, monkeypatch):
+    from rtdc_analysis.sim.result import SimulationResult
+    from tests.test_sim_stationary import _newton_failing_above
+
+    _newton_failing_above(monkeypatch, 0.6)
+    out = tmp_path / "stopped.h5"
+    rc = main(["simulate", "stationary", "--radius", "5", "--emodulus", "1500", "--mesh-level", "0",
+               "--quiet", "-o", str(out)])
+    assert rc != 0
+    err = capsys.readouterr().err
+    assert "continuation stopped" in err and "complete = False" in err
+    res = SimulationResult.load(out)
+    assert res.parameters["complete"] is False or res.parameters["complete"] == 0
+    assert 1500.0 / 0.6 <= res.parameters["emodulus_reached_pa"] <= 1500.0 / 0.5

@@ -298,3 +298,40 @@ def test_newton_factorisation_reuse_gives_the_plain_newton_result_with_fewer_fac
     fresh = [h for h in reuse_steps if not h.get("reused_factorisation")]
     assert any(h.get("reused_factorisation") for h in reuse_steps)
     assert len(fresh) < len(plain_steps)
+
+
+def _newton_failing_above(monkeypatch, lam_max):
+    """Make every continuation step with λ > lam_max fail, as a soft cell's steps do."""
+    from rtdc_analysis.sim import fsi
+
+    real = fsi._monolithic_newton
+
+    def newton(system, Y, *, lam, history, **kw):
+        if lam > lam_max:
+            raise fsi.FSIError(f"λ = {lam:.4f}: test failure", "Newton diverged", history)
+        return real(system, Y, lam=lam, history=history, **kw)
+
+    monkeypatch.setattr(fsi, "_monolithic_newton", newton)
+    # no remeshing after the failures: the partial shape then lives on the same mesh as a direct run
+    monkeypatch.setattr(fsi, "_remeshed", lambda *a, **k: None)
+
+
+def test_a_stopped_continuation_keeps_the_last_converged_shape(monkeypatch):
+    """The partial result is the converged shape at E/λ: equal to a direct run at that modulus."""
+    from rtdc_analysis.sim import simulate
+    from rtdc_analysis.sim.fsi import FSIError
+
+    with monkeypatch.context() as mp:
+        _newton_failing_above(mp, 0.6)
+        with pytest.raises(FSIError, match="continuation stopped") as info:
+            simulate("stationary", 5.0, 1500.0, mesh_level=0)
+    exc = info.value
+    part = exc.partial
+    assert part is not None and part.parameters["complete"] is False
+    e_reached = exc.partial_emodulus_pa
+    assert part.parameters["emodulus_reached_pa"] == e_reached and 1500.0 / 0.6 <= e_reached <= 1500.0 / 0.5
+    assert part.parameters["stop_reason"] == "Newton diverged"
+    direct = simulate("stationary", 5.0, e_reached, mesh_level=0)
+    assert direct.parameters["complete"] is True
+    np.testing.assert_allclose(part.measures.iloc[0]["deform"], direct.measures.iloc[0]["deform"], rtol=1e-6)
+    np.testing.assert_allclose(part.measures.iloc[0]["area_um"], direct.measures.iloc[0]["area_um"], rtol=1e-9)

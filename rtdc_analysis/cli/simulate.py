@@ -98,7 +98,12 @@ def run(args) -> int:
             geometry=args.geometry,
         )
     except FSIError as exc:
-        raise CLIError(f"the simulation stopped ({exc.reason}): {exc}") from None
+        if exc.partial is None:
+            raise CLIError(f"the simulation stopped ({exc.reason}): {exc}") from None
+        exc.partial.save(out)
+        raise CLIError(f"the simulation stopped ({exc.reason}): {exc}\nthe shape at the last converged "
+                       f"stiffness, E = {exc.partial_emodulus_pa:.4g} Pa, is saved in {out} "
+                       "(parameters: complete = False)") from None
     res.save(out)
     m = res.measures.iloc[0]
     print(f"radius {args.radius:g} µm, E {args.emodulus:g} Pa: area_um {m['area_um']:.3f} µm², "

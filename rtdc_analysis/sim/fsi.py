@@ -102,6 +102,11 @@ class FSIError(RuntimeError):
         self.reason = reason
         self.history = list(history or [])
         self.residual_history = list(residual_history or [])
+        #: a stopped stationary continuation: the last converged state (:class:`FSIState`) and the
+        #: Young's modulus [Pa] it belongs to (E/λ); the scene drivers turn it into ``partial``
+        self.partial_state = None
+        self.partial_emodulus_pa = None
+        self.partial = None
         hist = ", ".join(f"{r:.2e}" for r in self.residual_history)
         super().__init__(f"{message} [{reason}]" + (f"; residual history: [{hist}]" if hist else ""))
 
@@ -1387,6 +1392,7 @@ def solve_stationary_monolithic(
     state = None
     remeshes = 0
     fresh_mesh = False
+    last_converged = None
     while converged_lam < 1.0:
         lam = min(1.0, converged_lam + step)
         cell.with_material(replace(base_material, emodulus_pa=emodulus_pa / lam))
@@ -1424,17 +1430,24 @@ def solve_stationary_monolithic(
             step *= 0.5
             if step < min_continuation_step:
                 cell.with_material(base_material)
-                raise FSIError(
+                err = FSIError(
                     f"continuation stopped at λ = {converged_lam:.4f} (E/λ = "
                     f"{emodulus_pa / max(converged_lam, 1e-300):.4g} Pa) after the step fell below "
                     f"{min_continuation_step:g}; last failure: {exc}", exc.reason, history, exc.residual_history,
-                ) from exc
+                )
+                if last_converged is not None:
+                    Y_c, state_c, system_c, mesh_c, lam_c = last_converged
+                    err.partial_state = _fsi_state(system_c, mesh_c, cell, Y_c, state_c, ref_volume, history,
+                                                   total, steps_done, t0, linear_log)
+                    err.partial_emodulus_pa = emodulus_pa / lam_c
+                raise err from exc
             continue
         Y, state = Y_new, state_new
         fresh_mesh = False
         total += its
         converged_lam = lam
         steps_done.append(lam)
+        last_converged = (Y.copy(), state, system, mesh, lam)
         quality = _mesh_quality(system, state["fluid_mesh"])
         history.append({"lambda": lam, "converged": True, "iterations": its, "fluid_mesh_quality": quality})
         log(f"λ={lam:.3f} converged in {its} Newton iterations, U={Y[system.n_y - 1]:.5f} m/s, "
@@ -1454,6 +1467,12 @@ def solve_stationary_monolithic(
     fluid.newton_iterations.append(total)
     cell.x = state["x"]
     cell.newton_iterations.append(total)
+    return _fsi_state(system, mesh, cell, Y, state, ref_volume, history, total, steps_done, t0, linear_log)
+
+
+def _fsi_state(system, mesh, cell, Y, state, ref_volume, history, total, steps_done, t0, linear_log) -> FSIState:
+    """The :class:`FSIState` of a converged monolithic state Y (``state`` from its evaluation)."""
+    y, _, _, _ = system.split(Y)
     solid_x = state["x"]
     cell_def = _moved(mesh.cell, cell.node_displacement(solid_x))
     return FSIState(
@@ -1466,11 +1485,11 @@ def solve_stationary_monolithic(
         fluid_node_displacement=state["disp"],
         volume_m3=cell.volume_m3(solid_x),
         reference_volume_m3=ref_volume,
-        history=history,
+        history=list(history),
         coupling_iterations=total,
-        continuation_steps=steps_done,
+        continuation_steps=list(steps_done),
         wall_time_s=time.perf_counter() - t0,
-        linear_solves=linear_log,
+        linear_solves=list(linear_log),
     )
 
 

@@ -230,42 +230,53 @@ def simulate_stationary(
         "coupling_tol": coupling_tol,
         "elements": "Taylor-Hood P2/P1 fluid, mixed P2/P1 neo-Hookean cell, quadratic geometry",
     }
+    def result(state, stopped=None):
+        """The SimulationResult of a converged state; ``stopped`` = (E reached [Pa], reason, message)
+        for the last converged step of a stopped continuation (flagged ``complete=False``)."""
+        parameters["complete"] = stopped is None
+        if stopped is not None:
+            parameters.update({"emodulus_reached_pa": stopped[0], "stop_reason": stopped[1],
+                               "stop_message": stopped[2][:2000]})
+
+        node_disp = cell.node_displacement(state.solid_state)
+        meridian_um = interface_contour(mesh, node_disp) * 1e6
+        contour_um = camera_contour_um(meridian_um)
+        from rtdc_analysis.contour import measure
+
+        shape = measure(contour_um, pixel_size_um=1.0).reset_index(drop=True)
+        centroid_x_m = _centroid_x(cell, state.solid_state)
+        surface = surface_stresses(co_fluid, state, centroid_x_m, fluid)
+        row = {
+            "time_s": 0.0,
+            "x_um": centroid_x_m * 1e6,
+            "velocity_m_s": state.velocity_m_s,
+            "velocity_ratio": state.velocity_m_s / u_max,
+            "volume_um3": state.volume_m3 * 1e18,
+            "volume_change": state.volume_m3 / state.reference_volume_m3 - 1.0,
+        }
+        measures = pd.concat([pd.DataFrame([row]), shape], axis=1)
+        parameters.update({
+            "wall_time_s": time.perf_counter() - t_start,
+            "mesh_time_s": t_mesh,
+            "coupling_iterations": state.coupling_iterations,
+            "continuation_steps": state.continuation_steps,
+            "fluid_newton_iterations": co_fluid.newton_iterations,
+            "solid_newton_iterations": cell.newton_iterations,
+            "reference_volume_um3": state.reference_volume_m3 * 1e18,
+        })
+        return SimulationResult("stationary", parameters, measures, [contour_um], [meridian_um], [surface],
+                                state.history)
+
     try:
         state = solve_stationary_fsi(mesh, co_fluid, cell, motion, emodulus_pa=emodulus_pa, u_mean_m_s=u_mean,
                                      apparent_viscosity_pa_s=_apparent_viscosity(fluid, u_mean, R_um * 1e-6),
                                      coupling_tol=coupling_tol, progress=log)
     except FSIError as exc:
         exc.parameters = parameters
+        if exc.partial_state is not None:
+            exc.partial = result(exc.partial_state, (exc.partial_emodulus_pa, exc.reason, str(exc)))
         raise
-
-    node_disp = cell.node_displacement(state.solid_state)
-    meridian_um = interface_contour(mesh, node_disp) * 1e6
-    contour_um = camera_contour_um(meridian_um)
-    from rtdc_analysis.contour import measure
-
-    shape = measure(contour_um, pixel_size_um=1.0).reset_index(drop=True)
-    centroid_x_m = _centroid_x(cell, state.solid_state)
-    surface = surface_stresses(co_fluid, state, centroid_x_m, fluid)
-    row = {
-        "time_s": 0.0,
-        "x_um": centroid_x_m * 1e6,
-        "velocity_m_s": state.velocity_m_s,
-        "velocity_ratio": state.velocity_m_s / u_max,
-        "volume_um3": state.volume_m3 * 1e18,
-        "volume_change": state.volume_m3 / state.reference_volume_m3 - 1.0,
-    }
-    measures = pd.concat([pd.DataFrame([row]), shape], axis=1)
-    parameters.update({
-        "wall_time_s": time.perf_counter() - t_start,
-        "mesh_time_s": t_mesh,
-        "coupling_iterations": state.coupling_iterations,
-        "continuation_steps": state.continuation_steps,
-        "fluid_newton_iterations": co_fluid.newton_iterations,
-        "solid_newton_iterations": cell.newton_iterations,
-        "reference_volume_um3": state.reference_volume_m3 * 1e18,
-    })
-    return SimulationResult("stationary", parameters, measures, [contour_um], [meridian_um], [surface],
-                            state.history)
+    return result(state)
 
 
 def _apparent_viscosity(fluid, u_mean_m_s: float, radius_m: float) -> float:

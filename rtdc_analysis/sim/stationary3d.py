@@ -141,6 +141,43 @@ def simulate_stationary_square3d(
         "coupling": "monolithic",
         "elements": "Taylor-Hood P2/P1 fluid, mixed P2/P1 neo-Hookean cell, quadratic tetrahedra, quarter domain",
     }
+    def result(state, stopped=None):
+        """The SimulationResult of a converged state; ``stopped`` = (E reached [Pa], reason, message)
+        for the last converged step of a stopped continuation (flagged ``complete=False``)."""
+        parameters["complete"] = stopped is None
+        if stopped is not None:
+            parameters.update({"emodulus_reached_pa": stopped[0], "stop_reason": stopped[1],
+                               "stop_message": stopped[2][:2000]})
+
+        node_disp = cell.node_displacement(state.solid_state)
+        centroid_x_m = _centroid_x(cell, state.solid_state)
+        half = silhouette_half_um(mesh.cell, node_disp, centre_x_m=centroid_x_m)
+        contour_um = camera_contour_um(half)
+        shape = measure(contour_um, pixel_size_um=1.0).reset_index(drop=True)
+        row = {
+            "time_s": 0.0,
+            "x_um": centroid_x_m * 1e6,
+            "velocity_m_s": state.velocity_m_s,
+            "velocity_ratio": state.velocity_m_s / u_max,
+            "volume_um3": 4.0 * state.volume_m3 * 1e18,
+            "volume_change": state.volume_m3 / state.reference_volume_m3 - 1.0,
+        }
+        measures = pd.concat([pd.DataFrame([row]), shape], axis=1)
+        mid_plane = _mid_plane_outline_um(mesh.cell, node_disp)
+        linear = state.linear_solves
+        parameters.update({
+            "wall_time_s": time.perf_counter() - t_start,
+            "mesh_time_s": t_mesh,
+            "newton_iterations": state.coupling_iterations,
+            "continuation_steps": state.continuation_steps,
+            "reference_volume_um3": 4.0 * state.reference_volume_m3 * 1e18,
+            "coupled_unknowns": int(linear[-1]["unknowns"]) if linear else 0,
+            "factorisation_bytes_estimate": float(max((s["estimated_bytes"] or 0.0) for s in linear)) if linear else 0.0,
+            "linear_solve_time_s": float(sum(s["time_s"] for s in linear)),
+        })
+        surface = _surface_pressure(co_fluid, state, centroid_x_m)
+        return SimulationResult("stationary", parameters, measures, [contour_um], [mid_plane], [surface], state.history)
+
     try:
         state = solve_stationary_fsi(mesh, co_fluid, cell, motion, emodulus_pa=emodulus_pa, u_mean_m_s=u_mean,
                                      apparent_viscosity_pa_s=duct.apparent_viscosity_pa_s, progress=log,
@@ -150,36 +187,10 @@ def simulate_stationary_square3d(
                                      max_coupling_iter=15, min_continuation_step=1.0 / 8)
     except FSIError as exc:
         exc.parameters = parameters
+        if exc.partial_state is not None:
+            exc.partial = result(exc.partial_state, (exc.partial_emodulus_pa, exc.reason, str(exc)))
         raise
-
-    node_disp = cell.node_displacement(state.solid_state)
-    centroid_x_m = _centroid_x(cell, state.solid_state)
-    half = silhouette_half_um(mesh.cell, node_disp, centre_x_m=centroid_x_m)
-    contour_um = camera_contour_um(half)
-    shape = measure(contour_um, pixel_size_um=1.0).reset_index(drop=True)
-    row = {
-        "time_s": 0.0,
-        "x_um": centroid_x_m * 1e6,
-        "velocity_m_s": state.velocity_m_s,
-        "velocity_ratio": state.velocity_m_s / u_max,
-        "volume_um3": 4.0 * state.volume_m3 * 1e18,
-        "volume_change": state.volume_m3 / state.reference_volume_m3 - 1.0,
-    }
-    measures = pd.concat([pd.DataFrame([row]), shape], axis=1)
-    mid_plane = _mid_plane_outline_um(mesh.cell, node_disp)
-    linear = state.linear_solves
-    parameters.update({
-        "wall_time_s": time.perf_counter() - t_start,
-        "mesh_time_s": t_mesh,
-        "newton_iterations": state.coupling_iterations,
-        "continuation_steps": state.continuation_steps,
-        "reference_volume_um3": 4.0 * state.reference_volume_m3 * 1e18,
-        "coupled_unknowns": int(linear[-1]["unknowns"]) if linear else 0,
-        "factorisation_bytes_estimate": float(max((s["estimated_bytes"] or 0.0) for s in linear)) if linear else 0.0,
-        "linear_solve_time_s": float(sum(s["time_s"] for s in linear)),
-    })
-    surface = _surface_pressure(co_fluid, state, centroid_x_m)
-    return SimulationResult("stationary", parameters, measures, [contour_um], [mid_plane], [surface], state.history)
+    return result(state)
 
 
 #: measured PARDISO factorisation memory of the coupled 3D system (benchmarks/README.md, 3D section):
