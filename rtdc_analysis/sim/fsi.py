@@ -1343,9 +1343,9 @@ def solve_stationary_monolithic(
     re-solved on it and the continuation goes on from there
     (``remesh_below=None`` switches this off). In 3D it is off unless
     ``remesh_3d``: measured at r = 6 µm, 1 kPa, level 0, it does not move the
-    limit (the continuation stops at 1208–1455 Pa with it, 1455 Pa without),
-    because the elements that invert lie in the thin cell–wall gap above the
-    cell, which the new mesh resolves no better than the old.
+    limit (the continuation stops at 1208–1455 Pa with it, 1455 Pa without):
+    the element that inverts is the fluid element touching the top of the
+    cell, and a fresh mesh has the same one.
 
     Each Newton iteration assembles the fluid (on the moved mesh), its shape
     derivative, the cell and the mesh motion into one sparse system, scales
