@@ -201,7 +201,7 @@ def report():
     if three:
         fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
         for ax, key, label in zip(axes, ("coupled_unknowns", "peak_rss_gb", "wall_time_s"),
-                                  ("coupled unknowns", "peak memory [GB]", "wall time [s]")):
+                                  ("coupled unknowns", "peak memory [GiB]", "wall time [s]")):
             for lvl in sorted({p["mesh_level"] for p in three}):
                 sel = [p for p in three if p["mesh_level"] == lvl]
                 ax.scatter([abs(p["lut_error_floor_removed"]) * 100 for p in sel], [p[key] for p in sel], label=f"level {lvl}")
