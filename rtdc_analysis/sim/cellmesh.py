@@ -245,20 +245,7 @@ def _gmsh_triangles(a, R, up, down, sizes):
         cell_only, fluid_only = _interface_size_fields(2, groups["interface"], cell_surf, fluid_surf, sizes,
                                                        fluid_grading_um=2.5 * R, cell_grading_um=0.5 * a,
                                                        sampling=400)
-        d_wall = field.add("Distance")
-        field.setNumbers(d_wall, "CurvesList", groups["wall"])
-        field.setNumber(d_wall, "Sampling", 400)
-        th_wall = field.add("Threshold")
-        field.setNumber(th_wall, "InField", d_wall)
-        field.setNumber(th_wall, "SizeMin", sizes["wall"])
-        field.setNumber(th_wall, "SizeMax", sizes["far"])
-        field.setNumber(th_wall, "DistMin", 0.0)
-        field.setNumber(th_wall, "DistMax", 0.5 * R)
-        # the wall refinement matters only where the cell is near (±3R)
-        d_x = field.add("MathEval")
-        field.setString(d_x, "F", f"{sizes['far']} * Max(0, Fabs(x) - {a + R}) / {R}")
-        wall_near_cell = field.add("Max")
-        field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
+        wall_near_cell = _wall_size_field(groups["wall"], sizes, a, R)
         total = field.add("Min")
         field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near_cell])
         p, tris, edges = _generate_triangles(total, (fluid_surf, cell_surf), groups)
@@ -305,6 +292,40 @@ def _interface_size_fields(dim: int, interface, cell_entity: int, fluid_entity: 
         field.setNumbers(tag, region_list, [entity])
         restricted.append(tag)
     return tuple(restricted)
+
+
+def _distance_threshold(list_name: str, entities, size_min: float, size_max: float, dist_max: float,
+                        sampling: Optional[int] = None) -> int:
+    """gmsh size field [µm] growing linearly from ``size_min`` on ``entities`` (``list_name``:
+    "CurvesList" or "SurfacesList") to ``size_max`` at the distance ``dist_max``. Returns its tag."""
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    dist = field.add("Distance")
+    field.setNumbers(dist, list_name, list(entities))
+    if sampling is not None:
+        field.setNumber(dist, "Sampling", sampling)
+    th = field.add("Threshold")
+    field.setNumber(th, "InField", dist)
+    field.setNumber(th, "SizeMin", size_min)
+    field.setNumber(th, "SizeMax", size_max)
+    field.setNumber(th, "DistMin", 0.0)
+    field.setNumber(th, "DistMax", dist_max)
+    return th
+
+
+def _wall_size_field(wall_curves, sizes: dict, a: float, R: float) -> int:
+    """gmsh size field [µm]: ``sizes["wall"]`` at the channel wall, growing to ``sizes["far"]`` over R/2,
+    and only near the cell (|x| < a + R): the gap carries the highest shear rates. Returns its tag."""
+    import gmsh
+
+    field = gmsh.model.mesh.field
+    th_wall = _distance_threshold("CurvesList", wall_curves, sizes["wall"], sizes["far"], 0.5 * R, sampling=400)
+    d_x = field.add("MathEval")
+    field.setString(d_x, "F", f"{sizes['far']} * Max(0, Fabs(x) - {a + R}) / {R}")
+    wall_near_cell = field.add("Max")
+    field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
+    return wall_near_cell
 
 
 def _generate_triangles(background_field: int, surfaces, groups: dict):
@@ -477,28 +498,8 @@ def _gmsh_fluid_around(vertices_um, R, up, down, sizes, a):
         for i, (name, curves) in enumerate(groups.items()):
             gmsh.model.addPhysicalGroup(1, curves, 10 + i, name)
         field = gmsh.model.mesh.field
-        d_if = field.add("Distance")
-        field.setNumbers(d_if, "CurvesList", interface)
-        field.setNumber(d_if, "Sampling", 20)
-        th_if = field.add("Threshold")
-        field.setNumber(th_if, "InField", d_if)
-        field.setNumber(th_if, "SizeMin", sizes["interface"])
-        field.setNumber(th_if, "SizeMax", sizes["far"])
-        field.setNumber(th_if, "DistMin", 0.0)
-        field.setNumber(th_if, "DistMax", 2.5 * R)
-        d_wall = field.add("Distance")
-        field.setNumbers(d_wall, "CurvesList", [wall])
-        field.setNumber(d_wall, "Sampling", 400)
-        th_wall = field.add("Threshold")
-        field.setNumber(th_wall, "InField", d_wall)
-        field.setNumber(th_wall, "SizeMin", sizes["wall"])
-        field.setNumber(th_wall, "SizeMax", sizes["far"])
-        field.setNumber(th_wall, "DistMin", 0.0)
-        field.setNumber(th_wall, "DistMax", 0.5 * R)
-        d_x = field.add("MathEval")
-        field.setString(d_x, "F", f"{sizes['far']} * Max(0, Fabs(x) - {a + R}) / {R}")
-        wall_near_cell = field.add("Max")
-        field.setNumbers(wall_near_cell, "FieldsList", [th_wall, d_x])
+        th_if = _distance_threshold("CurvesList", interface, sizes["interface"], sizes["far"], 2.5 * R, sampling=20)
+        wall_near_cell = _wall_size_field([wall], sizes, a, R)
         total = field.add("Min")
         field.setNumbers(total, "FieldsList", [th_if, wall_near_cell])
         p, (tri,), edges = _generate_triangles(total, (surf,), groups)

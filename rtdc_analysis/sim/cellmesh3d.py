@@ -31,7 +31,7 @@ from typing import Optional
 
 import numpy as np
 
-from rtdc_analysis.sim.cellmesh import CellChannelMesh, _interface_size_fields
+from rtdc_analysis.sim.cellmesh import CellChannelMesh, _distance_threshold, _interface_size_fields
 
 __all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "remesh_duct_fluid_around",
            "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
@@ -313,13 +313,12 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     fl = moved_fluid
     nv = fl.nvertices
     x_um = fl.doflocs[:, :nv] * 1e6
-    tris = {name: fl.facets[:, fl.boundaries[name]] for name in FLUID_BOUNDARIES_3D}
     sizes_um = {k: v * 1e6 for k, v in mesh.sizes_m.items()}
     hw, hh = mesh.channel_half_width_m * 1e6, mesh.channel_half_height_m * 1e6
-    p, tets, new_tris = _gmsh_fill_boundary(x_um, tris, sizes_um, mesh.radius_m * 1e6, hw, hh,
-                                            mesh.upstream_m * 1e6, mesh.downstream_m * 1e6)
-    # gmsh meshes a flat face in its parametrisation: put its nodes back onto the exact plane
     up, down = mesh.upstream_m * 1e6, mesh.downstream_m * 1e6
+    p, tets, new_tris = _gmsh_fill_boundary(x_um, fl.facets[:, fl.boundaries["interface"]], sizes_um,
+                                            mesh.radius_m * 1e6, hw, hh, up, down)
+    # gmsh meshes a flat face in its parametrisation: put its nodes back onto the exact plane
     for name, k, value in (("symmetry_y", 1, 0.0), ("symmetry_z", 2, 0.0), ("inlet", 0, -up), ("outlet", 0, down)):
         p[k, np.unique(new_tris[name])] = value
     wall = np.unique(new_tris["wall"])
@@ -357,8 +356,8 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if[idx])
 
 
-def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh, up, down):
-    """Fluid tetrahedra of the quarter duct around the cell surface ``tris["interface"]`` (vertex indices
+def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
+    """Fluid tetrahedra of the quarter duct around the cell surface ``tri_if`` (3, n) (vertex indices
     into ``x_um`` [µm]), which is kept as it is. The flat faces (symmetry planes, walls, inlet, outlet)
     are triangulated afresh, their edges on Γ_c running through Γ_c's vertices. Returns vertices
     (3, N) [µm], tets (4, M) and the named boundary triangles in the new numbering."""
@@ -370,7 +369,6 @@ def _gmsh_fill_boundary(x_um, tris, sizes, a, hw, hh, up, down):
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("fluid_refill")
-        tri_if = tris["interface"]
         nodes = np.unique(tri_if)
         tol = 1e-9 * a
         x = x_um
@@ -482,17 +480,8 @@ def _read_triangles(surfaces: dict):
 
 def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: float) -> None:
     """Background size [µm] of the refilled fluid: graded from Γ_c, refined at the walls near the cell."""
-    import gmsh
-
-    field = gmsh.model.mesh.field
-    d_if = field.add("Distance")
-    field.setNumbers(d_if, "SurfacesList", [interface_surface])
-    th = field.add("Threshold")
-    field.setNumber(th, "InField", d_if)
-    field.setNumber(th, "SizeMin", sizes["interface"])
-    field.setNumber(th, "SizeMax", sizes["far"])
-    field.setNumber(th, "DistMin", 0.0)
-    field.setNumber(th, "DistMax", 2.5 * min(hw, hh) + 0.5 * a)
+    th = _distance_threshold("SurfacesList", [interface_surface], sizes["interface"], sizes["far"],
+                             2.5 * min(hw, hh) + 0.5 * a)
     _background_size([th], sizes, a, hw, hh)
 
 

@@ -110,6 +110,12 @@ class FSIError(RuntimeError):
         hist = ", ".join(f"{r:.2e}" for r in self.residual_history)
         super().__init__(f"{message} [{reason}]" + (f"; residual history: [{hist}]" if hist else ""))
 
+    def attach_partial(self, build: Callable) -> None:
+        """Set ``partial`` = ``build(state, (E reached [Pa], reason, message))`` when the stopped
+        continuation has a last converged state (a scene driver's result builder)."""
+        if self.partial_state is not None:
+            self.partial = build(self.partial_state, (self.partial_emodulus_pa, self.reason, str(self)))
+
 
 # -------------------------------------------------------------------------------------
 # dimension-generic bookkeeping

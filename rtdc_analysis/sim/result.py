@@ -34,7 +34,7 @@ from typing import Optional
 import numpy as np
 import pandas as pd
 
-__all__ = ["SimulationResult", "camera_contour_um"]
+__all__ = ["SimulationResult", "camera_contour_um", "completion_flags"]
 
 FORMAT_VERSION = 1
 
@@ -166,3 +166,17 @@ def _jsonable(obj):
     if obj is None or isinstance(obj, (str, int, float, bool)):
         return obj
     return str(obj)
+
+
+def completion_flags(stopped=None) -> dict:
+    """Parameters that say whether a stationary run reached its target.
+
+    ``stopped`` is None for a finished run, else (Young's modulus reached [Pa],
+    reason, message) of a continuation that stopped; its last converged shape
+    is then the result (``complete = False``).
+    """
+    if stopped is None:
+        return {"complete": True}
+    emodulus_pa, reason, message = stopped
+    return {"complete": False, "emodulus_reached_pa": float(emodulus_pa), "stop_reason": reason,
+            "stop_message": str(message)[:2000]}

@@ -19,7 +19,7 @@ from typing import Optional
 import numpy as np
 import pandas as pd
 
-from rtdc_analysis.sim.result import SimulationResult, camera_contour_um
+from rtdc_analysis.sim.result import SimulationResult, camera_contour_um, completion_flags
 
 __all__ = ["simulate", "simulate_stationary", "SCENES", "equivalent_radius_um", "pipe_profile"]
 
@@ -230,14 +230,10 @@ def simulate_stationary(
         "coupling_tol": coupling_tol,
         "elements": "Taylor-Hood P2/P1 fluid, mixed P2/P1 neo-Hookean cell, quadratic geometry",
     }
-    def result(state, stopped=None):
-        """The SimulationResult of a converged state; ``stopped`` = (E reached [Pa], reason, message)
-        for the last converged step of a stopped continuation (flagged ``complete=False``)."""
-        parameters["complete"] = stopped is None
-        if stopped is not None:
-            parameters.update({"emodulus_reached_pa": stopped[0], "stop_reason": stopped[1],
-                               "stop_message": stopped[2][:2000]})
 
+    def result(state, stopped=None):
+        """The SimulationResult of a converged state (``stopped``: see :func:`.result.completion_flags`)."""
+        parameters.update(completion_flags(stopped))
         node_disp = cell.node_displacement(state.solid_state)
         meridian_um = interface_contour(mesh, node_disp) * 1e6
         contour_um = camera_contour_um(meridian_um)
@@ -273,8 +269,7 @@ def simulate_stationary(
                                      coupling_tol=coupling_tol, progress=log)
     except FSIError as exc:
         exc.parameters = parameters
-        if exc.partial_state is not None:
-            exc.partial = result(exc.partial_state, (exc.partial_emodulus_pa, exc.reason, str(exc)))
+        exc.attach_partial(result)
         raise
     return result(state)
 

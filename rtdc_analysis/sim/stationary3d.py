@@ -76,7 +76,7 @@ def simulate_stationary_square3d(
     from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
     from rtdc_analysis.sim.fsi import CoMovingFluid, FSIError, MeshMotion, StationaryCell, solve_stationary_fsi
     from rtdc_analysis.sim.projection import silhouette_half_um
-    from rtdc_analysis.sim.result import SimulationResult, camera_contour_um
+    from rtdc_analysis.sim.result import SimulationResult, camera_contour_um, completion_flags
     from rtdc_analysis.sim.scenes import _check_positive
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
@@ -141,14 +141,10 @@ def simulate_stationary_square3d(
         "coupling": "monolithic",
         "elements": "Taylor-Hood P2/P1 fluid, mixed P2/P1 neo-Hookean cell, quadratic tetrahedra, quarter domain",
     }
-    def result(state, stopped=None):
-        """The SimulationResult of a converged state; ``stopped`` = (E reached [Pa], reason, message)
-        for the last converged step of a stopped continuation (flagged ``complete=False``)."""
-        parameters["complete"] = stopped is None
-        if stopped is not None:
-            parameters.update({"emodulus_reached_pa": stopped[0], "stop_reason": stopped[1],
-                               "stop_message": stopped[2][:2000]})
 
+    def result(state, stopped=None):
+        """The SimulationResult of a converged state (``stopped``: see :func:`.result.completion_flags`)."""
+        parameters.update(completion_flags(stopped))
         node_disp = cell.node_displacement(state.solid_state)
         centroid_x_m = _centroid_x(cell, state.solid_state)
         half = silhouette_half_um(mesh.cell, node_disp, centre_x_m=centroid_x_m)
@@ -187,8 +183,7 @@ def simulate_stationary_square3d(
                                      max_coupling_iter=15, min_continuation_step=1.0 / 8)
     except FSIError as exc:
         exc.parameters = parameters
-        if exc.partial_state is not None:
-            exc.partial = result(exc.partial_state, (exc.partial_emodulus_pa, exc.reason, str(exc)))
+        exc.attach_partial(result)
         raise
     return result(state)
 
