@@ -444,10 +444,60 @@ def test_moved_mesh_reuses_the_pattern_and_assembles_correctly():
     x = np.random.default_rng(1).standard_normal(b1.N)
     ns.assemble(b1, x)
     J2, R2 = ns.assemble(b2, x)
-    from rtdc_analysis.sim import fluid
+    from rtdc_analysis.sim import assembly
 
     assert b2._rtdc_assembly_data["pattern"] is b1._rtdc_assembly_data["pattern"]
     J_ref, R_ref = ns.assemble(b2, x, method="forms")
     assert abs(J2 - J_ref).max() <= 1e-12 * abs(J_ref).max()
     assert np.max(np.abs(R2 - R_ref)) <= 1e-12 * np.max(np.abs(R_ref))
-    assert len(fluid._PATTERN_CACHE) <= fluid._PATTERN_CACHE_SIZE
+    assert len(assembly._PATTERN_CACHE) <= assembly._PATTERN_CACHE_SIZE
+
+
+def test_moved_geometry_equals_scikit_fem_isoparametric_basis():
+    """The fast geometry of a moved quadratic mesh = scikit-fem's isoparametric basis on it."""
+    from rtdc_analysis.sim import assembly
+
+    mesh = skfem.MeshTri2.from_mesh(skfem.MeshTri.init_tensor(np.linspace(0, 2, 5), np.linspace(0.1, 1, 4)))
+    rng = np.random.default_rng(3)
+    moved_nodes = mesh.doflocs + 0.02 * rng.standard_normal(mesh.doflocs.shape)
+    from dataclasses import replace
+
+    moved = replace(mesh, doflocs=moved_nodes)
+    space = assembly.MixedSpace(taylor_hood_basis(mesh, intorder=4))
+    fast = assembly.moved_geometry(space, moved_nodes)
+    ref = assembly.assembly_data(taylor_hood_basis(moved, intorder=4))
+    for key in ("grad", "dx", "x"):
+        assert np.allclose(fast[key], ref[key], rtol=1e-12, atol=1e-14 * np.abs(ref[key]).max())
+    ns = NavierStokesForms(PowerLawFluid(0.4, 0.6, 800.0), "axisymmetric")
+    x = rng.standard_normal(space.N)
+    J1, R1 = ns.assemble(fast, x)
+    J2, R2 = ns.assemble(taylor_hood_basis(moved, intorder=4), x, method="forms")
+    assert abs(J1 - J2).max() <= 1e-11 * abs(J2).max()
+    assert np.max(np.abs(R1 - R2)) <= 1e-11 * np.max(np.abs(R2))
+
+
+@pytest.mark.parametrize("geometry", ["axisymmetric", "cartesian"])
+@pytest.mark.parametrize("inertia", [False, True])
+def test_analytic_shape_derivative_equals_complex_step(geometry, inertia):
+    """∂R/∂X written out (δ∇f = −G(f)G(V), δ(w dx) = tr G(V) w dx) = complex-step differentiation."""
+    from rtdc_analysis.sim import assembly
+
+    rng = np.random.default_rng(7)
+    if geometry == "axisymmetric":
+        base = skfem.MeshTri.init_tensor(np.linspace(0, 2, 6), np.linspace(0.1, 1, 4))
+        mesh = skfem.MeshTri2.from_mesh(base)
+    else:
+        base = skfem.MeshTet.init_tensor(np.linspace(0, 1, 3), np.linspace(0, 1, 3), np.linspace(0, 1, 3))
+        mesh = skfem.MeshTet2.from_mesh(base)
+    from dataclasses import replace
+
+    nodes = mesh.doflocs + 0.01 * rng.standard_normal(mesh.doflocs.shape)
+    nodes[1] = np.abs(nodes[1]) + 0.05
+    mesh = replace(mesh, doflocs=nodes)
+    basis = taylor_hood_basis(mesh, intorder=4)
+    ns = NavierStokesForms(PowerLawFluid(0.4, 0.6, 1000.0), geometry, inertia=inertia)
+    x = rng.standard_normal(basis.N)
+    A = assembly.assembly_data(basis)
+    analytic = ns.assemble_shape_derivative(A, x)
+    reference = assembly.shape_derivative_complex_step(ns, A, x)
+    assert abs(analytic - reference).max() <= 1e-12 * abs(reference).max()

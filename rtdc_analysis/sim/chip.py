@@ -155,7 +155,7 @@ class ChipFlow:
         if cached is None:
             import skfem
 
-            from rtdc_analysis.sim.fluid import _SCALAR_P2, _assembly_data
+            from rtdc_analysis.sim.assembly import _SCALAR_P2, assembly_data as _assembly_data
 
             A = _assembly_data(self.basis)
             sb = skfem.CellBasis(self.mesh, getattr(skfem, _SCALAR_P2[type(self.mesh).__name__])())
@@ -481,7 +481,7 @@ def _outlet_flow(flow: ChipFlow) -> float:
     """Flow rate through Γ_o [m³/s] of the full chip (symmetry multiplicity and depth included)."""
     import skfem
 
-    from rtdc_analysis.sim.fluid import _SCALAR_P2
+    from rtdc_analysis.sim.assembly import _SCALAR_P2
 
     mesh = flow.mesh
     name = "outlet"

@@ -101,6 +101,10 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim import assembly as fast
+from rtdc_analysis.sim import tensors as tn
+from rtdc_analysis.sim.assembly import _weight
+
 __all__ = [
     "SHEAR_RATE_SQ_FLOOR_S2",
     "PowerLawFluid",
@@ -189,10 +193,6 @@ class PowerLawFluid:
         return self.viscosity_pa_s(shear_rate_sq_s2), self.viscosity_derivative(shear_rate_sq_s2)
 
 
-def _sym(grad_u):
-    return 0.5 * (grad_u + np.swapaxes(grad_u, 0, 1))
-
-
 def shear_rate_squared_s2(grad_u, hoop_rate_s=None):
     """2 S:S [s⁻²] with S = ½(∇u + ∇uᵀ) (3.4), unbounded.
 
@@ -200,7 +200,7 @@ def shear_rate_squared_s2(grad_u, hoop_rate_s=None):
     ``hoop_rate_s`` is u_r/r for axisymmetric flow (the S_θθ component).
     """
     grad_u = np.asarray(grad_u, dtype=float)
-    S = _sym(grad_u)
+    S = tn.sym(grad_u)
     out = 2.0 * np.einsum("ij...,ij...->...", S, S)
     if hoop_rate_s is not None:
         out = out + 2.0 * np.asarray(hoop_rate_s) ** 2
@@ -292,98 +292,6 @@ def set_velocity(basis, x, where, velocity_m_s) -> np.ndarray:
     return np.unique(np.concatenate(written))
 
 
-def _split_indices(basis):
-    """``basis.split_indices()`` (velocity, pressure DOF indices), computed once per basis."""
-    cached = getattr(basis, "_rtdc_split_indices", None)
-    if cached is None:
-        cached = tuple(basis.split_indices())
-        try:
-            basis._rtdc_split_indices = cached
-        except AttributeError:  # pragma: no cover - slotted basis classes
-            pass
-    return cached
-
-
-def _split_bases(basis):
-    """(velocity basis for DOF bookkeeping only, pressure basis), built once per basis.
-
-    ``basis.split_bases()`` would evaluate the vector P2 basis at every quadrature
-    point again (1.6 GB for a 36 k-tetrahedron mesh); only its DOF numbering is
-    needed, so it is built on a one-point rule. The pressure basis is small.
-    """
-    cached = getattr(basis, "_rtdc_split_bases", None)
-    if cached is None:
-        velocity_element, pressure_element = basis.elem.elems
-        ub = type(basis)(basis.mesh, velocity_element, basis.mapping, intorder=1)
-        pb = type(basis)(basis.mesh, pressure_element, basis.mapping, quadrature=basis.quadrature)
-        cached = (ub, pb)
-        try:
-            basis._rtdc_split_bases = cached
-        except AttributeError:  # pragma: no cover - slotted basis classes
-            pass
-    return cached
-
-
-# -- geometry-dependent kinematics -------------------------------------------------------
-# Written as explicit loops over the (2 or 3) components: several times faster than
-# einsum on the (nelems, nqp) arrays a form sees once per pair of basis functions.
-
-
-def _sym_inner(ga, gb):
-    """S(a):S(b) from the gradients ga, gb (d, d, ...)."""
-    d = ga.shape[0]
-    out = ga[0, 0] * gb[0, 0]
-    for i in range(1, d):
-        out = out + ga[i, i] * gb[i, i]
-    for i in range(d):
-        for j in range(i + 1, d):
-            out = out + 0.5 * (ga[i, j] + ga[j, i]) * (gb[i, j] + gb[j, i])
-    return out
-
-
-def _full_inner(S, gb):
-    """S:∇b = S:S(b) for a symmetric S (d, d, ...)."""
-    d = S.shape[0]
-    out = S[0, 0] * gb[0, 0]
-    for i in range(d):
-        for j in range(d):
-            if i or j:
-                out = out + S[i, j] * gb[i, j]
-    return out
-
-
-def _trace(g):
-    out = g[0, 0]
-    for i in range(1, g.shape[0]):
-        out = out + g[i, i]
-    return out
-
-
-def _dot(a, b):
-    out = a[0] * b[0]
-    for i in range(1, a.shape[0]):
-        out = out + a[i] * b[i]
-    return out
-
-
-def _grad_dot(g, c, v):
-    """((c·∇)a)·v = Σ_ij v_i ∂_j a_i c_j for the gradient g of a."""
-    d = g.shape[0]
-    out = 0.0
-    for i in range(d):
-        gi = g[i, 0] * c[0]
-        for j in range(1, d):
-            gi = gi + g[i, j] * c[j]
-        out = out + gi * v[i]
-    return out
-
-
-def _weight(x, axisymmetric, gap=None):
-    if axisymmetric:
-        return 2.0 * np.pi * x[1]
-    return 1.0 if gap is None else gap
-
-
 class NavierStokesForms:
     """Newton-linearised steady power-law Navier–Stokes (3.1)–(3.4) on Taylor–Hood P2/P1.
 
@@ -452,22 +360,21 @@ class NavierStokesForms:
         if frame_velocity is not None and convective is not None:
             raise ValueError("give either frame_velocity (c = u − w) or a frozen convective velocity, not both")
         x = np.asarray(x, dtype=float)
-        if x.shape != (basis.N,):
-            raise ValueError(f"state vector has shape {x.shape}, the basis has {basis.N} DOFs")
-        u, p = _interpolate(basis, x)
-        # the quadrature points, the sub-bases and the DOF maps are built once per basis
-        # (_assembly_data); rebuilding them per assembly was the main cost at fine meshes
-        X = _assembly_data(basis)["x"]
+        A = fast.assembly_data(basis)
+        if x.shape != (A["N"],):
+            raise ValueError(f"state vector has shape {x.shape}, the basis has {A['N']} DOFs")
+        u, p = fast.interpolate(A, x)
+        X = A["x"]
         axi = self.axisymmetric
         if axi and np.any(X[1] <= 0):
             raise ValueError("axisymmetric geometry: the mesh must lie in r = x[1] >= 0")
         grad_u = np.asarray(u.grad)
-        S_u = _sym(grad_u)
+        S_u = tn.sym(grad_u)
         hoop_u = np.asarray(u)[1] / X[1] if axi else None
-        g = 2.0 * _sym_inner(grad_u, grad_u)
+        g = 2.0 * tn.sym_inner(grad_u, grad_u)
         if axi:
             g = g + 2.0 * hoop_u**2
-        speed_sq = _dot(np.asarray(u), np.asarray(u))
+        speed_sq = tn.dot(np.asarray(u), np.asarray(u))
         fric, dfric = 0.0 * speed_sq, 0.0 * speed_sq
         if self.depth_averaged:
             g = g + self.gap_shear_per_speed**2 * speed_sq
@@ -477,12 +384,12 @@ class NavierStokesForms:
         def field(arr, what):
             arr = np.asarray(arr, dtype=float)
             if arr.ndim == 1:
-                iu = _split_indices(basis)[0]
+                iu = A["iu"]
                 if arr.shape[0] != iu.size:
                     raise ValueError(f"{what}: DOF vector of length {arr.shape[0]}, velocity basis has {iu.size}")
-                full = np.zeros(basis.N)
+                full = np.zeros(A["N"])
                 full[iu] = arr
-                return np.asarray(_interpolate(basis, full)[0])
+                return np.asarray(fast.interpolate(A, full)[0])
             return np.broadcast_to(arr, u.shape) if arr.shape != u.shape else arr
 
         flags = np.zeros(3)  # [convective depends on u, frozen convective given, transient]
@@ -539,13 +446,11 @@ class NavierStokesForms:
     def assemble(self, basis, x, *, method: str = "vectorized", **kwargs):
         """(Jacobian CSR matrix, residual vector) at state ``x``.
 
-        ``method="vectorized"`` (default) evaluates the same weak form as the
-        decorated :attr:`jacobian`/:attr:`residual` forms, but for all pairs of
-        local basis functions at once (einsum over scalar P2 shape functions,
-        chunked over elements): scikit-fem calls a form once per pair, 34² =
-        1156 times per P2/P1 tetrahedron, which is what made 3D assembly slow.
-        ``method="forms"`` assembles the decorated forms with ``skfem.asm``
-        (the reference; both agree to round-off, see the tests).
+        ``basis``: a scikit-fem Taylor–Hood basis or geometry data of
+        :mod:`.assembly`. ``method="vectorized"`` (default) evaluates the
+        decorated :attr:`jacobian`/:attr:`residual` forms for all pairs of local
+        basis functions at once (:func:`rtdc_analysis.sim.assembly.navier_stokes`);
+        ``method="forms"`` assembles them with ``skfem.asm`` (the reference).
         """
         import skfem
 
@@ -554,7 +459,7 @@ class NavierStokesForms:
             return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
         if method != "vectorized":
             raise ValueError(f"method must be 'vectorized' or 'forms', got {method!r}")
-        return _assemble_vectorized(self, basis, w, jacobian=True)
+        return fast.navier_stokes(self, fast.assembly_data(basis), w, jacobian=True)
 
     def assemble_residual(self, basis, x, *, method: str = "vectorized", **kwargs):
         """The residual vector only (cheap: no Jacobian)."""
@@ -563,32 +468,31 @@ class NavierStokesForms:
         w = self.coefficients(basis, x, **kwargs)
         if method == "forms":
             return skfem.asm(self.residual, basis, **w)
-        return _assemble_vectorized(self, basis, w, jacobian=False)[1]
+        return fast.navier_stokes(self, fast.assembly_data(basis), w, jacobian=False)[1]
 
     def assemble_schur(self, basis, x, **kwargs):
         """1/η-weighted pressure mass matrix on the pressure basis (Krylov preconditioner)."""
         import skfem
 
         w = self.coefficients(basis, x, **kwargs)
-        pbasis = _split_bases(basis)[1]
+        pbasis = fast.split_bases(basis)[1]
         return skfem.asm(self.pressure_schur_form, pbasis, eta=w["eta"])
 
-    def assemble_shape_derivative(self, basis, x):
-        """∂R/∂X: the steady residual's derivative with respect to the mesh node positions.
+    def assemble_shape_derivative(self, basis, x, **kwargs):
+        """∂R/∂X: the residual's derivative with respect to the mesh node positions (CSR, N × d·n_nodes).
 
-        CSR matrix of shape (N, d·n_nodes); column ``k·n_nodes + n`` belongs
-        to coordinate k of P2 node n of the (quadratic) mesh. This is the
-        shape derivative an ALE Newton method needs to couple the mesh motion
-        to the flow (:mod:`.fsi`); it is exact (complex-step differentiation
-        of the vectorised element residuals). Steady forms only: no time
-        derivative, frame velocity, body force or depth averaging.
+        Column ``k·n_nodes + n`` belongs to coordinate k of P2 node n of the
+        quadratic mesh; :func:`rtdc_analysis.sim.assembly.shape_derivative`.
         """
-        if self.depth_averaged:
-            raise NotImplementedError("the shape derivative is implemented for cartesian and axisymmetric geometry")
-        x = np.asarray(x, dtype=float)
-        if x.shape != (basis.N,):
-            raise ValueError(f"state vector has shape {x.shape}, the basis has {basis.N} DOFs")
-        return _shape_derivative(self, basis, x)
+        w = self.coefficients(basis, x, **{k: v for k, v in kwargs.items() if k != "frame_rate_s"})
+        return fast.shape_derivative(self, fast.assembly_data(basis), w, frame_rate_s=kwargs.get("frame_rate_s", 0.0))
+
+    def assemble_coupled(self, basis, x, *, frame_rate_s: float = 0.0, **kwargs):
+        """(Jacobian, residual, shape derivative) at ``x`` from one evaluation of the coefficients."""
+        A = fast.assembly_data(basis)
+        w = self.coefficients(A, x, **kwargs)
+        J, R = fast.navier_stokes(self, A, w, jacobian=True)
+        return J, R, fast.shape_derivative(self, A, w, frame_rate_s=frame_rate_s)
 
     # -- the forms -----------------------------------------------------------------
     def _build_forms(self):
@@ -608,35 +512,35 @@ class NavierStokesForms:
             du_v, v_v = np.asarray(du), np.asarray(v)
             eta = np.asarray(w["eta"])
             S_u = np.asarray(w["strain"])
-            sym_dv = _sym_inner(gdu, gv)
-            div_du, div_v = _trace(gdu), _trace(gv)
+            sym_dv = tn.sym_inner(gdu, gv)
+            div_du, div_v = tn.trace(gdu), tn.trace(gv)
             if axi:
                 sym_dv = sym_dv + du_v[1] * v_v[1] / r**2
                 div_du = div_du + du_v[1] / r
                 div_v = div_v + v_v[1] / r
             out = 2.0 * eta * sym_dv
             if not newtonian:
-                su_du = _full_inner(S_u, gdu)
-                su_v = _full_inner(S_u, gv)
+                su_du = tn.full_inner(S_u, gdu)
+                su_v = tn.full_inner(S_u, gv)
                 if axi:
                     hoop = np.asarray(w["hoop"])
                     su_du = su_du + hoop * du_v[1] / r
                     su_v = su_v + hoop * v_v[1] / r
                 if gap is not None:
-                    su_du = su_du + c2half * _dot(np.asarray(w["u"]), du_v)
+                    su_du = su_du + c2half * tn.dot(np.asarray(w["u"]), du_v)
                 out = out + 8.0 * np.asarray(w["deta"]) * su_du * su_v
             if gap is not None:
                 u_v = np.asarray(w["u"])
-                out = out + np.asarray(w["fric"]) * _dot(du_v, v_v)
-                out = out + 2.0 * np.asarray(w["dfric"]) * _dot(u_v, du_v) * _dot(u_v, v_v)
+                out = out + np.asarray(w["fric"]) * tn.dot(du_v, v_v)
+                out = out + 2.0 * np.asarray(w["dfric"]) * tn.dot(u_v, du_v) * tn.dot(u_v, v_v)
             out = out - dp * div_v - q * div_du
             if inertia:
-                adv = _grad_dot(gdu, np.asarray(w["conv"]), v_v)
+                adv = tn.grad_dot(gdu, np.asarray(w["conv"]), v_v)
                 if w["newton_conv"]:
-                    adv = adv + _grad_dot(w["u"].grad, du_v, v_v)
+                    adv = adv + tn.grad_dot(w["u"].grad, du_v, v_v)
                 out = out + rho * adv
             if w["inv_dt"]:
-                out = out + rho * w["inv_dt"] * _dot(du_v, v_v)
+                out = out + rho * w["inv_dt"] * tn.dot(du_v, v_v)
             return out * _weight(w.x, axi, gap)
 
         @LinearForm
@@ -645,20 +549,20 @@ class NavierStokesForms:
             u = w["u"]
             u_v, v_v, gv = np.asarray(u), np.asarray(v), v.grad
             S_u = np.asarray(w["strain"])
-            su_v = _full_inner(S_u, gv)
-            div_u, div_v = _trace(u.grad), _trace(gv)
+            su_v = tn.full_inner(S_u, gv)
+            div_u, div_v = tn.trace(u.grad), tn.trace(gv)
             if axi:
                 su_v = su_v + np.asarray(w["hoop"]) * v_v[1] / r
                 div_u = div_u + u_v[1] / r
                 div_v = div_v + v_v[1] / r
             out = 2.0 * np.asarray(w["eta"]) * su_v - np.asarray(w["p"]) * div_v - q * div_u
             if inertia:
-                out = out + rho * _grad_dot(u.grad, np.asarray(w["conv"]), v_v)
+                out = out + rho * tn.grad_dot(u.grad, np.asarray(w["conv"]), v_v)
             if w["inv_dt"]:
-                out = out + rho * w["inv_dt"] * _dot(u_v - np.asarray(w["u_prev"]), v_v)
-            out = out - _dot(np.asarray(w["force"]), v_v)
+                out = out + rho * w["inv_dt"] * tn.dot(u_v - np.asarray(w["u_prev"]), v_v)
+            out = out - tn.dot(np.asarray(w["force"]), v_v)
             if gap is not None:
-                out = out + np.asarray(w["fric"]) * _dot(u_v, v_v)
+                out = out + np.asarray(w["fric"]) * tn.dot(u_v, v_v)
             return out * _weight(w.x, axi, gap)
 
         @BilinearForm
@@ -766,407 +670,3 @@ def solve_steady(
             x = result.x
     result.stages = stages
     return result
-
-
-# -- vectorised assembly ----------------------------------------------------------------------
-
-_SCALAR_P2 = {
-    "MeshTri1": "ElementTriP2", "MeshTri2": "ElementTriP2",
-    "MeshQuad1": "ElementQuad2", "MeshQuad2": "ElementQuad2",
-    "MeshTet1": "ElementTetP2", "MeshTet2": "ElementTetP2",
-    "MeshHex1": "ElementHex2", "MeshHex2": "ElementHex2",
-}
-
-
-#: about this many float64 values per temporary array in the vectorised assembly (~50 MB)
-_CHUNK_VALUES = 6_000_000
-
-
-def _interpolate(basis, x):
-    """Velocity (value, gradient) and pressure at the quadrature points; = basis.interpolate(x)."""
-    from skfem.element import DiscreteField
-
-    A = _assembly_data(basis)
-    d, nsc = A["d"], A["ns"]
-    E, Q = A["dx"].shape
-    coef = x[A["udofs"]].reshape(nsc, d, E).transpose(2, 1, 0)  # [e, k, a]
-    # batched matrix products over the elements (BLAS) instead of einsum
-    uval = np.matmul(coef, A["phi"].transpose(1, 0, 2)).transpose(1, 0, 2)  # [k, e, q]
-    G = A["grad"].transpose(2, 0, 1, 3).reshape(E, nsc, d * Q)  # [e, a, (j, q)]
-    ugrad = np.matmul(coef, G).reshape(E, d, d, Q).transpose(1, 2, 0, 3)  # [k, j, e, q]
-    pc = x[A["pdofs"]].T[:, None, :]  # [e, 1, c]
-    pval = np.matmul(pc, A["psi"].transpose(1, 0, 2))[:, 0, :]
-    return DiscreteField(np.ascontiguousarray(uval), np.ascontiguousarray(ugrad)), DiscreteField(pval)
-
-
-def _chunk_rows_cols(A, sl):
-    """Global (row, col) of the local Jacobian entries of the elements ``sl``, in assembly order."""
-    nlu, npr = A["ns"] * A["d"], A["npr"]
-    ud = A["udofs"][:, sl].T  # (E_c, nlu)
-    pd = A["pdofs"][:, sl].T  # (E_c, npr)
-    rows = np.concatenate([np.repeat(ud, nlu, axis=1).ravel(), np.repeat(pd, nlu, axis=1).ravel(),
-                           np.repeat(ud, npr, axis=1).ravel()])
-    cols = np.concatenate([np.tile(ud, nlu).ravel(), np.tile(ud, npr).ravel(), np.tile(pd, nlu).ravel()])
-    return rows, cols
-
-
-#: patterns by connectivity: a moved mesh (ALE) with the same elements reuses its pattern
-_PATTERN_CACHE: "dict" = {}
-_PATTERN_CACHE_SIZE = 4
-
-
-def _sorted_unique(a):
-    """np.unique by sorting (numpy ≥ 2.3 picks a hash table for int64 here, 7× slower)."""
-    a = np.sort(a)
-    keep = np.empty(a.size, dtype=bool)
-    keep[:1] = True
-    np.not_equal(a[1:], a[:-1], out=keep[1:])
-    return a[keep]
-
-
-def _jacobian_pattern(A):
-    """CSR pattern of the Jacobian and, per chunk, where each local entry goes.
-
-    Built once per connectivity (the DOF maps), not per basis: ALE steps and
-    Newton iterations on a moved mesh reuse it.
-    """
-    if A["pattern"] is not None:
-        return A["pattern"]
-    import hashlib
-
-    key = (A["N"], A["step"], A["udofs"].shape, hashlib.sha1(np.ascontiguousarray(A["udofs"])).hexdigest(),
-           hashlib.sha1(np.ascontiguousarray(A["pdofs"])).hexdigest())
-    if key in _PATTERN_CACHE:
-        A["pattern"] = _PATTERN_CACHE[key]
-        return A["pattern"]
-    E, step, N = A["dx"].shape[0], A["step"], A["N"]
-    chunks = [slice(e0, min(E, e0 + step)) for e0 in range(0, E, step)]
-
-    def chunk_keys(sl):
-        r, c = _chunk_rows_cols(A, sl)
-        return r.astype(np.int64) * N + c
-
-    # two passes over the chunks instead of one global sort of all local entries
-    # (34² per tetrahedron): memory stays at one chunk plus the pattern
-    per_chunk = []
-    for sl in chunks:
-        u_c, inv_c = np.unique(chunk_keys(sl), return_inverse=True)
-        per_chunk.append((u_c, inv_c.astype(np.int32 if len(u_c) < 2**31 - 1 else np.int64)))
-    unique = _sorted_unique(np.concatenate([u_c for u_c, _ in per_chunk]))
-    itype = np.int32 if len(unique) < 2**31 - 1 else np.int64
-    # sorted chunk keys: searchsorted walks the global pattern in order (cache friendly)
-    inverse = [np.searchsorted(unique, u_c).astype(itype)[inv_c] for u_c, inv_c in per_chunk]
-    del per_chunk
-    rows = unique // N
-    indptr = np.zeros(N + 1, dtype=np.int64)
-    np.cumsum(np.bincount(rows, minlength=N), out=indptr[1:])
-    pattern = dict(
-        indices=(unique % N).astype(itype),
-        indptr=indptr.astype(itype),
-        nnz=len(unique),
-        inverse=inverse,
-    )
-    A["pattern"] = pattern
-    if len(_PATTERN_CACHE) >= _PATTERN_CACHE_SIZE:
-        _PATTERN_CACHE.pop(next(iter(_PATTERN_CACHE)))
-    _PATTERN_CACHE[key] = pattern
-    return pattern
-
-
-def _assembly_data(basis):
-    """Scalar velocity basis and local-to-global maps of the composite basis (cached)."""
-    cached = getattr(basis, "_rtdc_assembly_data", None)
-    if cached is not None:
-        return cached
-    import skfem
-
-    ub, pb = _split_bases(basis)
-    iu, ip = _split_indices(basis)
-    scalar = skfem.CellBasis(
-        basis.mesh, getattr(skfem, _SCALAR_P2[type(basis.mesh).__name__])(), basis.mapping, quadrature=basis.quadrature
-    )
-    d = basis.mesh.dim()
-    ns = scalar.Nbfun
-    phi = np.array([scalar.basis[a][0] for a in range(ns)])  # (ns, E, Q)
-    grad = np.array([scalar.basis[a][0].grad for a in range(ns)])  # (ns, d, E, Q)
-    psi = np.array([pb.basis[c][0] for c in range(pb.Nbfun)])  # (np, E, Q)
-    # ElementVector numbers local DOFs as a*d + k (scalar function a, component k)
-    udofs = iu[ub.element_dofs]  # (ns*d, E) composite indices
-    pdofs = ip[pb.element_dofs]  # (np, E)
-    dx = np.asarray(basis.dx)
-    nlu = ns * d
-    # elements per chunk: the largest temporaries are (E_c, nlu, nlu) and (nlu, d, E_c, Q)
-    per_elem = max(nlu * (nlu + pb.Nbfun), nlu * d * dx.shape[1])
-    data = dict(d=d, ns=ns, npr=pb.Nbfun, phi=phi, grad=grad, psi=psi, udofs=udofs, pdofs=pdofs,
-                dx=dx, x=np.asarray(basis.global_coordinates()), N=basis.N,
-                step=max(1, int(_CHUNK_VALUES // per_elem)), pattern=None,
-                nodes=np.asarray(scalar.element_dofs), n_nodes=scalar.N)
-    try:
-        basis._rtdc_assembly_data = data
-    except AttributeError:  # pragma: no cover
-        pass
-    return data
-
-
-def _assemble_vectorized(ns_forms, basis, w, jacobian=True):
-    """Jacobian and residual of :class:`NavierStokesForms` for all local pairs at once."""
-    import scipy.sparse as sp
-
-    A = _assembly_data(basis)
-    d, nsc, npr = A["d"], A["ns"], A["npr"]
-    E = A["dx"].shape[0]
-    axi = ns_forms.axisymmetric
-    rho = ns_forms.fluid.density_kg_m3
-    inertia = ns_forms.inertia
-    newtonian = ns_forms.fluid.is_newtonian
-    N = A["N"]
-    R = np.zeros(N)
-    nlu = nsc * d
-    Q = A["dx"].shape[1]
-    step = A["step"]
-    if jacobian:
-        pattern = _jacobian_pattern(A)
-        data = np.zeros(pattern["nnz"])
-
-    u_val = np.asarray(w["u"])
-    u_grad = np.asarray(w["u"].grad)
-    for chunk, e0 in enumerate(range(0, E, step)):
-        sl = slice(e0, min(E, e0 + step))
-        phi, G, psi = A["phi"][:, sl], A["grad"][:, :, sl], A["psi"][:, sl]
-        X = A["x"][:, sl]
-        dxw = A["dx"][sl] * _weight(X, axi, ns_forms.gap_height_m)
-        eta = np.asarray(w["eta"])[sl]
-        S_u = np.asarray(w["strain"])[:, :, sl]
-        uv, ug = u_val[:, sl], u_grad[:, :, sl]
-        p_val = np.asarray(w["p"])[sl]
-        inv_r = 1.0 / X[1] if axi else None
-        # T[a, k] = S_u : S(φ_a e_k); Dv[a, k] = div(φ_a e_k)
-        T = np.empty((nsc, d) + dxw.shape)
-        for k in range(d):
-            T[:, k] = S_u[k, 0] * G[:, 0]
-            for j in range(1, d):
-                T[:, k] += S_u[k, j] * G[:, j]
-        Dv = G.copy()
-        if axi:
-            hoop = np.asarray(w["hoop"])[sl]
-            T[:, 1] += hoop * phi * inv_r
-            Dv[:, 1] += phi * inv_r
-        div_u = np.einsum("iieq->eq", ug) + (uv[1] * inv_r if axi else 0.0)
-        # residual -------------------------------------------------------------
-        ru = np.einsum("akeq,eq->eak", T, 2.0 * eta * dxw) - np.einsum("akeq,eq->eak", Dv, p_val * dxw)
-        acc = np.zeros_like(uv)
-        if inertia:
-            acc = acc + np.einsum("kjeq,jeq->keq", ug, np.asarray(w["conv"])[:, sl])
-        if w["inv_dt"]:
-            acc = acc + w["inv_dt"] * (uv - np.asarray(w["u_prev"])[:, sl])
-        force = rho * acc - np.asarray(w["force"])[:, sl]
-        if ns_forms.depth_averaged:
-            force = force + np.asarray(w["fric"])[sl] * uv
-        ru = ru + np.einsum("aeq,keq,eq->eak", phi, force, dxw)
-        rp = -np.einsum("ceq,eq->ec", psi, div_u * dxw)
-        R += np.bincount(A["udofs"][:, sl].T.ravel(), weights=ru.reshape(-1), minlength=N)
-        R += np.bincount(A["pdofs"][:, sl].T.ravel(), weights=rp.reshape(-1), minlength=N)
-        if not jacobian:
-            continue
-        # Jacobian: batched matrix products over the quadrature points ----------------
-        Ec = phi.shape[1]
-
-        def pairs(left, right, weight):
-            """Σ_q left[i, e, q] weight[e, q] right[j, e, q] -> (e, i, j)."""
-            lt = left.reshape(left.shape[0], Ec, Q).transpose(1, 0, 2)  # (e, i, q)
-            rt = (right.reshape(right.shape[0], Ec, Q) * weight).transpose(1, 2, 0)  # (e, q, j)
-            return np.matmul(lt, rt)
-
-        ew = eta * dxw
-        Gflat = G.reshape(nsc * d, Ec, Q)  # index a*d + l
-        M = pairs(Gflat, Gflat, ew).reshape(Ec, nsc, d, nsc, d)  # [e, a, l, b, k]
-        Kuu = np.ascontiguousarray(M.transpose(0, 1, 4, 3, 2))  # ∂_l φ_a ∂_k φ_b -> [e, a, k, b, l]
-        diag = np.einsum("eaibi->eab", M)  # ∇φ_a·∇φ_b
-        if axi:
-            Kuu[:, :, 1, :, 1] += pairs(phi, phi, 2.0 * ew * inv_r**2)
-        if not newtonian:
-            Tflat = T.reshape(nsc * d, Ec, Q)
-            T_trial = Tflat
-            if ns_forms.depth_averaged:
-                # g also depends on |ū|² through the gap shear rate
-                c2half = 0.5 * ns_forms.gap_shear_per_speed**2
-                T_trial = (T + c2half * uv[None, :, :, :] * phi[:, None]).reshape(nsc * d, Ec, Q)
-            Kuu += pairs(Tflat, T_trial, 8.0 * np.asarray(w["deta"])[sl] * dxw).reshape(Ec, nsc, d, nsc, d)
-        if ns_forms.depth_averaged:
-            diag = diag + pairs(phi, phi, np.asarray(w["fric"])[sl] * dxw)
-            dfr = 2.0 * np.asarray(w["dfric"])[sl] * dxw
-            for k in range(d):
-                for l in range(d):
-                    Kuu[:, :, k, :, l] += pairs(phi, phi, dfr * uv[k] * uv[l])
-        if inertia:
-            c = np.asarray(w["conv"])[:, sl]
-            c_grad = np.einsum("jeq,bjeq->beq", c, G)  # c·∇φ_b
-            diag = diag + pairs(phi, c_grad, rho * dxw)
-            if w["newton_conv"]:
-                for k in range(d):
-                    for l in range(d):
-                        Kuu[:, :, k, :, l] += pairs(phi, phi, rho * dxw * ug[k, l])
-        if w["inv_dt"]:
-            diag = diag + pairs(phi, phi, rho * w["inv_dt"] * dxw)
-        for k in range(d):
-            Kuu[:, :, k, :, k] += diag
-        Bpu = -pairs(psi, Dv.reshape(nsc * d, Ec, Q), dxw)  # (e, c, a*d + k)
-        vals = np.concatenate([Kuu.reshape(-1), Bpu.reshape(-1), np.transpose(Bpu, (0, 2, 1)).reshape(-1)])
-        np.add.at(data, pattern["inverse"][chunk], vals)
-    J = None
-    if jacobian:
-        J = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
-        J.has_sorted_indices = True
-    return J, R
-
-
-# -- shape derivative (ALE: the residual's dependence on the mesh node positions) ----------------
-
-def _reference_tables(basis):
-    """Scalar P2 / pressure shape functions on the reference element at the basis' quadrature points."""
-    cached = getattr(basis, "_rtdc_reference_tables", None)
-    if cached is not None:
-        return cached
-    import skfem
-
-    scalar = getattr(skfem, _SCALAR_P2[type(basis.mesh).__name__])()
-    pressure = basis.elem.elems[1]
-    Xr, W = basis.X, basis.W
-    ns = _assembly_data(basis)["ns"]
-    npr = _assembly_data(basis)["npr"]
-    phi = np.array([scalar.lbasis(Xr, a)[0] for a in range(ns)])  # (ns, Q)
-    dphi = np.array([scalar.lbasis(Xr, a)[1] for a in range(ns)])  # (ns, dim, Q)
-    psi = np.array([pressure.lbasis(Xr, c)[0] for c in range(npr)])  # (npr, Q)
-    cached = dict(phi=phi, dphi=dphi, psi=psi, W=np.asarray(W))
-    try:
-        basis._rtdc_reference_tables = cached
-    except AttributeError:  # pragma: no cover
-        pass
-    return cached
-
-
-def _inverse_and_det(Jm):
-    """Inverse and determinant of (d, d, ...) matrices, d = 2 or 3, written out (complex-safe)."""
-    d = Jm.shape[0]
-    if d == 2:
-        det = Jm[0, 0] * Jm[1, 1] - Jm[0, 1] * Jm[1, 0]
-        inv = np.empty_like(Jm)
-        inv[0, 0], inv[1, 1] = Jm[1, 1] / det, Jm[0, 0] / det
-        inv[0, 1], inv[1, 0] = -Jm[0, 1] / det, -Jm[1, 0] / det
-        return inv, det
-    a, b, c = Jm[0, 0], Jm[0, 1], Jm[0, 2]
-    dd, e, f = Jm[1, 0], Jm[1, 1], Jm[1, 2]
-    g, h, i = Jm[2, 0], Jm[2, 1], Jm[2, 2]
-    A, B, C = e * i - f * h, -(dd * i - f * g), dd * h - e * g
-    det = a * A + b * B + c * C
-    inv = np.empty_like(Jm)
-    inv[0, 0], inv[1, 0], inv[2, 0] = A / det, B / det, C / det
-    inv[0, 1], inv[1, 1], inv[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
-    inv[0, 2], inv[1, 2], inv[2, 2] = (b * f - c * e) / det, -(a * f - c * dd) / det, (a * e - b * dd) / det
-    return inv, det
-
-
-def _element_residuals(ns_forms, ref, Xe, Ue, Pe):
-    """Local residuals (E, ns·d) and (E, npr) of the steady forms on elements with node positions ``Xe``.
-
-    ``Xe`` (d, E, ns) node coordinates (may be complex: complex-step
-    derivatives), ``Ue`` (d, E, ns) velocity coefficients, ``Pe`` (E, npr).
-    The isoparametric map, the physical gradients, the weight (2πr) and the
-    hoop terms are all recomputed from ``Xe`` here, so the result is the
-    residual of :meth:`NavierStokesForms.assemble_residual` as a function of
-    the mesh node positions.
-    """
-    phi, dphi, psi, W = ref["phi"], ref["dphi"], ref["psi"], ref["W"]
-    d = Xe.shape[0]
-    Jm = np.einsum("iea,ajq->ijeq", Xe, dphi)  # dx_i/dξ_j
-    inv, det = _inverse_and_det(Jm)
-    sign = np.sign(det.real)
-    G = np.einsum("ajq,jieq->aieq", dphi, inv)  # ∂φ_a/∂x_i (ns, d, E, Q)
-    xq = np.einsum("iea,aq->ieq", Xe, phi)
-    dxw = det * sign * W[None, :] * _weight(xq, ns_forms.axisymmetric, None)
-    u = np.einsum("kea,aq->keq", Ue, phi)
-    gu = np.einsum("kea,ajeq->kjeq", Ue, G)
-    p = np.einsum("ec,cq->eq", Pe, psi)
-    S = _sym(gu)
-    g = 2.0 * _sym_inner(gu, gu)
-    axi = ns_forms.axisymmetric
-    if axi:
-        inv_r = 1.0 / xq[1]
-        hoop = u[1] * inv_r
-        g = g + 2.0 * hoop**2
-    fluid = ns_forms.fluid
-    floor = fluid.shear_rate_sq_floor_s2
-    if fluid.is_newtonian:
-        eta = fluid.m_pa_sn + 0.0 * g
-    else:
-        gb = np.where(g.real > floor, g, floor)
-        eta = fluid.m_pa_sn * gb ** (0.5 * (fluid.n - 1.0))
-    ns_, E = phi.shape[0], Xe.shape[1]
-    T = np.empty((ns_, d) + g.shape, dtype=G.dtype)
-    for k in range(d):
-        T[:, k] = S[k, 0] * G[:, 0]
-        for j in range(1, d):
-            T[:, k] += S[k, j] * G[:, j]
-    Dv = G.copy()
-    if axi:
-        T[:, 1] += hoop * phi[:, None, :] * inv_r
-        Dv[:, 1] += phi[:, None, :] * inv_r
-    div_u = np.einsum("iieq->eq", gu) + (u[1] * inv_r if axi else 0.0)
-    ru = np.einsum("akeq,eq->eak", T, 2.0 * eta * dxw) - np.einsum("akeq,eq->eak", Dv, p * dxw)
-    if ns_forms.inertia:
-        acc = np.einsum("kjeq,jeq->keq", gu, u)
-        ru = ru + ns_forms.fluid.density_kg_m3 * np.einsum("aq,keq,eq->eak", phi, acc, dxw)
-    rp = -np.einsum("cq,eq->ec", psi, div_u * dxw)
-    return ru.reshape(E, ns_ * d), rp
-
-
-def _shape_derivative(ns_forms, basis, x, *, complex_step: float = 1e-20):
-    """∂R/∂(node positions) of the steady residual as a CSR matrix (N, d·n_nodes), complex step.
-
-    Column ``k·n_nodes + n`` is the derivative with respect to coordinate k
-    of mesh node n (the P2 nodes of the quadratic mesh = the scalar P2 DOFs).
-    Each element's residual depends only on its own nodes, so perturbing the
-    same local node of every element at once gives one column block of all
-    element matrices per (local node, coordinate): ns·d complex evaluations
-    of the vectorised element residual, exact to round-off (no subtractive
-    cancellation, unlike finite differences).
-    """
-    import scipy.sparse as sp
-
-    A = _assembly_data(basis)
-    ref = _reference_tables(basis)
-    d, nsc, npr, N = A["d"], A["ns"], A["npr"], A["N"]
-    nodes = A["nodes"]  # (ns, E) mesh node of each local scalar function
-    n_nodes = A["n_nodes"]
-    E = nodes.shape[1]
-    doflocs = basis.mesh.doflocs
-    h = complex_step * float(np.max(np.ptp(doflocs, axis=1)))
-    nloc = nsc * d + npr
-    # ~30 complex temporaries of (ns, d, E_c, Q): keep each chunk near _CHUNK_VALUES / 4
-    Q = ref["W"].size
-    step = max(1, int(_CHUNK_VALUES // (4 * nsc * d * Q)))
-    rows_all, cols_all, vals_all = [], [], []
-    for e0 in range(0, E, step):
-        sl = slice(e0, min(E, e0 + step))
-        nd_c = nodes[:, sl]
-        Xe = np.ascontiguousarray(doflocs[:, nd_c].transpose(0, 2, 1)).astype(complex)  # (d, Ec, ns)
-        Ec = Xe.shape[1]
-        Ue = x[A["udofs"][:, sl]].reshape(nsc, d, Ec).transpose(1, 2, 0)
-        Pe = x[A["pdofs"][:, sl]].T
-        local = np.empty((Ec, nloc, nsc * d))
-        for a0 in range(nsc):
-            for m in range(d):
-                Xe[m, :, a0] += 1j * h
-                ru, rp = _element_residuals(ns_forms, ref, Xe, Ue, Pe)
-                Xe[m, :, a0] -= 1j * h
-                local[:, : nsc * d, a0 * d + m] = ru.imag / h
-                local[:, nsc * d:, a0 * d + m] = rp.imag / h
-        gl_rows = np.vstack([A["udofs"][:, sl], A["pdofs"][:, sl]]).T  # (Ec, nloc)
-        # column of (local node a0, coordinate m) = m·n_nodes + node
-        gl_cols = (np.arange(d)[None, None, :] * n_nodes + nd_c.T[:, :, None]).reshape(Ec, nsc * d)
-        rows_all.append(np.repeat(gl_rows, nsc * d, axis=1).ravel())
-        cols_all.append(np.tile(gl_cols, (1, nloc)).ravel())
-        vals_all.append(local.ravel())
-    M = sp.coo_matrix((np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
-                      shape=(N, d * n_nodes)).tocsr()
-    return M

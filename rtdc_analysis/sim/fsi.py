@@ -591,7 +591,7 @@ class StationaryCell:
         """
         from skfem import BilinearForm, ElementVector, FacetBasis, LinearForm
 
-        from rtdc_analysis.sim.solid import _ddot, _det3, _eye, _inv3, _mm, _t, full_gradient
+        from rtdc_analysis.sim.tensors import ddot as _ddot, det3 as _det3, eye3 as _eye, inv3 as _inv3, matmul as _mm, transpose as _t, full_gradient
 
         d = self.dim
         if not hasattr(self, "_facet_basis"):

@@ -282,7 +282,7 @@ def _apparent_viscosity(fluid, u_mean_m_s: float, radius_m: float) -> float:
 def _centroid_x(cell, x_state) -> float:
     """Axial volume centroid of the deformed cell [m]."""
     F, _, X = cell.material.kinematics(cell.basis, x_state)
-    from rtdc_analysis.sim.solid import _det3
+    from rtdc_analysis.sim.tensors import det3 as _det3
 
     J = _det3(F)
     w = cell.basis.interpolate(x_state)[0]

@@ -39,67 +39,16 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim import assembly as fast
+from rtdc_analysis.sim.tensors import ddot, det3, eye3, full_gradient, inv3, matmul, trace, transpose
+
 __all__ = [
     "NeoHookeanKelvinVoigt",
-    "full_gradient",
+    "InvertedElementError",
     "GEOMETRIES",
 ]
 
 GEOMETRIES = ("axisymmetric", "plane", "cartesian")
-
-
-def _mm(a, b):
-    return np.einsum("ik...,kj...->ij...", a, b)
-
-
-def _tr(a):
-    return np.einsum("ii...->...", a)
-
-
-def _ddot(a, b):
-    return np.einsum("ij...,ij...->...", a, b)
-
-
-def _t(a):
-    return np.swapaxes(a, 0, 1)
-
-
-def _inv3(a):
-    moved = np.moveaxis(a, (0, 1), (-2, -1))
-    return np.moveaxis(np.linalg.inv(moved), (-2, -1), (0, 1))
-
-
-def _det3(a):
-    return np.linalg.det(np.moveaxis(a, (0, 1), (-2, -1)))
-
-
-def _eye(shape):
-    out = np.zeros((3, 3) + tuple(shape))
-    for i in range(3):
-        out[i, i] = 1.0
-    return out
-
-
-def full_gradient(value, grad, x, geometry: str):
-    """3×3 gradient of a displacement-like field at quadrature points.
-
-    ``value`` (d, ...), ``grad`` (d, d, ...) with ``grad[i, j] = ∂w_i/∂X_j``,
-    ``x`` the coordinates (d, ...). Axisymmetric: component 2 is the hoop
-    direction, ∂w_θ/∂θ-part = w_r / R (R = x[1] > 0 at quadrature points).
-    """
-    grad = np.asarray(grad)
-    d = grad.shape[0]
-    if geometry == "cartesian" and d == 3:
-        return grad
-    if d != 2:
-        raise ValueError(f"{geometry} geometry needs a 2D mesh, got dimension {d}")
-    out = np.zeros((3, 3) + grad.shape[2:])
-    out[:2, :2] = grad
-    if geometry == "axisymmetric":
-        out[2, 2] = np.asarray(value)[1] / np.asarray(x)[1]
-    elif geometry != "plane":
-        raise ValueError(f"geometry must be one of {GEOMETRIES}, got {geometry!r}")
-    return out
 
 
 def _weight(x, geometry):
@@ -155,29 +104,17 @@ class NeoHookeanKelvinVoigt:
     # -- pointwise constitutive law ---------------------------------------------------
     def isochoric_stress(self, F):
         """S_iso = μ J^(−2/3)(I − ⅓ tr C C⁻¹) [Pa] for F of shape (3, 3, ...)."""
-        C = _mm(_t(F), F)
-        Cinv = _inv3(C)
-        J = _det3(F)
-        return self.shear_modulus_pa * J ** (-2.0 / 3.0) * (_eye(J.shape) - _tr(C) / 3.0 * Cinv)
-
-    def _split(self, basis):
-        # split_bases() builds new bases on every call; cache them per composite basis
-        cache = getattr(self, "_split_cache", None)
-        if cache is None or cache[0] is not basis:
-            iu, ip = basis.split_indices()
-            ub, pb = basis.split_bases()
-            cache = (basis, iu, ip, ub, pb)
-            object.__setattr__(self, "_split_cache", cache)
-        return cache[1:]
+        C = matmul(transpose(F), F)
+        Cinv = inv3(C)
+        J = det3(F)
+        return self.shear_modulus_pa * J ** (-2.0 / 3.0) * (eye3(J.shape) - trace(C) / 3.0 * Cinv)
 
     def kinematics(self, basis, x_state):
         """(F, p, coordinates) at the quadrature points of the composite basis."""
-        from rtdc_analysis.sim.fluid import _assembly_data, _interpolate
-
-        # the shared vectorised interpolation: no vector P2 basis at every quadrature point
-        w, p = _interpolate(basis, np.asarray(x_state, dtype=float))
-        X = _assembly_data(basis)["x"]
-        F = full_gradient(np.asarray(w), w.grad, X, self.geometry) + _eye(np.asarray(p).shape)
+        A = fast.assembly_data(basis)
+        w, p = fast.interpolate(A, np.asarray(x_state, dtype=float))
+        X = A["x"]
+        F = full_gradient(np.asarray(w), w.grad, X, self.geometry) + eye3(np.asarray(p).shape)
         return F, np.asarray(p), X
 
     def components(self):
@@ -197,17 +134,17 @@ class NeoHookeanKelvinVoigt:
         ``dt_s`` switch on the Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
         """
         F, p, X = self.kinematics(basis, x_state)
-        J = _det3(F)
+        J = det3(F)
         if np.any(~np.isfinite(J)) or np.any(J <= 0.0):
             raise InvertedElementError(
                 f"inverted or degenerate cell element: det F ranges over [{np.nanmin(J):.3g}, {np.nanmax(J):.3g}]"
             )
-        C = _mm(_t(F), F)
-        Cinv = _inv3(C)
-        I1 = _tr(C)
+        C = matmul(transpose(F), F)
+        Cinv = inv3(C)
+        I1 = trace(C)
         a = J ** (-2.0 / 3.0)
         mu = self.shear_modulus_pa
-        eye = _eye(J.shape)
+        eye = eye3(J.shape)
         S_iso = mu * a * (eye - I1 / 3.0 * Cinv)
         kv = 1.0
         S_tot = S_iso + p * J * Cinv
@@ -220,21 +157,21 @@ class NeoHookeanKelvinVoigt:
             S_tot = S_tot + rate_factor * (S_iso - np.asarray(stress_iso_previous))
             kv = 1.0 + rate_factor
         comps = self.components()
-        P = _mm(F, S_tot)
+        P = matmul(F, S_tot)
         n = len(comps)
         A = np.empty((n, n) + J.shape)
         for b, (k, l) in enumerate(comps):
             dF = np.zeros_like(F)
             dF[k, l] = 1.0
-            dC = _mm(_t(dF), F) + _mm(_t(F), dF)
-            Cinv_dC = _ddot(Cinv, dC)
-            CdCC = _mm(_mm(Cinv, dC), Cinv)
-            dS_iso = mu * a * (-Cinv_dC / 3.0 * (eye - I1 / 3.0 * Cinv) - _tr(dC) / 3.0 * Cinv + I1 / 3.0 * CdCC)
+            dC = matmul(transpose(dF), F) + matmul(transpose(F), dF)
+            Cinv_dC = ddot(Cinv, dC)
+            CdCC = matmul(matmul(Cinv, dC), Cinv)
+            dS_iso = mu * a * (-Cinv_dC / 3.0 * (eye - I1 / 3.0 * Cinv) - trace(dC) / 3.0 * Cinv + I1 / 3.0 * CdCC)
             dS_vol = p * J * (0.5 * Cinv_dC * Cinv - CdCC)
-            dP = _mm(dF, S_tot) + _mm(F, kv * dS_iso + dS_vol)
+            dP = matmul(dF, S_tot) + matmul(F, kv * dS_iso + dS_vol)
             for c, (i, j) in enumerate(comps):
                 A[c, b] = dP[i, j]
-        JFit = J * _t(_inv3(F))
+        JFit = J * transpose(inv3(F))
         return {
             "P": np.stack([P[i, j] for i, j in comps]),
             "A": A,
@@ -309,7 +246,7 @@ class NeoHookeanKelvinVoigt:
             return skfem.asm(self.jacobian, basis, **w), skfem.asm(self.residual, basis, **w)
         if method != "vectorized":
             raise ValueError(f"method must be 'vectorized' or 'forms', got {method!r}")
-        return _assemble_vectorized(self, basis, w, jacobian=True)
+        return fast.neo_hookean(self, fast.assembly_data(basis), w, jacobian=True)
 
     def assemble_residual(self, basis, x_state, *, method: str = "vectorized", **kwargs):
         import skfem
@@ -317,91 +254,14 @@ class NeoHookeanKelvinVoigt:
         w = self.coefficients(basis, x_state, **kwargs)
         if method == "forms":
             return skfem.asm(self.residual, basis, **w)
-        return _assemble_vectorized(self, basis, w, jacobian=False)[1]
+        return fast.neo_hookean(self, fast.assembly_data(basis), w, jacobian=False)[1]
 
     def deformed_volume_m3(self, basis, x_state) -> float:
         """Cell volume ∫ J dV₀ [m³] (2πR weight in the axisymmetric case)."""
         F, _, X = self.kinematics(basis, x_state)
-        J = _det3(F)
-        return float(np.sum(J * _weight(X, self.geometry) * basis.dx))
+        J = det3(F)
+        return float(np.sum(J * _weight(X, self.geometry) * fast.assembly_data(basis)["dx"]))
 
 
 class InvertedElementError(ArithmeticError):
     """A cell element turned inside out (det F ≤ 0): the load step was too large."""
-
-
-def _gradient_component_table(material, d):
-    """For each non-zero gradient entry c = (i, j): the displacement component and the
-    derivative that feed it ((i, j) for i, j < d), or the hoop entry (2, 2) = w_r/R."""
-    table = []
-    for c, (i, j) in enumerate(material.components()):
-        if i < d and j < d:
-            table.append((c, i, j))
-        elif (i, j) == (2, 2) and material.geometry == "axisymmetric":
-            table.append((c, 1, None))
-    return table
-
-
-def _assemble_vectorized(material, basis, w, jacobian=True):
-    """Tangent and residual of :class:`NeoHookeanKelvinVoigt` for all local pairs at once."""
-    import scipy.sparse as sp
-
-    from rtdc_analysis.sim.fluid import _assembly_data, _jacobian_pattern
-
-    A = _assembly_data(basis)
-    d, nsc, npr, N = A["d"], A["ns"], A["npr"], A["N"]
-    E, Q = A["dx"].shape
-    nlu = nsc * d
-    comps = material.components()
-    nc = len(comps)
-    table = _gradient_component_table(material, d)
-    axi = material.geometry == "axisymmetric"
-    P, Am, B = np.asarray(w["P"]), np.asarray(w["A"]), np.asarray(w["B"])
-    Jdet, p, inv_kappa = np.asarray(w["J"]), np.asarray(w["p"]), float(w["inv_kappa"])
-    R = np.zeros(N)
-    if jacobian:
-        pattern = _jacobian_pattern(A)
-        data = np.zeros(pattern["nnz"])
-    step = A["step"]
-    pp_blocks = []
-    for chunk, e0 in enumerate(range(0, E, step)):
-        sl = slice(e0, min(E, e0 + step))
-        phi, G, psi = A["phi"][:, sl], A["grad"][:, :, sl], A["psi"][:, sl]
-        X = A["x"][:, sl]
-        Ec = phi.shape[1]
-        wq = A["dx"][sl] * (2.0 * np.pi * X[1] if axi else 1.0)  # (Ec, Q)
-        # Dc[e, q, (a, k), c]: gradient entry c of the basis function φ_a e_k
-        Dc = np.zeros((Ec, Q, nsc, d, nc))
-        for c, i, j in table:
-            Dc[:, :, :, i, c] = (G[:, j] if j is not None else phi / X[1]).transpose(1, 2, 0)
-        Dc = Dc.reshape(Ec, Q, nlu, nc)
-        Pt = P[:, sl].transpose(1, 2, 0)  # (Ec, Q, nc)
-        ru = np.einsum("eqic,eqc,eq->ei", Dc, Pt, wq)
-        cons = (Jdet[sl] - 1.0 - inv_kappa * p[sl]) * wq
-        rp = np.einsum("ceq,eq->ec", psi, cons)
-        R += np.bincount(A["udofs"][:, sl].T.ravel(), weights=ru.ravel(), minlength=N)
-        R += np.bincount(A["pdofs"][:, sl].T.ravel(), weights=rp.ravel(), minlength=N)
-        if not jacobian:
-            continue
-        At = Am[:, :, sl].transpose(2, 3, 0, 1)  # (Ec, Q, nc, nc)
-        DA = np.matmul(Dc, At) * wq[:, :, None, None]  # (Ec, Q, nlu, nc)
-        left = DA.transpose(0, 2, 1, 3).reshape(Ec, nlu, Q * nc)
-        right = Dc.transpose(0, 1, 3, 2).reshape(Ec, Q * nc, nlu)
-        Kuu = np.matmul(left, right)  # (Ec, nlu, nlu), row = test function
-        BD = np.einsum("eqic,ceq->eqi", Dc, B[:, sl]) * wq[:, :, None]  # (Ec, Q, nlu)
-        Kpu = np.matmul(psi.transpose(1, 0, 2), BD)  # (Ec, npr, nlu)
-        vals = np.concatenate([Kuu.reshape(-1), Kpu.reshape(-1), np.transpose(Kpu, (0, 2, 1)).reshape(-1)])
-        np.add.at(data, pattern["inverse"][chunk], vals)
-        if inv_kappa:
-            pt = psi.transpose(1, 0, 2)
-            Mpp = -inv_kappa * np.matmul(pt * wq[:, None, :], pt.transpose(0, 2, 1))  # (Ec, npr, npr)
-            pdofs = A["pdofs"][:, sl].T
-            pp_blocks.append((np.repeat(pdofs, npr, axis=1).ravel(), np.tile(pdofs, npr).ravel(), Mpp.ravel()))
-    K = None
-    if jacobian:
-        K = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
-        K.has_sorted_indices = True
-        if pp_blocks:
-            r, c, v = (np.concatenate(t) for t in zip(*pp_blocks))
-            K = (K + sp.csr_matrix((v, (r, c)), shape=(N, N))).tocsr()
-    return K, R

@@ -224,11 +224,11 @@ def _check_memory_before_assembly(mesh, memory_limit_bytes) -> None:
 
 def _centroid_x(cell, x_state) -> float:
     """Axial volume centroid of the deformed (quarter) cell [m]."""
-    from rtdc_analysis.sim.solid import _det3
+    from rtdc_analysis.sim.tensors import det3 as _det3
 
     F, _, X = cell.material.kinematics(cell.basis, x_state)
     J = _det3(F)
-    from rtdc_analysis.sim.fluid import _interpolate
+    from rtdc_analysis.sim.assembly import interpolate as _interpolate
 
     w = _interpolate(cell.basis, np.asarray(x_state, dtype=float))[0]
     xq = X[0] + np.asarray(w)[0]

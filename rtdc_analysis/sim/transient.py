@@ -282,7 +282,7 @@ class PassageCell:
 
     def centroid_x_m(self, state: np.ndarray) -> float:
         """Axial volume centroid of the deformed cell [m]."""
-        from rtdc_analysis.sim.solid import _det3
+        from rtdc_analysis.sim.tensors import det3 as _det3
 
         F, _, X = self.material.kinematics(self.basis, state)
         J = _det3(F)
