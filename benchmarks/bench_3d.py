@@ -68,7 +68,7 @@ def run_point(geometry: str, level: int, radius_um: float, emodulus_pa: float, p
     from dclab.features.emodulus import get_emodulus
 
     from rtdc_analysis.sim import simulate
-    from rtdc_analysis.sim.fsi import FSIError
+    from rtdc_analysis.sim.errors import SimulationError as FSIError
 
     row = {"geometry": geometry, "mesh_level": level, "radius_um": radius_um, "emodulus_pa": emodulus_pa}
     t0 = time.perf_counter()

@@ -59,7 +59,7 @@ def convergence(radius_um=5.0, emodulus_pa=1500.0, levels=(0, 1, 2, 3)):
                          "area_um": float(m["area_um"]), "velocity_m_s": float(m["velocity_m_s"]),
                          "volume_change": float(m["volume_change"]), "wall_time_s": dt,
                          "n_elements": res.parameters["n_elements"],
-                         "coupling_iterations": res.parameters["coupling_iterations"]})
+                         "newton_iterations": res.parameters["newton_iterations"]})
             print(f"level {level} {'NS    ' if inertia else 'Stokes'}: D = {m['deform']:.6f}, "
                   f"A = {m['area_um']:.4f} µm², U = {m['velocity_m_s']:.5f} m/s, {dt:6.1f} s, "
                   f"{res.parameters['n_elements']} elements")

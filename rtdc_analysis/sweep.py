@@ -399,7 +399,7 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "") -> dict:
             history = getattr(exc, "history", None) or getattr(exc, "residual_history", None)
             if history is not None:
                 summary["residual_history"] = _store._jsonable(history)
-            kind = getattr(exc, "reason", None)  # FSIError: "cell touches wall" …
+            kind = getattr(exc, "reason", None)  # SimulationError: "cell touches wall" …
             if isinstance(kind, str):
                 summary["failure_kind"] = kind
             fh.write(tb)

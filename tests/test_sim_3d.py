@@ -72,9 +72,9 @@ def test_refilled_fluid_keeps_the_moved_boundary_and_shares_the_deformed_interfa
     # same boundary, same volume (isoparametric P2; the flat faces stay in their planes)
     assert _fluid_volume_m3(new.fluid) == pytest.approx(_fluid_volume_m3(moved), rel=1e-9)
     # the refill is well shaped: every tetrahedron positively oriented
-    from rtdc_analysis.sim.fsi import _jacobians
+    from rtdc_analysis.sim.meshtools import element_jacobians
 
-    assert np.min(_jacobians(new.fluid)) > 0
+    assert np.min(element_jacobians(new.fluid)) > 0
 
 
 # -- the shape derivative of the fluid residual (the monolithic Newton's ALE coupling) -----------
@@ -204,9 +204,9 @@ def test_3d_needs_a_fitting_cell_and_known_geometry():
 
 def test_3d_solve_that_would_not_fit_in_memory_stops_with_a_clear_error():
     from rtdc_analysis.sim import simulate
-    from rtdc_analysis.sim.fsi import FSIError
+    from rtdc_analysis.sim.errors import SimulationError
 
-    with pytest.raises(FSIError, match="GiB") as info:
+    with pytest.raises(SimulationError, match="GiB") as info:
         simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0, upstream_um=25.0,
                  downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0},
                  memory_limit_gb=0.01)

@@ -40,7 +40,7 @@ def test_power_law_viscosity_matches_formula_and_bound():
 
 
 def test_viscosity_derivative_is_the_derivative():
-    fluid = PowerLawFluid(m_pa_sn=0.3, n=0.55)
+    fluid = PowerLawFluid(consistency_pa_sn=0.3, flow_index=0.55)
     g = np.array([0.01, 1.0, 3.7e2, 1.6e9])
     h = 1e-6 * g
     fd = (fluid.viscosity_pa_s(g + h) - fluid.viscosity_pa_s(g - h)) / (2 * h)
@@ -66,10 +66,10 @@ def test_shear_rate_of_simple_shear_and_hoop():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(n=0.0), "flow behaviour index"),
-        (dict(n=-0.5), "flow behaviour index"),
-        (dict(m_pa_sn=0.0), "consistency"),
-        (dict(m_pa_sn=float("nan")), "consistency"),
+        (dict(flow_index=0.0), "flow_index"),
+        (dict(flow_index=-0.5), "flow_index"),
+        (dict(consistency_pa_sn=0.0), "consistency"),
+        (dict(consistency_pa_sn=float("nan")), "consistency"),
         (dict(density_kg_m3=-1.0), "density"),
     ],
 )
@@ -386,7 +386,7 @@ def test_equivalent_radius_power_law():
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(n=0.0), "flow behaviour index"),
+        (dict(flow_index=0.0), "flow_index"),
         (dict(n=-1.0), "flow behaviour index"),
         (dict(flow_rate_ul_s=-0.04), "flow_rate_ul_s"),
         (dict(flow_rate_ul_s=0.0), "flow_rate_ul_s"),

@@ -18,21 +18,36 @@ def haberman_sayre(lam):
     return (1 - 2 / 3 * lam**2 - 0.20217 * lam**5) / (1 - 0.75857 * lam**5)
 
 
+class _Forces:
+    """The consistent nodal forces of the fluid on the sphere (the residual rows of Γ_c)."""
+
+    def __init__(self, fluid, Rf):
+        self.fluid, self.Rf = fluid, Rf
+
+    def interface_forces(self, Rf):
+        return -Rf[self.fluid.node_dofs[:, self.fluid.interface_nodes]]
+
+
 def rigid_sphere_velocity_ratio(lam, level=1, n=1.0):
     from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
+    from rtdc_analysis.sim.coupled import CellSpace, FluidOnly, FluidSpace
+    from rtdc_analysis.sim.flow import power_law_pipe_profile
     from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
-    from rtdc_analysis.sim.fsi import CoMovingFluid
-    from rtdc_analysis.sim.scenes import pipe_profile
+    from rtdc_analysis.sim.newton import newton
+    from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
     R_um = 10.0
     mesh = build_cell_channel_mesh(lam * R_um, R_um, level=level)
     fluid = PowerLawFluid.newtonian(1e-3) if n == 1.0 else PowerLawFluid(0.4057, n)
     forms = NavierStokesForms(fluid, "axisymmetric", inertia=False)
-    profile, u_mean, u_max = pipe_profile(3e-11, R_um * 1e-6, n)
-    co = CoMovingFluid(mesh.fluid, forms, profile, interface_nodes=mesh.fluid_interface_nodes)
-    y0 = co.newtonian_start(u_mean, 6e-3)
-    y, z, R, basis, hist = co.solve(mesh.fluid, y0)
-    return y[-1] / u_max, co, R
+    profile, u_mean, u_max = power_law_pipe_profile(3e-11, R_um * 1e-6, n)
+    cell = CellSpace(mesh.cell, NeoHookeanKelvinVoigt(1e3), interface_nodes=mesh.cell_interface_nodes)
+    space = FluidSpace(mesh.fluid, forms, cell, interface_nodes=mesh.fluid_interface_nodes, frame="co-moving",
+                       profile=profile)
+    newtonian = NavierStokesForms(PowerLawFluid.newtonian(6e-3), "axisymmetric", inertia=False)
+    y0 = newton(FluidOnly(space, newtonian), space.initial_guess(u_mean, profile), tol=1e-9, max_iter=3).Y
+    out = newton(FluidOnly(space, forms), y0, tol=1e-9, max_iter=30)
+    return out.Y[-1] / u_max, _Forces(space, out.state["Rf"]), out.state["Rf"]
 
 
 def test_rigid_sphere_haberman_sayre_lambda_02():

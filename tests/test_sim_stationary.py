@@ -106,8 +106,7 @@ def test_kelvin_voigt_term_vanishes_without_stress_change():
 def test_mesh_shares_interface_and_keeps_the_cell_round():
     from rtdc_analysis.contour import measure
     from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
-    from rtdc_analysis.sim.fsi import interface_contour
-    from rtdc_analysis.sim.result import camera_contour_um
+    from rtdc_analysis.sim.observe import camera_contour_um, meridian_m
 
     a, R = 5.0, 10.94
     mesh = build_cell_channel_mesh(a, R, level=1)
@@ -115,7 +114,7 @@ def test_mesh_shares_interface_and_keeps_the_cell_round():
                                mesh.cell.doflocs[:, mesh.cell_interface_nodes], atol=1e-15)
     radius = np.linalg.norm(mesh.cell.doflocs[:, mesh.cell_interface_nodes], axis=0)
     np.testing.assert_allclose(radius, a * 1e-6, rtol=1e-9)
-    contour = camera_contour_um(interface_contour(mesh, np.zeros_like(mesh.cell.doflocs)) * 1e6)
+    contour = camera_contour_um(meridian_m(mesh.cell, np.zeros_like(mesh.cell.doflocs)) * 1e6)
     m = measure(contour, pixel_size_um=1.0).iloc[0]
     assert m["area_um"] == pytest.approx(np.pi * a**2, rel=1e-4)  # quadratic geometry
     assert abs(m["deform"]) < 1e-5
@@ -282,10 +281,10 @@ def test_soft_large_corner_converges_at_the_default_mesh_level():
 
 def test_newton_factorisation_reuse_gives_the_plain_newton_result_with_fewer_factorisations(monkeypatch):
     """The simplified steps with a reused factorisation converge to the same state as plain Newton."""
-    from rtdc_analysis.sim import fsi, simulate
+    from rtdc_analysis.sim import newton, simulate
 
     def run(reuse_below):
-        monkeypatch.setitem(fsi._monolithic_newton.__kwdefaults__, "reuse_below", reuse_below)
+        monkeypatch.setitem(newton.newton.__kwdefaults__, "reuse_below", reuse_below)
         res = simulate("stationary", 5.0, 1500.0, mesh_level=0)
         steps = [h for h in res.history if isinstance(h, dict) and "iteration" in h]
         return res.measures.iloc[0], steps
@@ -302,28 +301,30 @@ def test_newton_factorisation_reuse_gives_the_plain_newton_result_with_fewer_fac
 
 def _newton_failing_above(monkeypatch, lam_max):
     """Make every continuation step with λ > lam_max fail, as a soft cell's steps do."""
-    from rtdc_analysis.sim import fsi
+    from rtdc_analysis.sim import stationary
+    from rtdc_analysis.sim.errors import SimulationError
 
-    real = fsi._monolithic_newton
+    real = stationary.newton
 
-    def newton(system, Y, *, lam, history, **kw):
+    def newton(system, Y, *, label, history=None, **kw):
+        lam = float(label.split("=")[1]) if label.startswith("λ=") else 0.0
         if lam > lam_max:
-            raise fsi.FSIError(f"λ = {lam:.4f}: test failure", "Newton diverged", history)
-        return real(system, Y, lam=lam, history=history, **kw)
+            raise SimulationError(f"λ = {lam:.4f}: test failure", "Newton diverged", history)
+        return real(system, Y, label=label, history=history, **kw)
 
-    monkeypatch.setattr(fsi, "_monolithic_newton", newton)
+    monkeypatch.setattr(stationary, "newton", newton)
     # no remeshing after the failures: the partial shape then lives on the same mesh as a direct run
-    monkeypatch.setattr(fsi, "_remeshed", lambda *a, **k: None)
+    monkeypatch.setitem(stationary.solve_stationary.__kwdefaults__, "remesh_below", None)
 
 
 def test_a_stopped_continuation_keeps_the_last_converged_shape(monkeypatch):
     """The partial result is the converged shape at E/λ: equal to a direct run at that modulus."""
     from rtdc_analysis.sim import simulate
-    from rtdc_analysis.sim.fsi import FSIError
+    from rtdc_analysis.sim.errors import SimulationError
 
     with monkeypatch.context() as mp:
         _newton_failing_above(mp, 0.6)
-        with pytest.raises(FSIError, match="continuation stopped") as info:
+        with pytest.raises(SimulationError, match="continuation stopped") as info:
             simulate("stationary", 5.0, 1500.0, mesh_level=0)
     exc = info.value
     part = exc.partial

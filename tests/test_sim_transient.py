@@ -3,7 +3,7 @@
 Every expected number is analytic (BDF2/extrapolation exactness, the funnel's
 volume of revolution, Haberman & Sayre's sphere in a tube) or comes from an
 independent solver run inside the test (the stationary scene's co-moving
-IQN-ILS solver for the stationary shape). Production runs (the whole
+solver for the stationary shape). Production runs (the whole
 passage, convergence in Δt and h, the seed's figures) are benchmarks
 (benchmarks/bench_transient.py).
 """
@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from rtdc_analysis.sim.transient import (
+from rtdc_analysis.sim.timestepping import (
     bdf2_coefficients,
     bdf2_error_factor,
     extrapolation_weights,
@@ -84,11 +84,15 @@ def test_inflow_ramp_is_smooth_and_monotone():
 @pytest.fixture(scope="module")
 def cell_level0():
     from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
+    from rtdc_analysis.sim.coupled import CellSpace
+    from rtdc_analysis.sim.passage import ordered_interface_nodes
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
-    from rtdc_analysis.sim.transient import PassageCell
 
     mesh = build_cell_channel_mesh(5.0, 10.939, level=0)
-    return PassageCell(mesh.cell, NeoHookeanKelvinVoigt(1500.0, None, 0.1))
+    verts, mids = ordered_interface_nodes(mesh.cell)
+    cell = CellSpace(mesh.cell, NeoHookeanKelvinVoigt(1500.0, None, 0.1), interface_nodes=np.concatenate([verts, mids]))
+    cell.n_vertices_if = verts.size
+    return cell
 
 
 def _fluid_mesh(cell, state):
@@ -96,7 +100,7 @@ def _fluid_mesh(cell, state):
 
     domain = PassageDomain()
     pos = cell.interface_positions(state)
-    nv = cell.interface_vertices.size
+    nv = cell.n_vertices_if
     V = pos[:, :nv].copy()
     V[1, [0, -1]] = 0.0
     fm = mesh_fluid_around_cell(domain, V, pos[:, nv:], sizes_um=mesh_sizes_um(0, 5.0, domain.channel_radius_um))
@@ -107,7 +111,7 @@ def test_roi_mesh_shares_the_cell_surface_and_has_the_funnel_volume(cell_level0)
     from skfem import Basis, ElementTriP1
 
     cell = cell_level0
-    state = cell.translation_state(-40e-6)
+    state = cell.translated(-40e-6)
     # a deformed cell: stretch along x by 5 %, squeeze radially (volume-preserving to first order)
     X = cell.mesh.doflocs
     state[cell.node_dofs[0]] += 0.05 * X[0]
@@ -132,20 +136,23 @@ def test_roi_mesh_shares_the_cell_surface_and_has_the_funnel_volume(cell_level0)
 def test_roi_mesh_refuses_a_cell_outside_the_roi(cell_level0):
     cell = cell_level0
     with pytest.raises(ValueError, match="not inside the ROI"):
-        _fluid_mesh(cell, cell.translation_state(-199e-6))
+        _fluid_mesh(cell, cell.translated(-199e-6))
     with pytest.raises(ValueError, match="crosses the channel wall"):
-        big = cell.translation_state(100e-6)
+        big = cell.translated(100e-6)
         big[cell.node_dofs[1]] += 1.3 * cell.mesh.doflocs[1]
         _fluid_mesh(cell, big)
 
 
 def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell_level0):
-    from rtdc_analysis.sim.transient import FieldTransfer, FluidSpace
+    from rtdc_analysis.sim.coupled import FluidSpace
+    from rtdc_analysis.sim.fluid import SEED_BUFFER, NavierStokesForms
+    from rtdc_analysis.sim.passage import FieldTransfer
 
     cell = cell_level0
-    state = cell.translation_state(50e-6)
+    state = cell.translated(50e-6)
     _, fm = _fluid_mesh(cell, state)
-    space = FluidSpace(fm, cell, lambda r: (0 * r, 0 * r))
+    space = FluidSpace(fm.mesh, NavierStokesForms(SEED_BUFFER, "axisymmetric", inertia=False), cell,
+                       interface_nodes=fm.interface_nodes, frame="lab", inflow=lambda X: 0.0 * X)
     X = fm.mesh.doflocs
     z = np.zeros(space.N)
     ux = lambda x, r: 3e3 * x * x - 2e2 * x * r + 0.1  # noqa: E731
@@ -154,7 +161,7 @@ def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell
     z[space.node_dofs[1]] = ur(X[0], X[1])
     nv = fm.mesh.nvertices
     z[space.pressure_vertex_dofs] = 1e7 * X[0, :nv] - 3e6 * X[1, :nv]
-    tr = FieldTransfer(space, fm.mesh, z)
+    tr = FieldTransfer(space, fm.mesh.doflocs, z)
     rng = np.random.default_rng(3)
     # points in straight elements (away from the curved cell surface) of the channel
     pts = np.vstack([rng.uniform(70e-6, 250e-6, 500), rng.uniform(0.2e-6, 10e-6, 500)])
@@ -164,48 +171,41 @@ def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell
     assert np.allclose(tr.pressure(pts), 1e7 * pts[0] - 3e6 * pts[1], rtol=1e-9, atol=1e-9)
 
 
-def test_pressure_load_tangent_matches_finite_differences(cell_level0):
-    """The Nanson linearisation of a pressure frozen on the moving surface, against central differences."""
-    from skfem import ElementTriP1, FacetBasis, LinearForm
+def test_lab_frame_jacobian_matches_finite_differences():
+    """The passage step's Jacobian (fluid, cell and mesh displacement, with the shape derivative and the
+    interface velocity a₀w of (3.14)) against central differences, block by block, at a state after a
+    few steps of a coarse passage."""
+    from rtdc_analysis.sim.coupled import StepData
+    from rtdc_analysis.sim.inputs import scene_from_keywords
+    from rtdc_analysis.sim.passage import Passage
 
-    from rtdc_analysis.sim.transient import _full_gradient
-
-    cell = cell_level0
+    run = Passage(scene_from_keywords("inflow", 5.0, 1500.0, 0.125, mesh_level=0, x_end_um=-90.0, newton_tol=1e-6))
+    for _ in range(4):
+        run.step()
+    system = run.mesh.system
+    s_n, s_p = run.states[-1], run.states[-2]
+    dt = 5e-6
+    a0, a1, a2 = bdf2_coefficients(dt, s_n.dt)
+    system.step = StepData(a0=a0, history=a1 * s_n.solid + a2 * s_p.solid, ramp=1.0, kelvin_voigt={
+        "stress_iso_previous": -(a1 * s_n.stress_iso + a2 * s_p.stress_iso) / a0, "dt_s": 1.0 / a0})
+    y0, D0, _ = run._start_on(run.mesh, s_n.solid, 1.0)
+    Y = system.join(y0, s_n.solid[run.cell.free], [], D0)
+    R, A, _ = system.evaluate(Y)
+    o = system.offsets
+    groups = {"fluid": np.arange(o[0], o[1]), "cell": np.arange(o[1], o[2]), "mesh": np.arange(o[3], o[-1])}
+    scale = np.zeros_like(Y)
+    for b in system.blocks():
+        scale[b] = max(np.abs(Y[b]).max(), 1e-7)
     rng = np.random.default_rng(0)
-    x = cell.translation_state(1e-6)
-    x[cell.iu] += rng.standard_normal(cell.iu.size) * 2e-8
-    x[cell.fixed] = 0.0
-    p_if = 1e4 + 300 * rng.standard_normal(cell.interface_vertices.size)
-    K = cell.pressure_load_tangent(x, p_if)
-    facets = cell.mesh.boundaries["interface"]
-    fb = FacetBasis(cell.mesh, cell.basis.elem, facets=facets, intorder=4)
-    fp = FacetBasis(cell.mesh, ElementTriP1(), facets=facets, intorder=4)
-    nodal = np.zeros(fp.N)
-    nodal[cell.interface_vertices] = p_if
-    pq = np.asarray(fp.interpolate(nodal))
-
-    def load(xs):
-        w = fb.interpolate(xs)[0]
-        X = np.asarray(fb.global_coordinates())
-        F = _full_gradient(np.asarray(w), w.grad, X) + np.eye(3)[:, :, None, None]
-        Fm = np.moveaxis(F, (0, 1), (-2, -1))
-        Fit = np.swapaxes(np.moveaxis(np.linalg.inv(Fm), (-2, -1), (0, 1)), 0, 1)
-        N = np.zeros((3,) + X.shape[1:])
-        N[:2] = fb.normals
-        t = -pq * np.linalg.det(Fm) * np.einsum("ij...,j...->i...", Fit, N)
-
-        @LinearForm
-        def L(v, q, wk):
-            return (t[0] * np.asarray(v)[0] + t[1] * np.asarray(v)[1]) * 2 * np.pi * wk.x[1]
-
-        return L.assemble(fb)
-
-    d = np.zeros_like(x)
-    d[cell.iu] = rng.standard_normal(cell.iu.size) * 1e-8
-    d[cell.fixed] = 0.0
-    eps = 1e-2
-    fd = (load(x + eps * d) - load(x - eps * d)) / (2 * eps)
-    assert np.abs(fd - K @ d).max() <= 1e-8 * np.abs(fd).max()
+    for col in groups.values():
+        v = np.zeros_like(Y)
+        v[col] = rng.standard_normal(col.size) * scale[col] * 1e-7
+        fd = 0.5 * (system.evaluate(Y + v, jacobian=False)[0] - system.evaluate(Y - v, jacobian=False)[0])
+        jv = A @ v
+        for row in groups.values():
+            if np.linalg.norm(fd[row]) > 0:
+                assert np.linalg.norm(fd[row] - jv[row]) <= 3e-3 * np.linalg.norm(fd[row])
+    run.free()
 
 
 # -------------------------------------------------------------------------------------
@@ -215,11 +215,11 @@ def test_stiff_sphere_in_the_reservoir_moves_at_the_haberman_sayre_velocity():
     """A nearly rigid cell in Newtonian Poiseuille flow (the cylindrical inlet reservoir) translates
     force-free at U/U_max = (1 − ⅔λ² − 0.20217λ⁵)/(1 − 0.75857λ⁵) (reference.md); the cell velocity
     comes out of the monolithic force balance, with no co-moving frame."""
+    from rtdc_analysis.sim import simulate
     from rtdc_analysis.sim.funnel import PassageDomain
-    from rtdc_analysis.sim.transient import simulate_passage
 
     mu = 6e-3
-    res = simulate_passage("inflow", 5.0, 1e5, viscosity_pa_s=0.0, fluid_consistency_pa_sn=mu, fluid_index=1.0,
+    res = simulate("inflow", 5.0, 1e5, 0.0, fluid_consistency_pa_sn=mu, fluid_index=1.0,
                            mesh_level=1, roi_um=(-270.0, 500.0), x_start_um=-200.0, x_end_um=-197.0)
     R = float(PassageDomain(x_in_um=-270.0).radius_um(-200.0)) * 1e-6
     u_max = 2 * 0.04e-9 / (math.pi * R**2)
@@ -242,8 +242,8 @@ def stationary_then_outflow_start():
 
 
 def test_a_stationary_cell_stays_stationary_in_the_channel(stationary_then_outflow_start):
-    """Independent solvers: the co-moving stationary IQN-ILS solution is a fixed point of the
-    transient monolithic BDF2 step (shape and velocity)."""
+    """Independent frames: the co-moving stationary solution is a fixed point of the lab-frame
+    BDF2 step (shape and velocity)."""
     stat, res = stationary_then_outflow_start
     m = res.measures
     assert res.complete and res.scene == "outflow"
@@ -297,47 +297,25 @@ def test_transient_result_keeps_the_passage_contract(stationary_then_outflow_sta
 
 
 def test_failures_stop_with_the_reason_and_keep_partial_results():
-    from rtdc_analysis.sim.transient import PassageError, simulate_passage
+    from rtdc_analysis.sim import simulate
+    from rtdc_analysis.sim.errors import PassageError
 
     # the wall criterion (made strict here) is checked on every accepted and predicted state
     with pytest.raises(PassageError) as info:
-        simulate_passage("inflow", 5.0, 1500.0, viscosity_pa_s=0.1, mesh_level=0, x_start_um=-30.0,
-                         x_end_um=10.0, min_wall_gap_fraction=0.705)
+        simulate("inflow", 5.0, 1500.0, 0.1, mesh_level=0, x_start_um=-30.0, x_end_um=10.0,
+                 min_wall_gap_fraction=0.705)
     exc = info.value
     assert exc.reason == "cell touches wall"
     part = exc.partial
     assert not part.complete and part.parameters["failure_reason"] == "cell touches wall"
     assert len(part.measures) >= 1 and len(part.contours) == len(part.measures)
     # a Newton solve that cannot converge cuts the step until the minimum, then stops
-    part = simulate_passage("inflow", 5.0, 1500.0, viscosity_pa_s=0.1, mesh_level=0, x_end_um=-95.0,
-                            newton_max_iter=1, dt_min_s=0.3e-6, on_failure="return")
+    part = simulate("inflow", 5.0, 1500.0, 0.1, mesh_level=0, x_end_um=-95.0, newton_max_iter=1,
+                    dt_min_s=0.3e-6, on_failure="return")
     assert not part.complete and part.parameters["failure_reason"] == "time step too small"
-    assert "newton diverged" in part.parameters["failure_message"]
+    assert "Newton diverged" in part.parameters["failure_message"]
     assert len(part.measures) == 1  # only the initial state
-    assert any(h.get("reason") == "newton diverged" for h in part.history)
-
-
-def test_a_state_whose_surface_stresses_fail_stops_the_run_with_the_reason(monkeypatch):
-    """skfem raises a bare Exception when it cannot invert a strongly curved surface element (seen for
-    r = 9 µm, E = 600 Pa): the run must stop with a reason and the states before, never crash."""
-    import rtdc_analysis.sim.scenes as scenes
-    from rtdc_analysis.sim.transient import simulate_passage
-
-    real = scenes.surface_stresses
-    calls = {"n": 0}
-
-    def failing_after_the_first(*args, **kwargs):
-        calls["n"] += 1
-        if calls["n"] > 1:
-            raise Exception("Newton iteration didn't converge up to TOL=1e-12")
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(scenes, "surface_stresses", failing_after_the_first)
-    part = simulate_passage("inflow", 5.0, 1500.0, viscosity_pa_s=0.1, mesh_level=0, x_end_um=-95.0,
-                            on_failure="return")
-    assert not part.complete and part.parameters["failure_reason"] == "distorted surface element"
-    assert "too distorted" in part.parameters["failure_message"]
-    assert len(part.measures) == 1 and len(part.surface) == 1
+    assert any(h.get("reason") == "Newton diverged" for h in part.history)
 
 
 def test_bad_input_is_refused():
@@ -351,8 +329,10 @@ def test_bad_input_is_refused():
         simulate("inflow", 5.0, 1000.0, 0.1, x_start_um=-199.0)
     with pytest.raises(ValueError, match="inflow_profile"):
         simulate("inflow", 5.0, 1000.0, 0.1, inflow_profile="uniform")
-    with pytest.raises(NotImplementedError, match="axisymmetric"):
+    with pytest.raises(ValueError, match="unknown geometry"):
         simulate("outflow", 5.0, 1000.0, 0.1, geometry="3d")
+    with pytest.raises(NotImplementedError, match="axisymmetric"):
+        simulate("outflow", 5.0, 1000.0, 0.1, geometry="square3d")
 
 
 def test_cli_simulates_a_short_inflow(tmp_path, capsys):

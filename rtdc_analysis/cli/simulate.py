@@ -87,7 +87,7 @@ def run(args) -> int:
                            f"(a 3D passage needs a larger machine; see benchmarks/README.md)")
         return _run_passage(args, out)
     from rtdc_analysis.sim import simulate
-    from rtdc_analysis.sim.fsi import FSIError
+    from rtdc_analysis.sim.errors import SimulationError
 
     try:
         res = simulate(
@@ -97,7 +97,7 @@ def run(args) -> int:
             inertia=args.navier_stokes, mesh_level=args.mesh_level, progress=not args.quiet,
             geometry=args.geometry,
         )
-    except FSIError as exc:
+    except SimulationError as exc:
         if exc.partial is None:
             raise CLIError(f"the simulation stopped ({exc.reason}): {exc}") from None
         exc.partial.save(out)
@@ -122,7 +122,7 @@ def _run_passage(args, out) -> int:
     from tqdm import tqdm
 
     from rtdc_analysis.sim import simulate
-    from rtdc_analysis.sim.transient import DEFAULT_POSITIONS_UM
+    from rtdc_analysis.sim.inputs import DEFAULT_POSITIONS_UM
 
     x0, x1 = DEFAULT_POSITIONS_UM[args.scene]
     x0 = x0 if args.x_start is None else args.x_start
@@ -146,11 +146,11 @@ def _run_passage(args, out) -> int:
         kwargs["time_tol"] = args.time_tol
     if args.scene == "outflow":
         kwargs["outflow_start"] = args.outflow_start
-    from rtdc_analysis.sim.fsi import FSIError
+    from rtdc_analysis.sim.errors import SimulationError
 
     try:
         res = simulate(args.scene, args.radius, args.emodulus, args.viscosity, **kwargs)
-    except FSIError as exc:
+    except SimulationError as exc:
         # the outflow's starting shape could not be found (the passage itself returns partial results)
         raise CLIError(f"the {args.scene} start failed ({exc.reason}): {exc}") from None
     finally:

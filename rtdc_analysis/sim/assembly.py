@@ -536,10 +536,10 @@ def _element_residuals(ns_forms, ref, Xe, Ue, Pe):
         g = g + 2.0 * hoop**2
     fluid = ns_forms.fluid
     if fluid.is_newtonian:
-        eta = fluid.m_pa_sn + 0.0 * g
+        eta = fluid.consistency_pa_sn + 0.0 * g
     else:
         gb = np.where(g.real > fluid.shear_rate_sq_floor_s2, g, fluid.shear_rate_sq_floor_s2)
-        eta = fluid.m_pa_sn * gb ** (0.5 * (fluid.n - 1.0))
+        eta = fluid.consistency_pa_sn * gb ** (0.5 * (fluid.flow_index - 1.0))
     ns_, E = phi.shape[0], Xe.shape[1]
     T = np.empty((ns_, d) + g.shape, dtype=G.dtype)
     for k in range(d):
@@ -623,7 +623,7 @@ def neo_hookean(material, A, w, jacobian=True):
     nc = len(material.components())
     table = _gradient_component_table(material, d)
     axi = material.geometry == "axisymmetric"
-    P, Am, B = np.asarray(w["P"]), np.asarray(w["A"]), np.asarray(w["B"])
+    P, Am, B = np.asarray(w["P"]), w["A"], w["B"]
     Jdet, p, inv_kappa = np.asarray(w["J"]), np.asarray(w["p"]), float(w["inv_kappa"])
     R = np.zeros(N)
     if jacobian:
@@ -649,12 +649,12 @@ def neo_hookean(material, A, w, jacobian=True):
         R += np.bincount(A["pdofs"][:, sl].T.ravel(), weights=rp.ravel(), minlength=N)
         if not jacobian:
             continue
-        At = Am[:, :, sl].transpose(2, 3, 0, 1)  # (Ec, Q, nc, nc)
+        At = np.asarray(Am)[:, :, sl].transpose(2, 3, 0, 1)  # (Ec, Q, nc, nc)
         DA = np.matmul(Dc, At) * wq[:, :, None, None]  # (Ec, Q, nlu, nc)
         left = DA.transpose(0, 2, 1, 3).reshape(Ec, nlu, Q * nc)
         right = Dc.transpose(0, 1, 3, 2).reshape(Ec, Q * nc, nlu)
         Kuu = np.matmul(left, right)  # (Ec, nlu, nlu), row = test function
-        BD = np.einsum("eqic,ceq->eqi", Dc, B[:, sl]) * wq[:, :, None]  # (Ec, Q, nlu)
+        BD = np.einsum("eqic,ceq->eqi", Dc, np.asarray(B)[:, sl]) * wq[:, :, None]  # (Ec, Q, nlu)
         Kpu = np.matmul(psi.transpose(1, 0, 2), BD)  # (Ec, npr, nlu)
         vals = np.concatenate([Kuu.reshape(-1), Kpu.reshape(-1), np.transpose(Kpu, (0, 2, 1)).reshape(-1)])
         np.add.at(data, pattern["inverse"][chunk], vals)

@@ -420,7 +420,7 @@ def remesh_fluid_around(mesh: CellChannelMesh, cell_interface_positions_m: np.nd
     and the two meshes still share every interface node. The element sizes
     are those of ``mesh.sizes_m``. The stationary fluid has no history, so a
     fresh, well-shaped mesh replaces the ALE-moved one when the latter gets
-    distorted (:func:`rtdc_analysis.sim.fsi.solve_stationary_monolithic`).
+    distorted (:func:`rtdc_analysis.sim.stationary.solve_stationary`).
 
     Returns a :class:`CellChannelMesh` whose ``fluid`` is the new mesh (the
     deformed state is its reference) and whose ``cell`` is ``mesh.cell``.

@@ -337,7 +337,7 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     # the tets were built on Γ_c's straight triangles; curving only Γ_c's midside nodes can turn a thin
     # neighbour inside out, so the curving is spread into the fluid by the ALE extension (its
     # stiffening keeps the small elements at Γ_c nearly rigid)
-    from rtdc_analysis.sim.fsi import MeshMotion
+    from rtdc_analysis.sim.meshtools import MeshMotion
 
     f_if = _boundary_p2_nodes(fluid, "interface")
     curving = np.zeros((3, fluid.doflocs.shape[1]))

@@ -212,7 +212,7 @@ class ChipFlow:
         if self.model == "3d":
             return np.vstack([comps[0], sy * comps[1], sz * comps[2]])
         if self.model == "depth-averaged":
-            shape = _slit_shape(z, self.geometry.height_um * UM, self.fluid.n)
+            shape = _slit_shape(z, self.geometry.height_um * UM, self.fluid.flow_index)
             return np.vstack([comps[0] * shape, sy * comps[1] * shape, 0.0 * shape])
         y = np.asarray(points_m, dtype=float)[1]
         r = np.hypot(y, z)
@@ -298,7 +298,7 @@ class ChipFlow:
         cell_type = "tetra" if self.mesh.dim() == 3 else "triangle"
         point_data = {"velocity_m_s": vel, "speed_m_s": np.linalg.norm(vel, axis=1), "pressure_pa": pres}
         if self.model == "depth-averaged":
-            point_data["midplane_velocity_m_s"] = vel * _slit_shape(0.0, self.geometry.height_um * UM, self.fluid.n)
+            point_data["midplane_velocity_m_s"] = vel * _slit_shape(0.0, self.geometry.height_um * UM, self.fluid.flow_index)
         meshio.write(str(path), meshio.Mesh(pts, [(cell_type, self.mesh.t.T)], point_data=point_data))
         return str(path)
 
@@ -328,7 +328,7 @@ class ChipFlow:
             return T, U[:2, nodes], P[nodes]
         scale = 1.0
         if self.model == "depth-averaged":
-            scale = float(_slit_shape(0.0, self.geometry.height_um * UM, self.fluid.n))
+            scale = float(_slit_shape(0.0, self.geometry.height_um * UM, self.fluid.flow_index))
         T = mtri.Triangulation(self.mesh.p[0] / UM, self.mesh.p[1] / UM, self.mesh.t.T)
         return T, U[:2] * scale, P
 

@@ -364,7 +364,7 @@ def developed_flow(
         u_mean = Q / (math.pi * R**2)
         gamma_ref = 4.0 * u_mean / R
         res = _solve_section(
-            basis, lambda b: 2.0 * np.pi * b.global_coordinates()[0], 1.0, Q, fluid.m_pa_sn, fluid.n,
+            basis, lambda b: 2.0 * np.pi * b.global_coordinates()[0], 1.0, Q, fluid.consistency_pa_sn, fluid.flow_index,
             fluid.shear_rate_sq_floor_s2, gamma_ref, wall, rtol=rtol, max_iter=max_iter,
             name="developed pipe flow",
         )
@@ -402,7 +402,7 @@ def developed_flow(
         u_mean = Q / (4 * a * b)
         gamma_ref = 6.0 * u_mean / (2 * min(a, b))
         res = _solve_section(
-            basis, lambda b_: 1.0, 4.0, Q, fluid.m_pa_sn, fluid.n, fluid.shear_rate_sq_floor_s2, gamma_ref,
+            basis, lambda b_: 1.0, 4.0, Q, fluid.consistency_pa_sn, fluid.flow_index, fluid.shear_rate_sq_floor_s2, gamma_ref,
             wall, rtol=rtol, max_iter=max_iter, name="developed duct flow",
         )
         u, G = res.x[: basis.N], float(res.x[basis.N])
@@ -424,8 +424,8 @@ def developed_flow(
         height_um=float(height),
         radius_um=R_um,
         flow_rate_ul_s=Q_ul,
-        m_pa_sn=fluid.m_pa_sn,
-        n=fluid.n,
+        m_pa_sn=fluid.consistency_pa_sn,
+        n=fluid.flow_index,
         density_kg_m3=fluid.density_kg_m3,
         u_max_m_s=u_max,
         u_mean_m_s=Q / area,

@@ -5,7 +5,7 @@ SI units throughout: m, s, Pa, kg/m³.
 API
 ---
 :class:`PowerLawFluid`
-    ``PowerLawFluid(m_pa_sn=0.4057, n=0.6039, density_kg_m3=1000.0)``: the
+    ``PowerLawFluid(consistency_pa_sn=0.4057, flow_index=0.6039, density_kg_m3=1000.0)``: the
     measurement buffer of (3.4), η = m·γ̇^(n−1) with the bounded shear rate
     γ̇ = √max(2 S:S, 0.001). ``fluid.viscosity_pa_s(shear_rate_sq_s2)`` and
     ``fluid.viscosity_derivative(shear_rate_sq_s2)`` (dη/d(γ̇²), zero where the
@@ -108,6 +108,7 @@ from rtdc_analysis.sim.assembly import _weight
 __all__ = [
     "SHEAR_RATE_SQ_FLOOR_S2",
     "PowerLawFluid",
+    "SEED_BUFFER",
     "shear_rate_squared_s2",
     "bounded_shear_rate_s",
     "taylor_hood_basis",
@@ -134,22 +135,22 @@ class PowerLawFluid:
 
     Parameters
     ----------
-    m_pa_sn : fluid consistency coefficient m [Pa sⁿ] (seed: 0.4057)
-    n : flow behaviour index (seed: 0.6039; n = 1 is Newtonian with η = m)
+    consistency_pa_sn : fluid consistency coefficient m [Pa sⁿ] (seed: 0.4057)
+    flow_index : flow behaviour index n (seed: 0.6039; n = 1 is Newtonian with η = m)
     density_kg_m3 : ρ_f [kg/m³] (seed: 1000)
     shear_rate_sq_floor_s2 : the bound on γ̇² [s⁻²] (seed: 0.001)
     """
 
-    m_pa_sn: float = 0.4057
-    n: float = 0.6039
+    consistency_pa_sn: float = 0.4057
+    flow_index: float = 0.6039
     density_kg_m3: float = 1000.0
     shear_rate_sq_floor_s2: float = SHEAR_RATE_SQ_FLOOR_S2
 
     def __post_init__(self):
-        if not (math.isfinite(self.m_pa_sn) and self.m_pa_sn > 0):
-            raise ValueError(f"consistency m_pa_sn must be a positive number, got {self.m_pa_sn!r}")
-        if not (math.isfinite(self.n) and self.n > 0):
-            raise ValueError(f"flow behaviour index n must be positive (n = 1 is Newtonian), got {self.n!r}")
+        if not (math.isfinite(self.consistency_pa_sn) and self.consistency_pa_sn > 0):
+            raise ValueError(f"consistency_pa_sn must be a positive number, got {self.consistency_pa_sn!r}")
+        if not (math.isfinite(self.flow_index) and self.flow_index > 0):
+            raise ValueError(f"flow_index (the flow behaviour index n) must be positive (1 is Newtonian), got {self.flow_index!r}")
         if not (math.isfinite(self.density_kg_m3) and self.density_kg_m3 >= 0):
             raise ValueError(f"density_kg_m3 must be >= 0, got {self.density_kg_m3!r}")
         if not (math.isfinite(self.shear_rate_sq_floor_s2) and self.shear_rate_sq_floor_s2 > 0):
@@ -161,18 +162,18 @@ class PowerLawFluid:
     @classmethod
     def newtonian(cls, viscosity_pa_s: float, density_kg_m3: float = 1000.0) -> "PowerLawFluid":
         """A Newtonian fluid of viscosity ``viscosity_pa_s`` [Pa s] (n = 1)."""
-        return cls(m_pa_sn=viscosity_pa_s, n=1.0, density_kg_m3=density_kg_m3)
+        return cls(consistency_pa_sn=viscosity_pa_s, flow_index=1.0, density_kg_m3=density_kg_m3)
 
     @property
     def is_newtonian(self) -> bool:
-        return self.n == 1.0
+        return self.flow_index == 1.0
 
     def viscosity_pa_s(self, shear_rate_sq_s2):
         """η [Pa s] at the (unbounded) squared shear rate 2 S:S [s⁻²], (3.4)."""
         g = np.maximum(shear_rate_sq_s2, self.shear_rate_sq_floor_s2)
         if self.is_newtonian:
-            return self.m_pa_sn + 0.0 * g
-        return self.m_pa_sn * g ** (0.5 * (self.n - 1.0))
+            return self.consistency_pa_sn + 0.0 * g
+        return self.consistency_pa_sn * g ** (0.5 * (self.flow_index - 1.0))
 
     def viscosity_at_shear_rate_pa_s(self, shear_rate_s):
         """η [Pa s] at a given shear rate γ̇ [1/s] (the bound applied to γ̇²)."""
@@ -186,11 +187,15 @@ class PowerLawFluid:
             return 0.0 * g
         active = g > self.shear_rate_sq_floor_s2
         gb = np.where(active, g, self.shear_rate_sq_floor_s2)
-        return np.where(active, 0.5 * (self.n - 1.0) * self.m_pa_sn * gb ** (0.5 * (self.n - 3.0)), 0.0)
+        return np.where(active, 0.5 * (self.flow_index - 1.0) * self.consistency_pa_sn * gb ** (0.5 * (self.flow_index - 3.0)), 0.0)
 
     def viscosity_and_derivative(self, shear_rate_sq_s2):
         """(η, dη/d(γ̇²)) in one call."""
         return self.viscosity_pa_s(shear_rate_sq_s2), self.viscosity_derivative(shear_rate_sq_s2)
+
+
+#: the seed's measurement buffer (§3.3.1): m = 0.4057 Pa sⁿ, n = 0.6039, ρ = 1000 kg/m³
+SEED_BUFFER = PowerLawFluid()
 
 
 def shear_rate_squared_s2(grad_u, hoop_rate_s=None):
@@ -335,11 +340,11 @@ class NavierStokesForms:
         self.axisymmetric = geometry == "axisymmetric"
         self.depth_averaged = geometry == "depth-averaged"
         if self.depth_averaged:
-            n, h = fluid.n, self.gap_height_m
+            n, h = fluid.flow_index, self.gap_height_m
             # mean |∂u/∂z| of the power-law slit profile per unit depth-averaged speed
             self.gap_shear_per_speed = 2.0 * (2.0 * n + 1.0) / ((n + 1.0) * h)
             # wall friction of developed power-law slit flow: G h = K |ū|^(n−1) ū · h
-            self.friction_k = fluid.m_pa_sn * ((2.0 * n + 1.0) / n) ** n * (2.0 / h) ** (n + 1.0)
+            self.friction_k = fluid.consistency_pa_sn * ((2.0 * n + 1.0) / n) ** n * (2.0 / h) ** (n + 1.0)
             # the speed at which the wall shear rate reaches the bound of (3.4)
             self.friction_speed_floor = math.sqrt(fluid.shear_rate_sq_floor_s2) * n * h / (2.0 * (2.0 * n + 1.0))
         self.jacobian, self.residual, self.pressure_schur_form = self._build_forms()
@@ -435,7 +440,7 @@ class NavierStokesForms:
 
     def _friction(self, speed_sq):
         """(α, dα/d|ū|²) of the depth-averaged wall friction α(|ū|) ū (power-law slit law)."""
-        n = self.fluid.n
+        n = self.fluid.flow_index
         floor_sq = self.friction_speed_floor**2
         active = speed_sq > floor_sq
         sb = np.where(active, speed_sq, floor_sq)
@@ -641,7 +646,7 @@ def solve_steady(
             name=f"{name} ({stage_name})",
             progress=progress,
         )
-        stages.append((forms.fluid.n, result.iterations))
+        stages.append((forms.fluid.flow_index, result.iterations))
         return result
 
     x = np.array(x0, dtype=float, copy=True)
@@ -655,15 +660,15 @@ def solve_steady(
                                   gap_height_m=ns.gap_height_m)
     x = run(newtonian, x, f"Newtonian warm start, η = {eta_ref:.3g} Pa s").x
     try:
-        result = run(ns, x, f"n = {fluid.n:g}")
+        result = run(ns, x, f"n = {fluid.flow_index:g}")
     except ConvergenceError:
         # continuation in the flow index from the Newtonian solution
         result = None
-        for n_k in np.linspace(1.0, fluid.n, 5)[1:]:
+        for n_k in np.linspace(1.0, fluid.flow_index, 5)[1:]:
             # keep η at the reference shear rate fixed while n changes
             m_k = eta_ref * gamma ** (1.0 - n_k)
             fk = PowerLawFluid(m_k, float(n_k), fluid.density_kg_m3, fluid.shear_rate_sq_floor_s2)
-            if n_k == fluid.n:
+            if n_k == fluid.flow_index:
                 fk = fluid
             result = run(NavierStokesForms(fk, ns.geometry, ns.inertia, gap_height_m=ns.gap_height_m), x,
                          f"continuation n = {n_k:.3g}")

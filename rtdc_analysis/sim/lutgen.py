@@ -38,15 +38,15 @@ def simulate_point(radius_um: float, emodulus_pa: float, sim_kwargs: Optional[di
     # one thread per worker: the workers are the parallelism
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    from rtdc_analysis.sim.fsi import FSIError
-    from rtdc_analysis.sim.scenes import simulate_stationary
+    from rtdc_analysis.sim.errors import SimulationError
+    from rtdc_analysis.sim.scenes import simulate
 
     kw = dict(sim_kwargs or {})
     t0 = time.perf_counter()
     row = {"radius_um": float(radius_um), "emodulus_pa": float(emodulus_pa)}
     try:
-        res = simulate_stationary(radius_um, emodulus_pa, **kw)
-    except FSIError as exc:
+        res = simulate("stationary", radius_um, emodulus_pa, **kw)
+    except SimulationError as exc:
         row.update({"status": "failed", "reason": exc.reason, "message": str(exc)[:500]})
         steps = [h["lambda"] for h in exc.history if h.get("converged")]
         row["last_converged_lambda"] = float(max(steps)) if steps else 0.0
@@ -56,7 +56,7 @@ def simulate_point(radius_um: float, emodulus_pa: float, sim_kwargs: Optional[di
         m = res.measures.iloc[0]
         row.update({c: float(m[c]) for c in POINT_COLUMNS})
         row.update({"status": "ok", "reason": "", "message": "",
-                    "coupling_iterations": res.parameters["coupling_iterations"],
+                    "newton_iterations": res.parameters["newton_iterations"],
                     "continuation_steps": len(res.parameters["continuation_steps"]),
                     "last_converged_lambda": 1.0})
     row["wall_time_s"] = time.perf_counter() - t0
@@ -75,7 +75,7 @@ def generate_lut(
 
     ``processes`` worker processes (spawned, so gmsh and the solvers start
     clean); ``processes=1`` runs in this process. ``sim_kwargs`` go to
-    :func:`rtdc_analysis.sim.scenes.simulate_stationary` (channel width, flow
+    :func:`rtdc_analysis.sim.simulate` (stationary scene; channel width, flow
     rate, fluid, mesh level, …). Columns: radius_um, emodulus_pa, status
     ("ok"/"failed"), reason, area_um, deform, … and wall_time_s.
     """

@@ -125,13 +125,14 @@ class NeoHookeanKelvinVoigt:
             return [(0, 0), (0, 1), (1, 0), (1, 1)]
         return [(i, j) for i in range(3) for j in range(3)]
 
-    def coefficients(self, basis, x_state, *, stress_iso_previous=None, dt_s=None) -> dict:
+    def coefficients(self, basis, x_state, *, stress_iso_previous=None, dt_s=None, tangent: bool = True) -> dict:
         """State arrays for :attr:`jacobian` / :attr:`residual` at the DOF vector ``x_state``.
 
         The tangent dP/dF (P = F S_tot) is evaluated here once, as a matrix
         over the non-zero gradient components, so each basis-function pair
-        costs one contraction. ``stress_iso_previous`` (3, 3, nelems, nqp) and
-        ``dt_s`` switch on the Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
+        costs one contraction (``tangent=False``: the residual's arrays only).
+        ``stress_iso_previous`` (3, 3, nelems, nqp) and ``dt_s`` switch on the
+        Kelvin–Voigt term τ(S_iso − S_iso,prev)/Δt of (3.7).
         """
         F, p, X = self.kinematics(basis, x_state)
         J = det3(F)
@@ -159,8 +160,8 @@ class NeoHookeanKelvinVoigt:
         comps = self.components()
         P = matmul(F, S_tot)
         n = len(comps)
-        A = np.empty((n, n) + J.shape)
-        for b, (k, l) in enumerate(comps):
+        A = np.empty((n, n) + J.shape) if tangent else None
+        for b, (k, l) in enumerate(comps if tangent else ()):
             dF = np.zeros_like(F)
             dF[k, l] = 1.0
             dC = matmul(transpose(dF), F) + matmul(transpose(F), dF)
@@ -171,11 +172,11 @@ class NeoHookeanKelvinVoigt:
             dP = matmul(dF, S_tot) + matmul(F, kv * dS_iso + dS_vol)
             for c, (i, j) in enumerate(comps):
                 A[c, b] = dP[i, j]
-        JFit = J * transpose(inv3(F))
+        JFit = J * transpose(inv3(F)) if tangent else None
         return {
             "P": np.stack([P[i, j] for i, j in comps]),
             "A": A,
-            "B": np.stack([JFit[i, j] for i, j in comps]),
+            "B": np.stack([JFit[i, j] for i, j in comps]) if tangent else None,
             "J": J,
             "p": p,
             "inv_kappa": self.inverse_bulk_modulus,
@@ -251,7 +252,7 @@ class NeoHookeanKelvinVoigt:
     def assemble_residual(self, basis, x_state, *, method: str = "vectorized", **kwargs):
         import skfem
 
-        w = self.coefficients(basis, x_state, **kwargs)
+        w = self.coefficients(basis, x_state, tangent=method == "forms", **kwargs)
         if method == "forms":
             return skfem.asm(self.residual, basis, **w)
         return fast.neo_hookean(self, fast.assembly_data(basis), w, jacobian=False)[1]

@@ -219,6 +219,9 @@ class Factorization:
             # pypardiso keeps a copy of A to recognise it in solve(); for big systems a hash of it
             # does (a copy of a 3D Jacobian is ~1 GB)
             self._solver = PyPardisoSolver(size_limit_storage=_PARDISO_COPY_LIMIT_NNZ)
+            # no iterative refinement inside PARDISO (two extra solves each time): solve() refines
+            # itself, only when the residual asks for it
+            self._solver.set_iparm(8, 0)
             self._A = sp.csr_matrix(A)
             self._A.sort_indices()
             self._solver.factorize(self._A)
@@ -323,7 +326,7 @@ class Factorization:
             pass
 
 
-def factorize(A, method: str = "auto", *, symmetric_structure: bool = False) -> Factorization:
+def factorize(A, method: str = "auto", *, symmetric_structure: bool = False, fields=None) -> Factorization:
     """Factorise ``A`` once for repeated solves (``method``: auto, superlu, pardiso).
 
     ``symmetric_structure=True`` tells SuperLU the matrix is SPD-like (a scalar
@@ -630,3 +633,35 @@ def newton(
     finally:
         if fac is not None:
             fac.free()
+
+
+def resolve_method(method: str, n_dofs: Optional[int] = None, nnz: Optional[int] = None) -> str:
+    """The backend ``method`` names here ("auto" resolved for a system of that size)."""
+    return _resolve(method, n_dofs, nnz)
+
+
+def memory_estimate_bytes(A, method: str = "auto") -> Optional[float]:
+    """The backend's estimate of the memory a factorisation of ``A`` needs [bytes], or None.
+
+    PARDISO: its own analysis phase (reordering and symbolic factorisation,
+    a fraction of the factorisation's cost) reports the peak memory.
+    """
+    if resolve_method(method, A.shape[0], A.nnz) != "pardiso":
+        return None
+    from pypardiso import PyPardisoSolver
+
+    solver = PyPardisoSolver()
+    A = sp.csr_matrix(A)
+    A.sort_indices()
+    try:
+        solver._check_A(A)
+        solver.set_phase(11)
+        solver._call_pardiso(A, np.zeros((A.shape[0], 1)))
+        iparm = np.asarray(solver.iparm)
+        # iparm(15): peak of the analysis; iparm(16) + iparm(17): permanent + factorisation [KB]
+        kb = max(float(iparm[14]), float(iparm[15]) + float(iparm[16]))
+        return kb * 1024.0 if kb > 0 else None
+    except Exception:  # pragma: no cover - an analysis failure is reported by the factorisation
+        return None
+    finally:
+        solver.free_memory(everything=True)

@@ -1,0 +1,233 @@
+"""What is measured on a simulated cell: its camera contour and the stresses on its surface.
+
+* :func:`meridian_m` — the deformed meridian of an axisymmetric cell (the exact
+  quadratic element boundary); :func:`camera_contour_um` mirrors it into the
+  closed outline the camera sees (for a 3D cell the camera view is the
+  silhouette of :mod:`.projection`).
+* :func:`surface_stresses` — pressure (minus its surface average, seed §3.3.2),
+  normal and shear stress of the fluid on Γ_c at the facet quadrature points,
+  along the arc angle θ (0 at the front).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from rtdc_analysis.sim.meshtools import boundary_nodes
+
+__all__ = ["meridian_m", "camera_contour_um", "mid_plane_outline_um", "surface_stresses", "surface_summary",
+           "InterfaceSampler"]
+
+
+def meridian_m(cell_mesh, node_displacement: np.ndarray, *, points_per_edge: int = 16) -> np.ndarray:
+    """Meridian of the deformed axisymmetric cell, (n, 2) [m] from the rear (r = 0) to the front.
+
+    Each interface edge of the quadratic cell mesh is the quadratic curve
+    through its deformed end and midside nodes (the isoparametric element
+    boundary), sampled at ``points_per_edge`` points.
+    """
+    if cell_mesh.doflocs.shape[0] != 2:
+        raise ValueError("a meridian is the outline of an axisymmetric cell; for a 3D cell use "
+                         "rtdc_analysis.sim.projection.silhouette_um")
+    facets = cell_mesh.boundaries["interface"]
+    ends = cell_mesh.facets[:, facets]
+    mids = cell_mesh.dofs.facet_dofs[0, facets]
+    X = cell_mesh.doflocs
+    x = X + node_displacement
+    ang = np.arctan2(X[1], X[0])  # the undeformed cell is centred at the origin
+    # orient each edge from larger to smaller polar angle (rear → front)
+    swap = ang[ends[0]] < ang[ends[1]]
+    start = np.where(swap, ends[1], ends[0])
+    stop = np.where(swap, ends[0], ends[1])
+    order = np.argsort(-ang[mids])
+    start, stop, mids = start[order], stop[order], mids[order]
+    s = np.linspace(0.0, 1.0, points_per_edge, endpoint=False)
+    n0 = (1 - s) * (1 - 2 * s)
+    n1 = s * (2 * s - 1)
+    nm = 4 * s * (1 - s)
+    pts = (x[:, start][:, :, None] * n0 + x[:, stop][:, :, None] * n1 + x[:, mids][:, :, None] * nm)
+    pts = pts.transpose(1, 2, 0).reshape(-1, 2)
+    out = np.vstack([pts, x[:, stop[-1]][None, :]])
+    out[0, 1] = 0.0
+    out[-1, 1] = 0.0
+    return out
+
+
+def camera_contour_um(meridian_um: np.ndarray) -> np.ndarray:
+    """Closed camera-view polygon (n, 2) [µm] from a meridian (x, r ≥ 0) running rear → front.
+
+    The lower half is the mirror image (x, −r); the two axis points are not repeated.
+    """
+    m = np.asarray(meridian_um, dtype=float)
+    if m.ndim != 2 or m.shape[1] != 2 or m.shape[0] < 3:
+        raise ValueError(f"meridian must be an (n ≥ 3, 2) array of (x, r), got shape {m.shape}")
+    lower = m[-2:0:-1].copy()
+    lower[:, 1] *= -1.0
+    return np.vstack([m, lower])
+
+
+def mid_plane_outline_um(cell_mesh, node_displacement) -> np.ndarray:
+    """Deformed interface nodes of a 3D quarter cell on the plane z = 0, (n, 2) (x, y) [µm], rear → front."""
+    nodes = np.intersect1d(boundary_nodes(cell_mesh, "interface"), boundary_nodes(cell_mesh, "symmetry_z"))
+    x = (cell_mesh.doflocs + node_displacement)[:, nodes]
+    order = np.argsort(-np.arctan2(cell_mesh.doflocs[1, nodes], cell_mesh.doflocs[0, nodes]))
+    return x[:2, order].T * 1e6
+
+
+def surface_stresses(fluid_space, deformed_mesh, z: np.ndarray, centroid_x_m: float) -> pd.DataFrame:
+    """Pressure (minus its surface average), shear and normal stress of the fluid on Γ_c.
+
+    ``pressure_pa`` = p − p_avg, p_avg = ∫p dA / ∫dA over the cell surface
+    (seed §3.3.2); ``normal_stress_pa`` = n·σ·n (σ of (3.2), n the cell's
+    outward normal); ``shear_stress_pa``: axisymmetric, the tangential traction
+    along the meridian from the rear to the front (t̂ = (n_r, −n_x)); 3D, the
+    magnitude of the tangential traction. θ = angle from the +x axis seen from
+    the centroid (0 at the front); 3D adds the azimuth φ = atan2(z, y).
+    """
+    from skfem import FacetBasis
+
+    from rtdc_analysis.sim.fluid import shear_rate_squared_s2
+
+    d = deformed_mesh.doflocs.shape[0]
+    fb = FacetBasis(deformed_mesh, fluid_space.basis.elem, facets=deformed_mesh.boundaries["interface"],
+                    intorder=fluid_space.intorder)
+    u, p = fb.interpolate(z)
+    X = np.asarray(fb.global_coordinates())
+    axi = d == 2
+    g = shear_rate_squared_s2(u.grad, np.asarray(u)[1] / X[1] if axi else None)
+    eta = fluid_space.forms.fluid.viscosity_pa_s(g)
+    S = 0.5 * (u.grad + np.swapaxes(u.grad, 0, 1))
+    n_cell = -fb.normals  # the fluid's outward normal points into the cell
+    sigma = -np.asarray(p)[None, None] * np.eye(d)[:, :, None, None] + 2.0 * eta * S
+    traction = np.einsum("ij...,j...->i...", sigma, n_cell)
+    normal = np.einsum("i...,i...->...", traction, n_cell)
+    if axi:
+        shear = np.einsum("i...,i...->...", traction, np.stack([n_cell[1], -n_cell[0]]))
+        dA = 2.0 * np.pi * X[1] * fb.dx
+        transverse = X[1]
+    else:
+        shear = np.linalg.norm(traction - normal[None] * n_cell, axis=0)
+        dA = fb.dx
+        transverse = np.hypot(X[1], X[2])
+    p_avg = float(np.sum(np.asarray(p) * dA) / np.sum(dA))
+    theta = np.arctan2(transverse, X[0] - centroid_x_m)
+    order = np.argsort(theta.ravel())
+    columns = {"theta_rad": theta.ravel()[order]}
+    if not axi:
+        columns["azimuth_rad"] = np.arctan2(X[2], X[1]).ravel()[order]
+    columns["x_um"] = X[0].ravel()[order] * 1e6
+    if axi:
+        columns["r_um"] = X[1].ravel()[order] * 1e6
+    else:
+        columns["y_um"] = X[1].ravel()[order] * 1e6
+        columns["z_um"] = X[2].ravel()[order] * 1e6
+    columns["pressure_pa"] = (np.asarray(p) - p_avg).ravel()[order]
+    columns["shear_stress_pa"] = shear.ravel()[order]
+    columns["normal_stress_pa"] = normal.ravel()[order]
+    return pd.DataFrame(columns)
+
+
+def surface_summary(surface: pd.DataFrame) -> dict:
+    """Range of p − p_avg and of the shear stress on the surface (seed Fig. 3.5)."""
+    p = surface["pressure_pa"].to_numpy()
+    s = surface["shear_stress_pa"].to_numpy()
+    return {"surface_pressure_min_pa": float(p.min()), "surface_pressure_max_pa": float(p.max()),
+            "surface_shear_mean_pa": float(np.mean(np.abs(s))), "surface_shear_max_pa": float(np.max(np.abs(s)))}
+
+
+class InterfaceSampler:
+    """The fluid's velocity, gradient and pressure at the quadrature points of Γ_c, on any moved mesh.
+
+    For one fluid mesh topology (axisymmetric, MeshTri2): each interface facet's
+    quadrature points have fixed coordinates in its fluid element's reference
+    triangle, so the shape functions there are tabulated once and a moved mesh
+    only needs its element maps — what scikit-fem's ``FacetBasis`` recomputes
+    by inverting the map numerically on every mesh.
+    """
+
+    def __init__(self, fluid_space, intorder: int = 4):
+        from skfem.quadrature import get_quadrature
+        from skfem.refdom import RefLine
+
+        mesh = fluid_space.mesh
+        if mesh.doflocs.shape[0] != 2:
+            raise NotImplementedError("InterfaceSampler is written for the axisymmetric meridian plane")
+        self.space = fluid_space
+        facets = mesh.boundaries["interface"]
+        elem = mesh.f2t[0, facets]
+        other = mesh.f2t[1, facets]
+        elem = np.where(elem >= 0, elem, other)
+        s_q, w_q = get_quadrature(RefLine, intorder)
+        corners = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # reference triangle vertices
+        t = mesh.t[:, elem]
+        v0 = np.argmax(t == mesh.facets[0, facets], axis=0)
+        v1 = np.argmax(t == mesh.facets[1, facets], axis=0)
+        Y0, Y1 = corners[:, v0], corners[:, v1]  # (2, nf)
+        Y = Y0[:, :, None] + (Y1 - Y0)[:, :, None] * s_q[0][None, None, :]  # (2, nf, nq)
+        scalar, pressure = p2_scalar_and_pressure(fluid_space)
+        pts = Y.reshape(2, -1)
+        ns = scalar.doflocs.shape[0]
+        self.phi = np.array([scalar.lbasis(pts, a)[0] for a in range(ns)]).reshape(ns, *Y.shape[1:])
+        self.dphi = np.array([scalar.lbasis(pts, a)[1] for a in range(ns)]).reshape(ns, 2, *Y.shape[1:])
+        npr = pressure.doflocs.shape[0]
+        self.psi = np.array([pressure.lbasis(pts, c)[0] for c in range(npr)]).reshape(npr, *Y.shape[1:])
+        self.tangent_ref = Y1 - Y0  # (2, nf)
+        self.weights = w_q
+        self.elements = elem
+        A = fluid_space.space
+        self.nodes = A.nodes[:, elem]  # (ns, nf)
+        self.udofs = A.udofs[:, elem]  # (ns·2, nf)
+        self.pdofs = A.pdofs[:, elem]
+        # the fluid element's other vertex: the outward normal points away from it
+        self.opposite = t[3 - v0 - v1, np.arange(elem.size)]
+
+    def sample(self, positions: np.ndarray, z: np.ndarray) -> dict:
+        """x, u, ∇u, p, the fluid's outward unit normal n and the weight ds at the facet quadrature points."""
+        from rtdc_analysis.sim import tensors as tn
+
+        Xe = positions[:, self.nodes]  # (2, ns, nf)
+        x = np.einsum("ian,anq->inq", Xe, self.phi)
+        Jm = np.einsum("ian,ajnq->ijnq", Xe, self.dphi)
+        inv, _ = tn.inverse_and_det(Jm)
+        G = np.einsum("ajnq,jinq->ainq", self.dphi, inv)  # ∂φ_a/∂x_i
+        nf = self.nodes.shape[1]
+        U = z[self.udofs].reshape(self.nodes.shape[0], 2, nf)  # [a, k, n]
+        u = np.einsum("akn,anq->knq", U, self.phi)
+        grad = np.einsum("akn,ainq->kinq", U, G)
+        p = np.einsum("cn,cnq->nq", z[self.pdofs], self.psi)
+        tangent = np.einsum("ijnq,jn->inq", Jm, self.tangent_ref)
+        length = np.hypot(tangent[0], tangent[1])
+        normal = np.stack([tangent[1], -tangent[0]]) / length
+        away = x - positions[:, self.opposite][:, :, None]
+        normal *= np.sign(np.einsum("inq,inq->nq", normal, away))[None]
+        return {"x": x, "u": u, "grad": grad, "p": p, "normal": normal, "ds": length * self.weights[None, :]}
+
+
+def p2_scalar_and_pressure(fluid_space):
+    """(scalar P2 element, pressure element) of a Taylor–Hood fluid space."""
+    from rtdc_analysis.sim.meshtools import p2_p1
+
+    return p2_p1(fluid_space.mesh)[0](), fluid_space.basis.elem.elems[1]
+
+
+def interface_stresses(sampler: InterfaceSampler, positions, z, centroid_x_m: float) -> pd.DataFrame:
+    """:func:`surface_stresses` of an axisymmetric state from an :class:`InterfaceSampler` (no scikit-fem basis)."""
+    from rtdc_analysis.sim.fluid import shear_rate_squared_s2
+
+    v = sampler.sample(positions, z)
+    X, grad, p = v["x"], v["grad"], v["p"]
+    eta = sampler.space.forms.fluid.viscosity_pa_s(shear_rate_squared_s2(grad, v["u"][1] / X[1]))
+    S = 0.5 * (grad + np.swapaxes(grad, 0, 1))
+    n_cell = -v["normal"]
+    sigma = -p[None, None] * np.eye(2)[:, :, None, None] + 2.0 * eta * S
+    traction = np.einsum("ij...,j...->i...", sigma, n_cell)
+    normal = np.einsum("i...,i...->...", traction, n_cell)
+    shear = np.einsum("i...,i...->...", traction, np.stack([n_cell[1], -n_cell[0]]))
+    dA = 2.0 * np.pi * X[1] * v["ds"]
+    p_avg = float(np.sum(p * dA) / np.sum(dA))
+    theta = np.arctan2(X[1], X[0] - centroid_x_m)
+    order = np.argsort(theta.ravel())
+    return pd.DataFrame({
+        "theta_rad": theta.ravel()[order], "x_um": X[0].ravel()[order] * 1e6, "r_um": X[1].ravel()[order] * 1e6,
+        "pressure_pa": (p - p_avg).ravel()[order], "shear_stress_pa": shear.ravel()[order],
+        "normal_stress_pa": normal.ravel()[order]})
