@@ -80,7 +80,7 @@ def bench_duct(quick):
     t_ser, (u0, Qs) = best_time(lambda: series_duct(20e-6, 20e-6, 1e-3, 1.0))
     newt = []
     for c in (4, 8, 16):
-        t, f = best_time(lambda: developed_flow(n=1.0, m_pa_sn=1e-3, cells=c))
+        t, f = best_time(lambda: developed_flow(n=1.0, consistency_pa_sn=1e-3, cells=c))
         G = 0.04e-9 / Qs
         newt.append(dict(cells=c, time_s=t, err_umax=abs(f.u_max_m_s / (u0 * G) - 1), err_G=abs(f.dp_dx_pa_m / G - 1)))
     print("\n## 1. Developed duct flow, 20 × 20 µm, 0.04 µl/s, m = 0.4057 Pa s^n, n = 0.6039")

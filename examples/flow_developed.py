@@ -11,7 +11,7 @@ import numpy as np
 
 from rtdc_analysis.sim.flow import developed_flow, equivalent_channel
 
-duct = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, m_pa_sn=0.4057, n=0.6039, shape="rectangle")
+duct = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle")
 eq = equivalent_channel(20.0)
 pipe = developed_flow(flow_rate_ul_s=0.04, shape="circle", radius_um=eq.radius_um)
 

@@ -408,7 +408,8 @@ def relaxation_fits_chart(curves: dict, fits: dict, *,
     fit window; circles: the fitted samples; grey dashed lines: the channel
     inlet and outlet.
     """
-    from rtdc_analysis.closedloop import FIT_MEASURES, _crossing_time
+    from rtdc_analysis.closedloop import FIT_MEASURES
+    from rtdc_analysis.passages import crossing_time
     from rtdc_analysis.relax import strain_measure
 
     fig, axes = new_figure(1, len(measures), width_in=4.3 * len(measures), height_in=3.8,
@@ -419,8 +420,8 @@ def relaxation_fits_chart(curves: dict, fits: dict, *,
     for k, (label, m) in enumerate(curves.items()):
         t = m["time_s"].to_numpy(float)
         x = m["x_um"].to_numpy(float) - inlet_x_um
-        t0 = _crossing_time(t, x, 0.0)
-        t1 = _crossing_time(t, x, 300.0)
+        t0 = crossing_time(t, x, 0.0)
+        t1 = crossing_time(t, x, 300.0)
         tt = 1e3 * (t - t0)
         win = (x >= window_x_um[0]) & (x <= window_x_um[1])
         col = cmap(k / n)

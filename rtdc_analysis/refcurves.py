@@ -35,6 +35,7 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
+    "select_record",
     "BUNDLED_PATH",
     "REFERENCE_SET",
     "CONTOUR_POINTS",
@@ -82,7 +83,6 @@ def reference_runs() -> pd.DataFrame:
 
 
 def _record(radius_um, emodulus_pa, viscosity_pa_s, scene):
-    from rtdc_analysis.closedloop import select_record
 
     return select_record(reference_store(), scene=scene, radius_um=radius_um,
                          emodulus_pa=emodulus_pa, viscosity_pa_s=viscosity_pa_s)
@@ -99,14 +99,14 @@ def reference_curve(radius_um: float = 5.0, emodulus_pa: float = 1500.0,
 
 def reference_passages(selection: Iterable[tuple] | None = None, *,
                        x_start_um: float | None = None):
-    """:class:`~rtdc_analysis.closedloop.Passage` objects of bundled runs, with their truth.
+    """:class:`~rtdc_analysis.passages.Passage` objects of bundled runs, with their truth.
 
     ``selection``: (scene, r [µm], E [Pa], η [Pa s]) tuples; default every
     bundled run. ``x_start_um`` drops the states before the cell reaches that
     position (the slow start in the inlet reservoir, e.g. −40 µm for a camera
     that sees the channel from −30 µm).
     """
-    from rtdc_analysis.closedloop import Passage
+    from rtdc_analysis.passages import Passage
 
     store = reference_store()
     if selection is None:
@@ -133,11 +133,11 @@ def reference_passages(selection: Iterable[tuple] | None = None, *,
 def resample_contour(contour_um: np.ndarray, n_points: int = CONTOUR_POINTS) -> np.ndarray:
     """A star-shaped contour (m, 2) [µm] resampled to ``n_points`` at equal polar angles
     about its area centroid (counter-clockwise from the rear, −x)."""
-    from rtdc_analysis.closedloop import _polar_resample
+    from rtdc_analysis.passages import polar_resample
 
     if n_points < 8:
         raise ValueError(f"n_points must be ≥ 8, got {n_points}")
-    centre, radius = _polar_resample(contour_um, n_points)
+    centre, radius = polar_resample(contour_um, n_points)
     angle = np.linspace(-math.pi, math.pi, n_points, endpoint=False)
     return np.column_stack([centre[0] + radius * np.cos(angle),
                             centre[1] + radius * np.sin(angle)])
@@ -155,7 +155,6 @@ def bundle_reference_curves(stores: Sequence, out_path=BUNDLED_PATH, *,
     (surface stresses) dropped. A missing run is an error unless
     ``allow_missing`` (then it is skipped).
     """
-    from rtdc_analysis.closedloop import select_record
     from rtdc_analysis.store import ReferenceStore, RunRecord, write_store
 
     if isinstance(stores, (str, pathlib.Path)):
@@ -189,3 +188,45 @@ def bundle_reference_curves(stores: Sequence, out_path=BUNDLED_PATH, *,
     if not records:
         raise ValueError("no run of the selection was found")
     return write_store(out_path, records)
+
+
+def select_record(store, *, run_id: str | None = None, scene: str | None = "inflow",
+                  radius_um: float | None = None, emodulus_pa: float | None = None,
+                  viscosity_pa_s: float | None = None):
+    """The finished run of a reference-curve store by id, or by its parameters.
+
+    ``store``: a path, a :class:`~rtdc_analysis.store.ReferenceStore` or
+    ``"bundled"`` (the package's reference curves). Without ``run_id`` the
+    run of ``scene`` whose radius [µm], modulus [Pa] and viscosity [Pa s]
+    match those given (relative tolerance 1e-9) is returned; none or several
+    matching is an error that lists what the store holds.
+    """
+    from rtdc_analysis.store import ReferenceStore
+
+    if isinstance(store, str) and store == "bundled":
+        st = reference_store()
+    elif isinstance(store, ReferenceStore):
+        st = store
+    else:
+        st = ReferenceStore(store)
+    if run_id:
+        return st.record(run_id)
+    want = {k: v for k, v in (("radius_um", radius_um), ("emodulus_pa", emodulus_pa),
+                              ("viscosity_pa_s", viscosity_pa_s)) if v is not None}
+    hits = []
+    for rec in st.records():
+        p = rec.parameters
+        if scene is not None and p.get("scene") != scene:
+            continue
+        if all(k in p and math.isclose(float(p[k]), float(v), rel_tol=1e-9)
+               for k, v in want.items()):
+            hits.append(rec)
+    if len(hits) != 1:
+        runs = st.runs()
+        cols = [c for c in ("scene", "radius_um", "emodulus_pa", "viscosity_pa_s", "status")
+                if c in runs]
+        held = runs[cols].to_string(index=False) if len(runs) else "(no runs)"
+        what = ", ".join(f"{k} = {v:g}" for k, v in want.items())
+        raise ValueError(f"{len(hits)} finished {scene or ''} runs with {what or 'any parameters'} "
+                         f"in {st.path}; it holds:\n{held}")
+    return hits[0]

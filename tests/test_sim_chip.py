@@ -204,7 +204,7 @@ def test_exports(flows, tmp_path):
         (dict(model="2d"), "model"),
         (dict(sample_flow_ul_s=-0.01), "sample_flow_ul_s"),
         (dict(sheath_flow_ul_s=0.0), "sheath_flow_ul_s"),
-        (dict(n=0.0), "flow behaviour index"),
+        (dict(flow_index=0.0), "flow_index"),
     ],
 )
 def test_bad_chip_parameters(kwargs, match):

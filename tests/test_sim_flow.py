@@ -23,7 +23,7 @@ from rtdc_analysis.sim.fluid import (  # noqa: E402
     velocity_dofs,
 )
 
-SEED_FLUID = dict(m_pa_sn=0.4057, n=0.6039)
+SEED_FLUID = dict(consistency_pa_sn=0.4057, flow_index=0.6039)
 
 
 # -- viscosity law (3.4) -------------------------------------------------------------------
@@ -171,7 +171,7 @@ def power_law_pipe(n, m, G, R):
 @pytest.mark.parametrize("geometry", ["cartesian", "axisymmetric"])
 def test_power_law_channel_against_analytic_profile(geometry):
     """Developed power-law flow is an exact Navier–Stokes solution; the FE solution converges to it."""
-    m, n = SEED_FLUID["m_pa_sn"], SEED_FLUID["n"]
+    m, n = SEED_FLUID["consistency_pa_sn"], SEED_FLUID["flow_index"]
     G = 4.8e7  # Pa/m, the RT-DC channel's order of magnitude
     fluid = PowerLawFluid(m, n, 1000.0)
     if geometry == "cartesian":
@@ -232,7 +232,7 @@ def test_vectorized_assembly_equals_the_forms(case):
 def test_depth_averaged_wide_channel_has_the_slit_pressure_gradient():
     """Far from the side walls of a wide chip region the depth-averaged model is Hele-Shaw flow:
     G = K ū^n with the power-law slit law K = m((2n+1)/n)^n (2/h)^(n+1)."""
-    m, n, h = SEED_FLUID["m_pa_sn"], SEED_FLUID["n"], 20e-6
+    m, n, h = SEED_FLUID["consistency_pa_sn"], SEED_FLUID["flow_index"], 20e-6
     W, L, ubar = 400e-6, 400e-6, 0.01
     fluid = PowerLawFluid(m, n, 1000.0)
     mesh = channel_mesh(L, W, 16, 16)
@@ -298,7 +298,7 @@ def herold_wall_shear_rate(flow_rate_m3_s, width_m, n):
 
 def test_seed_channel_numbers():
     """20 × 20 µm, 0.04 µl/s, m = 0.4057 Pa sⁿ, n = 0.6039: seed §3.3.1."""
-    flow = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, m_pa_sn=0.4057, n=0.6039, shape="rectangle")
+    flow = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle")
     # "a maximum velocity magnitude of 0.184 m/s in the centre of the channel"
     assert round(flow.u_max_m_s, 3) == 0.184
     assert round(flow.u_max_m_s, 4) == 0.1841
@@ -323,7 +323,7 @@ def test_seed_channel_numbers():
 @pytest.mark.parametrize("width_um, height_um", [(20.0, 20.0), (30.0, 15.0), (10.0, 25.0)])
 def test_newtonian_duct_against_series(width_um, height_um):
     mu = 6e-3
-    flow = developed_flow(width_um, height_um, flow_rate_ul_s=0.04, m_pa_sn=mu, n=1.0)
+    flow = developed_flow(width_um, height_um, flow_rate_ul_s=0.04, consistency_pa_sn=mu, flow_index=1.0)
     u0_unit, Q_unit = rectangular_duct_series(width_um * 1e-6, height_um * 1e-6, mu, 1.0)
     G = Q_SEED_M3_S / Q_unit
     assert flow.dp_dx_pa_m == pytest.approx(G, rel=1e-5)
@@ -334,7 +334,7 @@ def test_newtonian_duct_against_series(width_um, height_um):
 @pytest.mark.parametrize("n", [0.6039, 1.0, 0.35])
 def test_power_law_pipe_against_analytic_profile(n):
     R_um, m = 10.9386, 0.4057
-    flow = developed_flow(flow_rate_ul_s=0.04, m_pa_sn=m, n=n, shape="circle", radius_um=R_um)
+    flow = developed_flow(flow_rate_ul_s=0.04, consistency_pa_sn=m, flow_index=n, shape="circle", radius_um=R_um)
     R = R_um * 1e-6
     profile, u_mean, u_max = power_law_pipe_profile(Q_SEED_M3_S, R, n)
     assert u_max == pytest.approx(u_mean * (3 * n + 1) / (n + 1))
@@ -373,7 +373,7 @@ def test_equivalent_radius_newtonian_factor_is_computed():
 
 
 def test_equivalent_radius_power_law():
-    eq = equivalent_channel(20.0, model="power-law", flow_rate_ul_s=0.04, m_pa_sn=0.4057, n=0.6039)
+    eq = equivalent_channel(20.0, model="power-law", flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039)
     # the pipe of that radius, solved by FE, has the duct's pressure gradient
     pipe = developed_flow(flow_rate_ul_s=0.04, shape="circle", radius_um=eq.radius_um)
     assert pipe.dp_dx_pa_m == pytest.approx(eq.duct_dp_dx_pa_m, rel=2e-4)
@@ -387,12 +387,12 @@ def test_equivalent_radius_power_law():
     "kwargs, match",
     [
         (dict(flow_index=0.0), "flow_index"),
-        (dict(n=-1.0), "flow behaviour index"),
+        (dict(flow_index=-1.0), "flow_index"),
         (dict(flow_rate_ul_s=-0.04), "flow_rate_ul_s"),
         (dict(flow_rate_ul_s=0.0), "flow_rate_ul_s"),
         (dict(width_um=0.0), "width_um"),
         (dict(height_um=-2.0), "height_um"),
-        (dict(m_pa_sn=-0.4), "consistency"),
+        (dict(consistency_pa_sn=-0.4), "consistency"),
         (dict(mesh_size_um=25.0), "narrower than the mesh size"),
         (dict(shape="circle"), "radius_um"),
         (dict(shape="circle", radius_um=5.0, mesh_size_um=6.0), "narrower than the mesh size"),

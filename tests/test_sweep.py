@@ -89,8 +89,8 @@ runner = "developed_flow"
 [defaults]
 shape = "circle"
 radius_um = 10.0
-n = 1.0
-m_pa_sn = 0.001
+flow_index = 1.0
+consistency_pa_sn = 0.001
 cells = 24
 [[grid]]
 flow_rate_ul_s = [0.01, 0.04, 0.16]

@@ -86,19 +86,19 @@ def _run_developed(args) -> int:
     from rtdc_analysis.sim.flow import developed_flow, equivalent_channel
 
     flow = developed_flow(width_um=args.width, height_um=args.height, flow_rate_ul_s=args.flow_rate,
-                          m_pa_sn=args.m, n=args.n, shape=args.shape, radius_um=args.radius, cells=args.cells)
+                          consistency_pa_sn=args.m, flow_index=args.n, shape=args.shape, radius_um=args.radius, cells=args.cells)
     out = flow.summary()
     if args.shape == "rectangle":
         eq_n = equivalent_channel(flow.width_um, flow.height_um)
         eq_p = equivalent_channel(flow.width_um, flow.height_um, model="power-law", flow_rate_ul_s=args.flow_rate,
-                                  m_pa_sn=args.m, n=args.n)
+                                  consistency_pa_sn=args.m, flow_index=args.n)
         out["equivalent_radius_newtonian_um"] = eq_n.radius_um
         out["equivalent_radius_power_law_um"] = eq_p.radius_um
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
     print(f"developed flow, {args.shape} {flow.width_um:g} × {flow.height_um:g} µm, Q = {flow.flow_rate_ul_s:g} µl/s, "
-          f"m = {flow.m_pa_sn:g} Pa sⁿ, n = {flow.n:g}")
+          f"m = {flow.consistency_pa_sn:g} Pa sⁿ, n = {flow.flow_index:g}")
     print(f"  centre velocity            {flow.u_max_m_s:.4f} m/s")
     print(f"  mean velocity              {flow.u_mean_m_s:.4f} m/s")
     print(f"  pressure drop per length   {flow.dp_dx_pa_m:.4e} Pa/m ({flow.dp_dx_pa_m * 1e-7:.2f} kPa per 100 µm)")
@@ -134,7 +134,7 @@ def _run_chip(args) -> int:
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow, sheath_flow_ul_s=args.sheath_flow,
-                           m_pa_sn=args.m, n=args.n, channel_cells=args.cells, krylov=args.krylov, progress=True)
+                           consistency_pa_sn=args.m, flow_index=args.n, channel_cells=args.cells, krylov=args.krylov, progress=True)
     flow.save(outputs[0])
     flow.save(outputs[1])
     roi = flow.roi_boundary()

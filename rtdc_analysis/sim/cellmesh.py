@@ -25,6 +25,8 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim.gmshtools import gmsh_model
+
 __all__ = ["CellChannelMesh", "build_cell_channel_mesh", "mesh_sizes_for_level", "remesh_fluid_around"]
 
 #: boundary tags of the fluid mesh
@@ -191,13 +193,7 @@ def _gmsh_triangles(a, R, up, down, sizes):
     """Run gmsh; return vertices (2, N) [µm], triangles (3, M), region tags, tagged edges."""
     import gmsh
 
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        # not interruptible: gmsh must not install signal handlers in worker processes
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("cell_in_channel")
+    with gmsh_model("cell_in_channel"):
         geo = gmsh.model.geo
         pt = {
             "in0": geo.addPoint(-up, 0, 0),
@@ -250,10 +246,6 @@ def _gmsh_triangles(a, R, up, down, sizes):
         field.setNumbers(total, "FieldsList", [cell_only, fluid_only, wall_near_cell])
         p, tris, edges = _generate_triangles(total, (fluid_surf, cell_surf), groups)
         tri_tags = [np.full(conn.shape[1], region) for region, conn in zip((1, 2), tris)]
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     return p, np.hstack(tris), np.concatenate(tri_tags), edges
 
 
@@ -474,12 +466,7 @@ def _gmsh_fluid_around(vertices_um, R, up, down, sizes, a):
     """gmsh triangles of the fluid outside a polygonal cell outline (rear → front vertices on/above the axis)."""
     import gmsh
 
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("fluid_around_cell")
+    with gmsh_model("fluid_around_cell"):
         geo = gmsh.model.geo
         vp = [geo.addPoint(float(x), float(y), 0) for x, y in vertices_um.T]
         in0, out0 = geo.addPoint(-up, 0, 0), geo.addPoint(down, 0, 0)
@@ -503,8 +490,4 @@ def _gmsh_fluid_around(vertices_um, R, up, down, sizes, a):
         total = field.add("Min")
         field.setNumbers(total, "FieldsList", [th_if, wall_near_cell])
         p, (tri,), edges = _generate_triangles(total, (surf,), groups)
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     return p, tri, edges

@@ -31,6 +31,8 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim.gmshtools import gmsh_model
+
 from rtdc_analysis.sim.cellmesh import CellChannelMesh, _distance_threshold, _interface_size_fields
 
 __all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "remesh_duct_fluid_around",
@@ -157,12 +159,7 @@ def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
     """Run gmsh (OpenCASCADE); vertices (3, N) [µm], tets (4, M), region tags, tagged boundary triangles."""
     import gmsh
 
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("cell_in_duct")
+    with gmsh_model("cell_in_duct"):
         occ = gmsh.model.occ
         box = occ.addBox(-up, 0.0, 0.0, up + down, hw, hh)
         ball = occ.addSphere(0.0, 0.0, 0.0, a)
@@ -227,10 +224,6 @@ def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
                 etypes, _, enodes = gmsh.model.mesh.getElements(2, s)
                 segs.append(index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T)
             tris[name] = np.hstack(segs)
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     return p, np.hstack(tets), np.concatenate(tet_tags), tris
 
 
@@ -363,12 +356,7 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
     (3, N) [µm], tets (4, M) and the named boundary triangles in the new numbering."""
     import gmsh
 
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("fluid_refill")
+    with gmsh_model("fluid_refill"):
         nodes = np.unique(tri_if)
         tol = 1e-9 * a
         x = x_um
@@ -456,10 +444,6 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
         index = np.zeros(int(tags.max()) + 1, dtype=np.int64)
         index[tags.astype(np.int64)] = np.arange(tags.size)
         tets = index[np.asarray(enodes[list(etypes).index(4)], dtype=np.int64)].reshape(-1, 4).T
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     return p, tets, new_tris
 
 

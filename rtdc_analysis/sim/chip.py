@@ -346,8 +346,8 @@ def solve_chip_flow(
     *,
     sample_flow_ul_s: float = 0.01,
     sheath_flow_ul_s: float = 0.015,
-    m_pa_sn: float = 0.4057,
-    n: float = 0.6039,
+    consistency_pa_sn: float = 0.4057,
+    flow_index: float = 0.6039,
     density_kg_m3: float = 1000.0,
     inertia: bool = True,
     channel_cells: Optional[int] = None,
@@ -384,6 +384,7 @@ def solve_chip_flow(
         raise TypeError("geometry must be a ChipGeometry")
     Qi = _check_flow("sample_flow_ul_s", sample_flow_ul_s) * UL_S
     Qs = _check_flow("sheath_flow_ul_s", sheath_flow_ul_s) * UL_S
+    m_pa_sn, n = consistency_pa_sn, flow_index
     fluid = PowerLawFluid(m_pa_sn, n, density_kg_m3)
     h = geometry.height_um * UM
     t0 = time.perf_counter()

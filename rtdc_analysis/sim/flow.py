@@ -15,7 +15,7 @@ written; no scaling trick that would only hold for the unbounded law.
 API
 ---
 :func:`developed_flow` ``(width_um=20, height_um=20, flow_rate_ul_s=0.04,
-m_pa_sn=0.4057, n=0.6039, shape="rectangle" | "circle", radius_um=None, ...)``
+consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle" | "circle", radius_um=None, ...)``
     -> :class:`DevelopedFlow` with ``u_max_m_s``, ``u_mean_m_s``,
     ``dp_dx_pa_m`` (the pressure drop per length, > 0), ``wall_shear_rate_s``
     (mean over the wall), ``apparent_viscosity_pa_s`` (η at that rate),
@@ -73,11 +73,13 @@ def _positive(name, value):
     return v
 
 
-def power_law_pipe_dp_dx_pa_m(flow_rate_m3_s: float, radius_m: float, m_pa_sn: float, n: float) -> float:
+def power_law_pipe_dp_dx_pa_m(flow_rate_m3_s: float, radius_m: float, consistency_pa_sn: float,
+                              flow_index: float) -> float:
     """Pressure drop per length G of developed power-law pipe flow (unbounded law).
 
-    G = 2m/R · ((3n+1)/n · u_mean/R)^n with u_mean = Q/(πR²).
+    G = 2m/R · ((3n+1)/n · u_mean/R)^n with u_mean = Q/(πR²), m the consistency, n the flow index.
     """
+    m_pa_sn, n = consistency_pa_sn, flow_index
     u_mean = flow_rate_m3_s / (math.pi * radius_m**2)
     return 2.0 * m_pa_sn / radius_m * ((3.0 * n + 1.0) / n * u_mean / radius_m) ** n
 
@@ -111,8 +113,8 @@ class DevelopedFlow:
     height_um: float
     radius_um: Optional[float]
     flow_rate_ul_s: float
-    m_pa_sn: float
-    n: float
+    consistency_pa_sn: float
+    flow_index: float
     density_kg_m3: float
     u_max_m_s: float
     u_mean_m_s: float
@@ -180,7 +182,7 @@ class DevelopedFlow:
     def summary(self) -> dict:
         """The scalar results as a dict (units in the keys)."""
         keys = [
-            "shape", "width_um", "height_um", "radius_um", "flow_rate_ul_s", "m_pa_sn", "n",
+            "shape", "width_um", "height_um", "radius_um", "flow_rate_ul_s", "consistency_pa_sn", "flow_index",
             "u_max_m_s", "u_mean_m_s", "dp_dx_pa_m", "wall_shear_rate_s", "max_wall_shear_rate_s",
             "apparent_viscosity_pa_s", "equivalent_newtonian_viscosity_pa_s", "reynolds_number",
             "n_dofs", "newton_iterations",
@@ -299,8 +301,8 @@ def developed_flow(
     width_um: float = 20.0,
     height_um: Optional[float] = 20.0,
     flow_rate_ul_s: float = 0.04,
-    m_pa_sn: float = 0.4057,
-    n: float = 0.6039,
+    consistency_pa_sn: float = 0.4057,
+    flow_index: float = 0.6039,
     shape: str = "rectangle",
     radius_um: Optional[float] = None,
     *,
@@ -318,7 +320,7 @@ def developed_flow(
     ----------
     width_um, height_um : rectangle [µm] (height defaults to the width)
     flow_rate_ul_s : total flow rate Q [µl/s] (seed: 0.04)
-    m_pa_sn, n : power-law consistency [Pa sⁿ] and index (seed: 0.4057, 0.6039)
+    consistency_pa_sn, flow_index : power-law consistency m [Pa sⁿ] and index n (seed: 0.4057, 0.6039)
     shape : ``"rectangle"`` (quarter-symmetric P2 solve) or ``"circle"`` (pipe of
         ``radius_um``; 1D radial P2 solve)
     density_kg_m3 : only for the Reynolds number ρ u_mean D_h / η_app
@@ -339,6 +341,7 @@ def developed_flow(
     if shape not in ("rectangle", "circle"):
         raise ValueError(f"shape must be 'rectangle' or 'circle', got {shape!r}")
     Q_ul = _positive("flow_rate_ul_s", flow_rate_ul_s)
+    m_pa_sn, n = consistency_pa_sn, flow_index
     fluid = PowerLawFluid(m_pa_sn, n, density_kg_m3, shear_rate_sq_floor_s2)  # validates m, n, ρ
     if not (isinstance(cells, (int, np.integer)) and cells >= 1):
         raise ValueError(f"cells must be a positive integer, got {cells!r}")
@@ -424,8 +427,8 @@ def developed_flow(
         height_um=float(height),
         radius_um=R_um,
         flow_rate_ul_s=Q_ul,
-        m_pa_sn=fluid.consistency_pa_sn,
-        n=fluid.flow_index,
+        consistency_pa_sn=fluid.consistency_pa_sn,
+        flow_index=fluid.flow_index,
         density_kg_m3=fluid.density_kg_m3,
         u_max_m_s=u_max,
         u_mean_m_s=Q / area,
@@ -494,8 +497,8 @@ def equivalent_channel(
     *,
     model: str = "newtonian",
     flow_rate_ul_s: float = 0.04,
-    m_pa_sn: float = 0.4057,
-    n: float = 0.6039,
+    consistency_pa_sn: float = 0.4057,
+    flow_index: float = 0.6039,
     cells: int = 16,
 ) -> EquivalentChannel:
     """Equivalent channel radius (Mietke et al. 2015; seed §3.2.4), computed.
@@ -509,6 +512,7 @@ def equivalent_channel(
     """
     W = _positive("width_um", width_um)
     H = W if height_um is None else _positive("height_um", height_um)
+    m_pa_sn, n = consistency_pa_sn, flow_index
     if model == "newtonian":
         k_m4 = _newtonian_duct_resistance(W, H)  # Q = k G / μ
         R_m = (8.0 * k_m4 / math.pi) ** 0.25

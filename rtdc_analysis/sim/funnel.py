@@ -39,6 +39,8 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim.gmshtools import gmsh_model
+
 from rtdc_analysis.sim.geometry import ChipGeometry
 
 __all__ = ["PassageDomain", "FluidMesh", "mesh_fluid_around_cell", "wall_gap_um", "FLUID_BOUNDARIES"]
@@ -223,12 +225,7 @@ def mesh_fluid_around_cell(domain: PassageDomain, interface_vertices_m: np.ndarr
         raise ValueError("the cell surface crosses the channel wall")
     wall = domain.wall_polygon_um()
 
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("passage_roi")
+    with gmsh_model("passage_roi"):
         geo = gmsh.model.geo
         p_in0 = geo.addPoint(domain.x_in_um, 0, 0)
         p_out0 = geo.addPoint(domain.x_out_um, 0, 0)
@@ -264,10 +261,6 @@ def mesh_fluid_around_cell(domain: PassageDomain, interface_vertices_m: np.ndarr
                        if min(abs(x), abs(x - domain.channel_length_um)) < 1e-9]
         total = _size_fields(domain, lines, corner_tags, np.hstack([V, M]).T, sizes_um)
         p, (tri,), edges = _generate_triangles(total, (surf,), lines)
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
 
     used = np.unique(tri)
     local = -np.ones(p.shape[1], dtype=np.int64)

@@ -30,6 +30,8 @@ from typing import Optional
 
 import numpy as np
 
+from rtdc_analysis.sim.gmshtools import gmsh_model
+
 __all__ = [
     "ChipGeometry",
     "chip_mesh_2d",
@@ -200,12 +202,7 @@ def _gmsh_half_chip(geometry: ChipGeometry, channel_cells: int, far_factor: floa
 
     fine, far = _mesh_sizes(geometry, channel_cells, far_factor)
     pts, labels = geometry.half_outline()
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("rtdc_chip")
+    with gmsh_model("rtdc_chip"):
         geo = gmsh.model.geo
         ptags = [geo.addPoint(float(x), float(y), 0.0) for x, y in pts]
         lines = [geo.addLine(ptags[k], ptags[(k + 1) % len(ptags)]) for k in range(len(ptags))]
@@ -265,10 +262,6 @@ def _gmsh_half_chip(geometry: ChipGeometry, channel_cells: int, far_factor: floa
             raise RuntimeError(f"gmsh produced no {'tetrahedra' if layers else 'triangles'} (types {list(etypes)})")
         conn = np.asarray(enodes[list(etypes).index(want)], dtype=np.int64)
         cells = index[conn].reshape(-1, 4 if layers else 3).T
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     used = np.unique(cells)
     renum = -np.ones(p.shape[1], dtype=np.int64)
     renum[used] = np.arange(used.size)
@@ -361,12 +354,7 @@ def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int =
     R_c = float(funnel_radius_um(geometry, 0.5 * L))
     fine = R_c / channel_cells
     far = far_factor * fine
-    initialised_here = not gmsh.isInitialized()
-    if initialised_here:
-        gmsh.initialize(interruptible=False)
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("rtdc_funnel")
+    with gmsh_model("rtdc_funnel"):
         geo = gmsh.model.geo
         axis_pts = [geo.addPoint(x_in, 0, 0), geo.addPoint(x_out, 0, 0)]
         wall_pts = [geo.addPoint(float(x), float(r), 0) for x, r in zip(xs[::-1], rs[::-1])]
@@ -396,10 +384,6 @@ def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int =
         p = coords.reshape(-1, 3)[:, :2].T.copy()
         etypes, _, enodes = gmsh.model.mesh.getElements(2)
         t = index[np.asarray(enodes[list(etypes).index(2)], dtype=np.int64)].reshape(-1, 3).T
-        gmsh.model.remove()
-    finally:
-        if initialised_here:
-            gmsh.finalize()
     used = np.unique(t)
     renum = -np.ones(p.shape[1], dtype=np.int64)
     renum[used] = np.arange(used.size)

@@ -187,8 +187,8 @@ def _chip_flow(chip, flow_rate_m3_s, buffer):
         q_ul_s = flow_rate_m3_s * 1e9
         # the funnel model merges the three inlets; their split does not matter in it
         _CHIP_CACHE[key] = solve_chip_flow(chip, "axisymmetric", sample_flow_ul_s=q_ul_s / 4,
-                                           sheath_flow_ul_s=3 * q_ul_s / 8, m_pa_sn=buffer.consistency_pa_sn,
-                                           n=buffer.flow_index, density_kg_m3=buffer.density_kg_m3,
+                                           sheath_flow_ul_s=3 * q_ul_s / 8,
+                                           consistency_pa_sn=buffer.consistency_pa_sn, flow_index=buffer.flow_index, density_kg_m3=buffer.density_kg_m3,
                                            inertia=buffer.density_kg_m3 > 0)
     return _CHIP_CACHE[key]
 

@@ -104,7 +104,8 @@ def _duct_flow(scene) -> ChannelFlow:
 
     b = scene.buffer
     duct = developed_flow(width_um=scene.channel.width_um, height_um=scene.channel.width_um,
-                          flow_rate_ul_s=scene.channel.flow_rate_ul_s, m_pa_sn=b.consistency_pa_sn, n=b.flow_index)
+                          flow_rate_ul_s=scene.channel.flow_rate_ul_s, consistency_pa_sn=b.consistency_pa_sn,
+                          flow_index=b.flow_index)
     return ChannelFlow(lambda y_m, z_m: duct.velocity_at_m(y_m, z_m), duct.u_mean_m_s, duct.u_max_m_s,
                        duct.apparent_viscosity_pa_s)
 
