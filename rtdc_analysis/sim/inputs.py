@@ -126,7 +126,9 @@ class Numerics:
 
     ``mesh_level``: 12·2^level (axisymmetric) or 8·2^level (3D) element edges on
     the cell's half circumference; ``None`` picks 1 (axisymmetric) or 0 (3D).
-    ``newton_tol``: the relative Newton step of every block at convergence.
+    ``newton_tol``: the relative Newton step of every block at convergence;
+    ``None`` picks 1e-8 (stationary) or 1e-6 (passages: 10× tighter than the
+    per-step error needs; 1e-8 changes D(x) by 1e-6 and costs 7 % more).
     ``linear_solver``: a backend of :mod:`.solvers` ("auto", "superlu",
     "pardiso", …). ``inertia``: Navier–Stokes (3.1) instead of power-law
     Stokes. Passages: ``time_tol`` (local error per step of the surface shape
@@ -137,7 +139,7 @@ class Numerics:
     """
 
     mesh_level: Optional[int] = None
-    newton_tol: float = 1e-8
+    newton_tol: Optional[float] = None
     linear_solver: str = "auto"
     inertia: bool = False
     memory_limit_gb: Optional[float] = None
@@ -154,25 +156,30 @@ class Numerics:
     ramp_steps: float = 5.0
     max_steps: int = 5000
     newton_max_iter: int = 25
-    remesh_below: float = 0.5
+    remesh_below: float = 0.25
 
     def __post_init__(self):
         if self.mesh_level is not None:
             if int(self.mesh_level) != self.mesh_level or not 0 <= self.mesh_level <= 4:
                 raise InputError(f"mesh_level must be an integer from 0 to 4, got {self.mesh_level!r}")
             object.__setattr__(self, "mesh_level", int(self.mesh_level))
-        for name in ("newton_tol", "time_tol", "dt_initial_s", "dt_max_s", "dt_min_s", "max_travel_radii"):
+        for name in ("time_tol", "dt_initial_s", "dt_max_s", "dt_min_s", "max_travel_radii"):
             _number(name, getattr(self, name), 0.0, low_open=True)
+        if self.newton_tol is not None:
+            _number("newton_tol", self.newton_tol, 0.0, low_open=True)
         if self.memory_limit_gb is not None:
             _number("memory_limit_gb", self.memory_limit_gb, 0.0, low_open=True)
-        if not 0.0 < self.remesh_below < 1.0:
-            raise InputError(f"remesh_below must lie in (0, 1), got {self.remesh_below!r}")
+        if not 0.0 < self.remesh_below <= 1.0:
+            raise InputError(f"remesh_below must lie in (0, 1] (1: a fresh mesh every step), got {self.remesh_below!r}")
 
-    def for_geometry(self, geometry: str) -> "Numerics":
-        """These numerics with the geometry's default mesh level filled in."""
-        if self.mesh_level is not None:
-            return self
-        return replace(self, mesh_level=1 if geometry == "axisymmetric" else 0)
+    def resolved(self, kind: str, geometry: str) -> "Numerics":
+        """These numerics with the defaults of a scene kind and geometry filled in."""
+        out = self
+        if out.mesh_level is None:
+            out = replace(out, mesh_level=1 if geometry == "axisymmetric" else 0)
+        if out.newton_tol is None:
+            out = replace(out, newton_tol=1e-8 if kind == "stationary" else 1e-6)
+        return out
 
 
 @dataclass(frozen=True)
@@ -196,7 +203,7 @@ class Scene:
     def __post_init__(self):
         if self.kind not in SCENE_KINDS:
             raise InputError(f"unknown scene {self.kind!r}; choose one of {SCENE_KINDS}")
-        object.__setattr__(self, "numerics", self.numerics.for_geometry(self.channel.geometry))
+        object.__setattr__(self, "numerics", self.numerics.resolved(self.kind, self.channel.geometry))
         room = self.channel.transverse_radius_um
         if self.cell.radius_um >= 0.95 * room:
             raise InputError(f"a cell of radius {self.cell.radius_um:g} µm does not fit into the channel "

@@ -638,7 +638,7 @@ class Passage:
             self.fail("cell touches wall", f"the cell surface comes within {row['wall_gap_um']:.3f} µm of the wall "
                                            f"at x = {x_um:.2f} µm")
         quality = float(np.min(out.state["geometry"]["det"] / system.reference_det))
-        if quality < self.numerics.remesh_below and x_um < self.x1_um:
+        if (quality < self.numerics.remesh_below or self.numerics.remesh_below >= 1.0) and x_um < self.x1_um:
             self._remesh()
 
 
