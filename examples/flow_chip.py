@@ -9,7 +9,8 @@ streamlines, pressure; like Fig. 3.3).
 """
 import sys
 
-from rtdc_analysis.sim.chip import RoiBoundary, plot_chip_flow, solve_chip_flow
+from rtdc_analysis.plots import plot_chip_flow
+from rtdc_analysis.sim.chip import RoiBoundary, solve_chip_flow
 from rtdc_analysis.sim.geometry import ChipGeometry
 
 model = sys.argv[1] if len(sys.argv) > 1 else "depth-averaged"

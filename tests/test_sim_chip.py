@@ -12,7 +12,8 @@ import pytest
 skfem = pytest.importorskip("skfem")
 pytest.importorskip("gmsh")
 
-from rtdc_analysis.sim.chip import RoiBoundary, compare_models, plot_chip_flow, solve_chip_flow  # noqa: E402
+from rtdc_analysis.plots import plot_chip_flow  # noqa: E402
+from rtdc_analysis.sim.chip import RoiBoundary, compare_models, solve_chip_flow  # noqa: E402
 from rtdc_analysis.sim.flow import developed_flow, power_law_pipe_profile  # noqa: E402
 from rtdc_analysis.sim.geometry import (  # noqa: E402
     ChipGeometry,

@@ -117,7 +117,8 @@ def _run_chip(args) -> int:
     import pathlib
 
     from rtdc_analysis.cli import CLIError
-    from rtdc_analysis.sim.chip import plot_chip_flow, solve_chip_flow
+    from rtdc_analysis.plots import plot_chip_flow
+    from rtdc_analysis.sim.chip import solve_chip_flow
     from rtdc_analysis.sim.geometry import ChipGeometry
 
     prefix = pathlib.Path(args.output)

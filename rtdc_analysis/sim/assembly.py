@@ -431,10 +431,13 @@ def navier_stokes(ns_forms, A, w, jacobian=True):
     return J, R
 
 
-def shape_derivative(ns_forms, A, w, *, frame_rate_s=0.0):
+def shape_derivative(ns_forms, A, w, *, frame_rate_s=0.0, elements=None):
     """∂R/∂X of the fluid residual with respect to the mesh node positions (CSR, N × d·n_nodes).
 
-    Column ``m·n_nodes + n`` belongs to coordinate m of P2 node n. Exact for
+    Column ``m·n_nodes + n`` belongs to coordinate m of P2 node n;
+    ``elements`` (indices) restricts it to the contributions of those elements
+    (the columns of their nodes are then exact for nodes that only they touch,
+    e.g. the elements around a boundary for that boundary's nodes). Exact for
     the forms of :meth:`~rtdc_analysis.sim.fluid.NavierStokesForms.coefficients`
     (steady, transient with a frozen u_prev, frame velocity); ``frame_rate_s``
     is ∂w_frame/∂X when the frame velocity is the mesh velocity of the
@@ -455,8 +458,9 @@ def shape_derivative(ns_forms, A, w, *, frame_rate_s=0.0):
     nodes, n_nodes = A["nodes"], A["n_nodes"]
     nlu = nsc * d
     vals, rows, cols = [], [], []
-    for e0 in range(0, E, A["step"]):
-        sl = slice(e0, min(E, e0 + A["step"]))
+    chunks = ([slice(e0, min(E, e0 + A["step"])) for e0 in range(0, E, A["step"])] if elements is None else
+              [elements[i:i + A["step"]] for i in range(0, len(elements), A["step"])])
+    for sl in chunks:
         c = _fluid_chunk(ns_forms, A, w, sl)
         phi, G, psi, dxw, eta, T, Dv, S, ug = (c[k] for k in ("phi", "G", "psi", "dxw", "eta", "T", "Dv", "S", "ug"))
         Ec = phi.shape[1]

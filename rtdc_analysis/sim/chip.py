@@ -38,7 +38,7 @@ API
     (points and velocities on the ROI planes Γ_f for the FSI sub-model;
     ``.save(path)`` / :meth:`RoiBoundary.load`, ``.interpolator()``),
     ``save(path)`` VTU or XDMF via meshio, ``cost`` (DOFs, time, memory).
-:func:`plot_chip_flow` Fig. 3.3-like picture (speed and streamlines of the
+:func:`rtdc_analysis.plots.plot_chip_flow` Fig. 3.3-like picture (speed and streamlines of the
     whole chip; ROI close-up with speed above and pressure/isobars below y = 0).
 :func:`compare_models` what each cheaper model gets wrong against the 3D
     reference: ROI inflow profiles, centreline velocity, pressure drops
@@ -57,7 +57,7 @@ import numpy as np
 
 from rtdc_analysis.sim.geometry import UM, ChipGeometry
 
-__all__ = ["MODELS", "ChipFlow", "RoiBoundary", "solve_chip_flow", "plot_chip_flow", "compare_models",
+__all__ = ["MODELS", "ChipFlow", "RoiBoundary", "solve_chip_flow", "compare_models",
            "comparison_samples", "compare_samples"]
 
 MODELS = ("3d", "depth-averaged", "axisymmetric")
@@ -576,69 +576,3 @@ def compare_models(results: dict, reference: str = "3d", n_axis: int = 241, n_pr
         for key in ("u_axis_m_s", "u_roi_y_m_s", "u_roi_z_m_s"):
             m[key] = np.asarray(m[key])
     return {"models": models, "x_axis_um": np.asarray(samples[reference]["x_axis_um"])}
-
-
-def plot_chip_flow(flow: ChipFlow, path=None, *, roi_x_um: Optional[tuple] = None, grid: int = 400):
-    """Fig. 3.3-like figure: top, the chip mid-plane speed with streamlines; bottom, the ROI
-    close-up with speed and streamlines above y = 0 and the pressure with isobars below.
-    Returns the matplotlib figure (saved to ``path`` if given)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import matplotlib.tri as mtri
-
-    T, U, P = flow.midplane_triangulation()
-    speed = np.hypot(U[0], U[1])
-    g = flow.geometry
-    fig, axes = plt.subplots(2, 1, figsize=(10, 8), gridspec_kw={"height_ratios": [1.2, 1]})
-    # mirror the y ≥ 0 half
-    Tm = mtri.Triangulation(np.concatenate([T.x, T.x]), np.concatenate([T.y, -T.y]),
-                            np.vstack([T.triangles, T.triangles + T.x.size]))
-    sp_m = np.concatenate([speed, speed])
-
-    interp_x = mtri.LinearTriInterpolator(T, U[0])
-    interp_y = mtri.LinearTriInterpolator(T, U[1])
-
-    def stream(ax, x0, x1, y0, y1, mask_lower=False):
-        gx, gy = np.linspace(x0, x1, grid), np.linspace(y0, y1, max(20, int(grid * (y1 - y0) / (x1 - x0))))
-        GX, GY = np.meshgrid(gx, gy)
-        # interpolate on the computed half y ≥ 0 (a mirrored copy would duplicate the y = 0 nodes)
-        fx = interp_x(GX, np.abs(GY))
-        fy = interp_y(GX, np.abs(GY)) * np.sign(GY)
-        if mask_lower:
-            fx = np.ma.masked_where(GY < 0, fx)
-            fy = np.ma.masked_where(GY < 0, fy)
-        ax.streamplot(gx, gy, fx.filled(np.nan), fy.filled(np.nan), color="w", density=1.2, linewidth=0.5,
-                      arrowsize=0.5)
-
-    ax = axes[0]
-    tpc = ax.tripcolor(Tm, sp_m, shading="gouraud", cmap="viridis")
-    stream(ax, g.x_sample_inlet_um, g.x_outlet_um, -g.y_sheath_inlet_um, g.y_sheath_inlet_um)
-    fig.colorbar(tpc, ax=ax, label="|u| at z = 0 [m/s]")
-    ax.set_aspect("equal")
-    ax.set_title(f"RT-DC chip, {flow.model} model: velocity magnitude and streamlines (mid-plane)")
-    ax.set_xlabel("x [µm]")
-    ax.set_ylabel("y [µm]")
-
-    ax = axes[1]
-    x0, x1 = (g.roi_x_um if roi_x_um is None else roi_x_um)
-    ylim = 0.5 * float(g.width_at_um(x0))
-    tpc = ax.tripcolor(Tm, np.where(np.arange(Tm.x.size) < T.x.size, sp_m, np.nan), shading="gouraud", cmap="viridis")
-    p_m = np.concatenate([P, P]) / 1e3
-    Tlow = mtri.Triangulation(Tm.x, Tm.y, Tm.triangles[T.triangles.shape[0]:])
-    pc = ax.tripcolor(Tlow, p_m, shading="gouraud", cmap="magma")
-    ax.tricontour(Tlow, p_m, levels=15, colors="k", linewidths=0.4)
-    stream(ax, x0, x1, 0.0, ylim, mask_lower=True)
-    fig.colorbar(tpc, ax=ax, label="|u| [m/s] (y > 0)")
-    fig.colorbar(pc, ax=ax, label="p [kPa] (y < 0)")
-    ax.set_xlim(x0, x1)
-    ax.set_ylim(-ylim, ylim)
-    ax.set_aspect("equal")
-    ax.set_title("ROI: speed and streamlines (top), pressure and isobars (bottom)")
-    ax.set_xlabel("x [µm]")
-    ax.set_ylabel("y [µm]")
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(path, dpi=150)
-    return fig

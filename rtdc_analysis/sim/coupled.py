@@ -265,10 +265,21 @@ class StepData:
 
 
 class CoupledSystem:
-    """Residual and exact Jacobian of the coupled fluid, cell and mesh-motion equations."""
+    """Residual and Jacobian of the coupled fluid, cell and mesh-motion equations.
 
-    def __init__(self, fluid: FluidSpace, cell: CellSpace, motion, *, solid_reference: Optional[np.ndarray] = None):
+    ``mesh_unknowns=True``: the mesh displacement D is part of the unknowns and
+    the Jacobian is exact (the shape derivative on every element).
+    ``mesh_unknowns=False``: the mesh follows the cell — D is the harmonic
+    extension of the interface displacement at every evaluation — and the
+    Jacobian keeps the shape derivative of the elements on Γ_c (the interior
+    mesh motion is left out of it: measured on passage steps, Newton then
+    contracts as fast as with the exact Jacobian, on a system half the size).
+    """
+
+    def __init__(self, fluid: FluidSpace, cell: CellSpace, motion, *, solid_reference: Optional[np.ndarray] = None,
+                 mesh_unknowns: bool = True):
         self.fluid, self.cell, self.motion = fluid, cell, motion
+        self.has_mesh_unknowns = bool(mesh_unknowns)
         self.mesh0 = fluid.mesh
         self.dim = d = fluid.dim
         self.co_moving = fluid.frame == "co-moving"
@@ -276,7 +287,7 @@ class CoupledSystem:
         self.n_y = fluid.n_y
         self.n_s = cell.free.size
         self.n_lam = 1 if (self.co_moving and cell.translation_vector is not None) else 0
-        self.n_D = [f.size for f in motion.free]
+        self.n_D = [f.size for f in motion.free] if mesh_unknowns else []
         self.offsets = np.cumsum([0, self.n_y, self.n_s, self.n_lam] + self.n_D)
         self.size = int(self.offsets[-1])
         s_pos = -np.ones(cell.basis.N, dtype=np.int64)
@@ -302,6 +313,8 @@ class CoupledSystem:
         self.K_gamma = sp.vstack([motion.K[motion.free[k]] @ self.C_gamma[k * n:(k + 1) * n]
                                   for k in range(d)]).tocsr()
         self.reference_det = assembly.moved_geometry(fluid.space, fluid.mesh.doflocs)["det"]
+        #: the fluid elements with a node on Γ_c (the shape derivative of the interface's nodes)
+        self.interface_elements = np.flatnonzero(np.any(np.isin(fluid.space.nodes, f_if), axis=0))
         self.translation = None
         #: cell DOFs at which the fluid mesh is undisplaced (non-zero after a remeshing, and in the lab frame)
         self.solid_reference = np.zeros(self.n_s) if solid_reference is None else np.asarray(solid_reference)
@@ -310,20 +323,23 @@ class CoupledSystem:
     # -- index maps ----------------------------------------------------------------
     def split(self, Y):
         o = self.offsets
-        D = [Y[o[3 + k]:o[4 + k]] for k in range(self.dim)]
+        D = [Y[o[3 + k]:o[4 + k]] for k in range(len(self.n_D))]
         return Y[o[0]:o[1]], Y[o[1]:o[2]], Y[o[2]:o[3]], D
 
     def join(self, y, xs, lam, D) -> np.ndarray:
         return np.concatenate([y, xs, np.atleast_1d(lam)[: self.n_lam]] + list(D))
 
     def mesh_displacement(self, xs, D) -> np.ndarray:
-        """(d, n_nodes) fluid-node displacement: free entries D, interface = the cell's, zero elsewhere."""
+        """(d, n_nodes) fluid-node displacement: free entries D (or the extension of Γ_c's), interface = the cell's."""
+        if not self.has_mesh_unknowns:
+            delta = self.cell.full_state(xs - self.solid_reference)[self.cell.node_dofs[:, self.cell.interface_nodes]]
+            return self.motion.extend(delta)
         flat = self.C_gamma @ (xs - self.solid_reference) + self.C_mesh @ np.concatenate(D)
         return flat.reshape(self.dim, self.n_nodes)
 
     def mesh_unknowns(self, displacement: np.ndarray) -> list:
-        """The free mesh unknowns D of a (d, n_nodes) node displacement."""
-        return [displacement[k, self.motion.free[k]] for k in range(self.dim)]
+        """The free mesh unknowns D of a (d, n_nodes) node displacement (none when the mesh follows the cell)."""
+        return [displacement[k, self.motion.free[k]] for k in range(len(self.n_D))]
 
     def _blocks_and_floors(self):
         o = self.offsets
@@ -377,12 +393,13 @@ class CoupledSystem:
         extra = step.inertia(positions) if step.inertia is not None else {}
         kv = step.kelvin_voigt or {}
         if jacobian:
-            Jf, Rf, Jx = fluid.forms.assemble_coupled(geometry, z, frame_rate_s=step.frame_rate_s, **extra)
+            Jf, Rf, Jx = fluid.forms.assemble_coupled(
+                geometry, z, frame_rate_s=step.frame_rate_s,
+                shape_elements=None if self.has_mesh_unknowns else self.interface_elements, **extra)
             Ks, Rs = cell.material.assemble(cell.basis, x, **kv)
         else:
             Rf = fluid.forms.assemble_residual(geometry, z, **extra)
             Rs = cell.material.assemble_residual(cell.basis, x, **kv)
-        D_all = np.concatenate(D)
         F = [fluid.rows @ Rf, Rs[cell.free] + self.P @ Rf]
         if self.n_lam:
             if self.translation is None:
@@ -390,7 +407,8 @@ class CoupledSystem:
                 self.translation = cell.scaled_translation(K0)
             F[1] = F[1] + self.translation * lam[0]
             F.append(np.array([self.translation @ xs]))
-        F.append(self.K_free @ D_all + self.K_gamma @ (xs - self.solid_reference))
+        if self.has_mesh_unknowns:
+            F.append(self.K_free @ np.concatenate(D) + self.K_gamma @ (xs - self.solid_reference))
         R = np.concatenate(F)
         state = {"z": z, "x": x, "positions": positions, "geometry": geometry, "disp": disp, "Rf": Rf}
         if not jacobian:
@@ -399,17 +417,19 @@ class CoupledSystem:
         Jfs = (Jx @ self.C_gamma).tocsr()
         if step.a0:
             Jfs = Jfs + step.a0 * (Jf @ self.Q)
-        JxM = (Jx @ self.C_mesh).tocsr()
         Kss = Ks[cell.free][:, cell.free]
         lam_col = [sp.csr_matrix(self.translation[:, None])] if self.n_lam else []
         none = [None] if self.n_lam else []
+        mesh = self.has_mesh_unknowns
+        JxM = [(Jx @ self.C_mesh).tocsr()] if mesh else []
         blocks = [
-            [fluid.rows @ JfT, fluid.rows @ Jfs] + none + [fluid.rows @ JxM],
-            [self.P @ JfT, Kss + self.P @ Jfs] + lam_col + [self.P @ JxM],
+            [fluid.rows @ JfT, fluid.rows @ Jfs] + none + [fluid.rows @ M for M in JxM],
+            [self.P @ JfT, Kss + self.P @ Jfs] + lam_col + [self.P @ M for M in JxM],
         ]
         if self.n_lam:
-            blocks.append([None, sp.csr_matrix(self.translation[None, :]), None, None])
-        blocks.append([None, self.K_gamma] + none + [self.K_free])
+            blocks.append([None, sp.csr_matrix(self.translation[None, :]), None] + [None] * mesh)
+        if mesh:
+            blocks.append([None, self.K_gamma] + none + [self.K_free])
         return R, sp.bmat(blocks, format="csr"), state
 
     def structural_pattern(self) -> np.ndarray:
@@ -436,15 +456,17 @@ class CoupledSystem:
         T, rows_f = abs(fluid.T), abs(fluid.rows)
         JfT = Jf @ T
         Jfs = Jx @ abs(self.C_gamma) + Jf @ self.Q
-        JxM = Jx @ self.C_mesh
+        mesh = self.has_mesh_unknowns
+        JxM = [Jx @ self.C_mesh] if mesh else []
         Kss = Ks[cell.free][:, cell.free]
         lam = [sp.csr_matrix(np.ones((self.n_s, 1)))] if self.n_lam else []
         none = [None] if self.n_lam else []
-        blocks = [[rows_f @ JfT, rows_f @ Jfs] + none + [rows_f @ JxM],
-                  [self.P @ JfT, Kss + self.P @ Jfs] + lam + [self.P @ JxM]]
+        blocks = [[rows_f @ JfT, rows_f @ Jfs] + none + [rows_f @ M for M in JxM],
+                  [self.P @ JfT, Kss + self.P @ Jfs] + lam + [self.P @ M for M in JxM]]
         if self.n_lam:
-            blocks.append([None, sp.csr_matrix(np.ones((1, self.n_s))), None, None])
-        blocks.append([None, abs(self.K_gamma)] + none + [abs(self.K_free)])
+            blocks.append([None, sp.csr_matrix(np.ones((1, self.n_s))), None] + [None] * mesh)
+        if mesh:
+            blocks.append([None, abs(self.K_gamma)] + none + [abs(self.K_free)])
         M = sp.bmat(blocks, format="csr")
         M.sort_indices()
         rows = np.repeat(np.arange(M.shape[0], dtype=np.int64), np.diff(M.indptr))

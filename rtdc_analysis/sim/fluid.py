@@ -73,7 +73,7 @@ the discrete problem is consistent (no added streamline/crosswind or pressure
 diffusion, which the seed needed with its equal-order P1/P1 COMSOL elements)
 and the velocity is second-order accurate: wall shear rates and the normal
 stress on a cell surface — what the cell feels — converge one order faster
-than with P1 velocities. The channel Reynolds number is ≈ 0.3 (reference.md),
+than with P1 velocities. The channel Reynolds number is ≈ 0.3 (ρ u_mean D_h/η_app of :func:`.flow.developed_flow`),
 so the Galerkin convection term needs no upwinding. Cost: about 4× the
 velocity DOFs of P1 per element, recovered by needing far fewer elements for
 the same accuracy.
@@ -492,12 +492,15 @@ class NavierStokesForms:
         w = self.coefficients(basis, x, **{k: v for k, v in kwargs.items() if k != "frame_rate_s"})
         return fast.shape_derivative(self, fast.assembly_data(basis), w, frame_rate_s=kwargs.get("frame_rate_s", 0.0))
 
-    def assemble_coupled(self, basis, x, *, frame_rate_s: float = 0.0, **kwargs):
-        """(Jacobian, residual, shape derivative) at ``x`` from one evaluation of the coefficients."""
+    def assemble_coupled(self, basis, x, *, frame_rate_s: float = 0.0, shape_elements=None, **kwargs):
+        """(Jacobian, residual, shape derivative) at ``x`` from one evaluation of the coefficients.
+
+        ``shape_elements``: the elements whose contributions to the shape derivative are wanted (all by default).
+        """
         A = fast.assembly_data(basis)
         w = self.coefficients(A, x, **kwargs)
         J, R = fast.navier_stokes(self, A, w, jacobian=True)
-        return J, R, fast.shape_derivative(self, A, w, frame_rate_s=frame_rate_s)
+        return J, R, fast.shape_derivative(self, A, w, frame_rate_s=frame_rate_s, elements=shape_elements)
 
     # -- the forms -----------------------------------------------------------------
     def _build_forms(self):

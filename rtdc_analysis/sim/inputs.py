@@ -115,7 +115,7 @@ class Channel:
 
     @property
     def transverse_radius_um(self) -> float:
-        """The room the cell has: the equivalent radius (Newtonian factor 0.54693·W, reference.md), or the
+        """The room the cell has: the equivalent radius (the Newtonian equal-resistance factor 0.54693·W of :func:`.flow.equivalent_channel`), or the
         half-width of the square duct. For input checks: no mesh or solve."""
         return 0.54693 * self.width_um if self.geometry == "axisymmetric" else 0.5 * self.width_um
 

@@ -287,7 +287,7 @@ class Passage:
         y = self._solve_fluid(start)
         z_full = fluid.state(y, v_if, 1.0)
         z_record = z_full if scene.kind == "outflow" else fluid.state(np.zeros_like(y), v_if, 0.0)
-        D0 = [np.zeros(f.size) for f in self.mesh.system.motion.free]
+        D0 = self.mesh.system.mesh_unknowns(np.zeros_like(fluid.mesh.doflocs))
         self.mesh.states.append((y, D0, fluid.mesh.doflocs.copy(), 1.0))
         self.transfer_ramp = 1.0
         self._record(self.states[-1], self.mesh, fluid.mesh.doflocs, z_record, velocity0,
@@ -320,7 +320,7 @@ class Passage:
         fluid = FluidSpace(fm.mesh, self.forms, cell, interface_nodes=fm.interface_nodes, frame="lab",
                            inflow=self.inflow)
         motion = MeshMotion(fm.mesh, fm.interface_nodes, sliding_walls=True)
-        system = CoupledSystem(fluid, cell, motion, solid_reference=solid_state[cell.free].copy())
+        system = CoupledSystem(fluid, cell, motion, solid_reference=solid_state[cell.free].copy(), mesh_unknowns=False)
         if self.chord is not None:
             self.chord.free()
             self.chord = None
@@ -452,8 +452,11 @@ class Passage:
         system, fluid = mesh.system, mesh.fluid
         motion = system.motion
         pos_pred = self.cell.interface_positions(solid_pred)
-        disp = motion.extend(pos_pred - mesh.reference_positions)
-        D = system.mesh_unknowns(disp)
+        disp = None
+        D = []
+        if system.has_mesh_unknowns:
+            disp = motion.extend(pos_pred - mesh.reference_positions)
+            D = system.mesh_unknowns(disp)
         if mesh.states:
             ys = [s[0] for s in mesh.states[-3:]]
             ramp_last = mesh.states[-1][3]
