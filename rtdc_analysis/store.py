@@ -36,7 +36,6 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
-import os
 import pathlib
 import socket
 import subprocess
@@ -45,6 +44,8 @@ from typing import Iterable, Mapping
 
 import numpy as np
 import pandas as pd
+
+from rtdc_analysis.errors import InputError
 
 __all__ = [
     "RunRecord",
@@ -64,7 +65,7 @@ FORMAT_VERSION = 1
 STATUSES = ("done", "failed")
 
 
-class StoreFormatError(ValueError):
+class StoreFormatError(InputError):
     """A file is not a reference-curve store, or its contents are damaged."""
 
 
@@ -238,24 +239,19 @@ def _write_run(h5, rec: RunRecord) -> None:
 
 
 def _atomic_h5(path: pathlib.Path, fill) -> pathlib.Path:
-    """Write an HDF5 file through a temporary name in the same folder, then rename."""
+    """Write an HDF5 file atomically (:mod:`rtdc_analysis.io.atomic`), replacing ``path``."""
     import h5py
+
+    from rtdc_analysis.io import atomic
 
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
+    with atomic.atomic_path(path, overwrite=True) as tmp:
         with h5py.File(tmp, "w") as h5:
             h5.attrs["format"] = FORMAT
             h5.attrs["format_version"] = FORMAT_VERSION
             h5.attrs["created"] = utc_now()
             fill(h5)
-        with open(tmp, "rb+") as fh:  # the data must be on disk before the rename
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

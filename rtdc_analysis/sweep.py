@@ -521,9 +521,10 @@ def _prepare(config: SweepConfig, out_dir: pathlib.Path, retry_failed: bool):
     """Pending specs; damaged results are moved aside, leftovers of killed writes removed."""
     (out_dir / "runs").mkdir(parents=True, exist_ok=True)
     (out_dir / "logs").mkdir(parents=True, exist_ok=True)
-    for tmp in (out_dir / "runs").glob(".*.tmp"):
-        tmp.unlink()  # a write interrupted by a kill: its run is redone
-        _log(out_dir, f"removed unfinished write {tmp.name}")
+    from rtdc_analysis.io import atomic
+
+    for tmp in atomic.remove_stale_temporaries(out_dir / "runs"):
+        _log(out_dir, f"removed unfinished write {tmp.name}")  # a killed write: redone
     pending, skipped = [], 0
     for spec in config.runs:
         path, _ = _paths(out_dir, spec.run_id)
@@ -550,9 +551,9 @@ def _write_manifest(config: SweepConfig, out_dir: pathlib.Path, version: str) ->
                 "written": _store.utc_now(),
                 "runs": [{"run_id": r.run_id, "label": r.label, "runner": r.runner,
                           "parameters": _store._jsonable(r.parameters)} for r in config.runs]}
-    tmp = out_dir / ".sweep.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, out_dir / "sweep.json")
+    from rtdc_analysis.io import atomic
+
+    atomic.write_text(out_dir / "sweep.json", json.dumps(manifest, indent=1), overwrite=True)
 
 
 #: times a run is retried on another worker after its worker died, before it is

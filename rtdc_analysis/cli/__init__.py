@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from rtdc_analysis.errors import InputError
+
 #: sub-command name -> module under rtdc_analysis.cli (order = order in --help)
 SUBCOMMANDS = {
     "measure": "measure",
@@ -33,8 +35,20 @@ Run 'rtdc-analysis <command> --help' for what a command needs and writes.
 """
 
 
-class CLIError(Exception):
-    """A user-facing error: printed without a traceback, exit code 2."""
+class CLIError(InputError):
+    """A user-facing error raised by a command: printed as one line, exit code 2."""
+
+
+#: OS errors about a path the user gave: one line too (file, reason)
+_PATH_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, IsADirectoryError,
+                NotADirectoryError)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    if isinstance(exc, OSError) and not isinstance(exc, InputError) and exc.filename:
+        text = f"{exc.filename}: {exc.strerror or text}"
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -68,12 +82,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except CLIError as exc:
-        print(f"rtdc-analysis {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, ValueError, OSError) as exc:
-        # library errors are written for users: show them without a traceback
-        print(f"rtdc-analysis {args.command}: error: {exc}", file=sys.stderr)
+    except (InputError, *_PATH_ERRORS) as exc:
+        # user errors name what to fix: one line, no traceback; anything else is a
+        # bug and keeps its traceback
+        print(f"rtdc-analysis {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
 
 

@@ -45,12 +45,8 @@ def add_arguments(p):
 def run(args) -> int:
     import pathlib
 
-    import numpy as np
-    import pandas as pd
-    from tqdm import tqdm
-
-    from rtdc_analysis import contour, io
     from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.io import atomic
 
     if args.example:
         if args.input:
@@ -68,21 +64,47 @@ def run(args) -> int:
         pathlib.Path(src.stem + "_measures.csv")
     if out.suffix.lower() not in (".csv", ".rtdc"):
         raise CLIError(f"{out}: output must end in .csv or .rtdc")
-    if out.exists() and not args.overwrite:
-        raise CLIError(f"{out}: exists (use --overwrite to replace it)")
     if args.chunk_size < 1:
         raise CLIError("--chunk-size must be at least 1")
-    kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
+    if args.pixel_size is not None and not args.pixel_size > 0:
+        raise CLIError(f"--pixel-size must be a positive number of µm, got {args.pixel_size:g}")
+    if src.suffix.lower() != ".rtdc" and out.suffix.lower() == ".rtdc":
+        raise CLIError("contour files are measured into .csv; .rtdc output needs a recording")
+    with atomic.claim(out, overwrite=args.overwrite, inputs=[src]):
+        return _measure(args, src, out)
 
+
+def _measure(args, src, out) -> int:
+    import sys
+
+    import numpy as np
+    import pandas as pd
+    from tqdm import tqdm
+
+    from rtdc_analysis import contour, io
+    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.io import atomic
+
+    kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
     if src.suffix.lower() == ".rtdc":
-        f = io.read_rtdc(src)
-        with f:
+        with io.read_rtdc(src) as f:
             px = args.pixel_size or f.pixel_size_um
             parts = []
             n = len(f)
-            has_masks = "mask" in f._events
+            has_masks = f.has_stack("mask")
             if not has_masks and not f.has_contours:
                 raise CLIError(f"{src}: has neither masks nor contours to measure")
+            if out.suffix.lower() == ".rtdc":
+                lacking = [k for k in io.REQUIRED_META
+                           if k not in f.meta and k != "experiment:event count"]
+                if lacking:
+                    raise CLIError(f"{src}: lacks the metadata {', '.join(lacking)} that an "
+                                   ".rtdc output needs; measure into a table instead "
+                                   "(-o NAME.csv)")
+            if n == 0:
+                print(f"rtdc-analysis measure: warning: {src} holds no events; nothing written",
+                      file=sys.stderr)
+                return 1
             with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000) as bar:
                 if has_masks:
                     for start, chunk in f.iter_chunks("mask", args.chunk_size):
@@ -94,22 +116,25 @@ def run(args) -> int:
                         parts.append(contour.measure(f.contours(start, stop), px, **kw))
                         bar.update(stop - start)
             table = pd.concat(parts, ignore_index=True)
-            for keep in ("frame", "time", "index"):
-                if keep in f.features:
-                    table.insert(0, keep, f[keep])
+            if len(table) != n:  # never a table that does not line up with the events
+                raise RuntimeError(f"{src}: measured {len(table)} rows for {n} events")
             if out.suffix.lower() == ".rtdc":
-                io.write_rtdc(out, table, dict(f.meta), images=f["image"][:]
-                              if "image" in f._events else None,
-                              masks=f["mask"][:] if has_masks else None,
-                              overwrite=args.overwrite)
+                # the input's own data (images, masks, contours, features we do not
+                # compute such as aspect or bright_avg, traces, logs) are carried over
+                io.write_rtdc(out, table, dict(f.meta), carry_from=f, overwrite=args.overwrite)
             else:
-                table.to_csv(out, index=False)
+                for keep in ("frame", "time", "index"):
+                    if keep in f.features:
+                        table.insert(0, keep, f[keep])
+                atomic.write_csv(out, table, overwrite=args.overwrite)
     else:
         cs = io.read_contours(src, pixel_size_um=args.pixel_size)
+        if len(cs) == 0:
+            print(f"rtdc-analysis measure: warning: {src} holds no contours; nothing written",
+                  file=sys.stderr)
+            return 1
         table = cs.measure(**kw)
-        if out.suffix.lower() == ".rtdc":
-            raise CLIError("contour files are measured into .csv; .rtdc output needs a recording")
-        table.to_csv(out, index=False)
+        atomic.write_csv(out, table, overwrite=args.overwrite)
 
     bad = (table["error"] != "").sum()
     ok = table[table["error"] == ""]

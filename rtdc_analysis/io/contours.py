@@ -173,8 +173,13 @@ def read_contours(source, unit: str | None = None, pixel_size_um: float | None =
 
 
 def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None = None,
-                   pixel_size_um: float | None = None) -> pathlib.Path:
-    """Write contours as CSV (long table) or HDF5 (points + offsets)."""
+                   pixel_size_um: float | None = None, *, overwrite: bool = False) -> pathlib.Path:
+    """Write contours as CSV (long table) or HDF5 (points + offsets), atomically.
+
+    An existing file is replaced only with ``overwrite``.
+    """
+    from rtdc_analysis.io import atomic
+
     cs = _from_arrays(contours, unit, pixel_size_um)
     path = pathlib.Path(path)
     suffix = path.suffix.lower()
@@ -192,11 +197,11 @@ def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None 
         if table is not None:
             for c in table.columns:
                 df[c] = np.repeat(table[c].to_numpy(), np.diff(cs.offsets))
-        df.to_csv(path, index=False)
+        atomic.write_csv(path, df, overwrite=overwrite)
     elif suffix in (".h5", ".hdf5", ".hdf"):
         import h5py
 
-        with h5py.File(path, "w") as h5:
+        with atomic.atomic_path(path, overwrite=overwrite) as tmp, h5py.File(tmp, "w") as h5:
             g = h5.create_group("contours")
             g.create_dataset("points", data=cs.points)
             g.create_dataset("offsets", data=cs.offsets)

@@ -311,15 +311,18 @@ def resolve_lut(lut) -> LookupTable:
 
 
 def write_lut(path: str | os.PathLike, lut: LookupTable, *, comment: str = "",
-              float_format: str = "%.5e") -> pathlib.Path:
+              float_format: str = "%.5e", overwrite: bool = False) -> pathlib.Path:
     """Write ``lut`` in dclab's text format; returns the path.
 
     ``comment`` (free text, several lines allowed) goes above the metadata, e.g.
     how the table was simulated. ``float_format`` defaults to dclab's 6
     significant digits; pass ``"%.17g"`` for a lossless round trip.
     The file is readable by :func:`read_lut` and by dclab's ``load_mtext`` /
-    ``get_emodulus(lut_data=path)``.
+    ``get_emodulus(lut_data=path)``. Written atomically; an existing file is
+    replaced only with ``overwrite``.
     """
+    from rtdc_analysis.io import atomic
+
     if not isinstance(lut, LookupTable):
         raise TypeError("write_lut needs a LookupTable (see LookupTable.from_arrays)")
     path = pathlib.Path(path)
@@ -343,5 +346,4 @@ def write_lut(path: str | os.PathLike, lut: LookupTable, *, comment: str = "",
         header.append(f"{col} [{unit}]" if unit else col)
     out.append("# " + "\t".join(header))
     body = "\n".join("\t".join(float_format % v for v in row) for row in lut.data)
-    path.write_text("\n".join(out) + "\n" + body + "\n")
-    return path
+    return atomic.write_text(path, "\n".join(out) + "\n" + body + "\n", overwrite=overwrite)

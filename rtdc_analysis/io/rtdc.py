@@ -32,9 +32,12 @@ import hdf5plugin  # noqa: F401  (registers the Zstd and other HDF5 filters)
 import numpy as np
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "RTDCFile",
     "RTDCFormatError",
+    "MissingFeatureError",
     "read_rtdc",
     "write_rtdc",
     "make_meta",
@@ -67,8 +70,15 @@ REQUIRED_META = (
 )
 
 
-class RTDCFormatError(ValueError):
+class RTDCFormatError(InputError):
     """A file is not a readable .rtdc file; the message names file and cause."""
+
+
+class MissingFeatureError(InputError, KeyError):
+    """A feature asked for is not in the file (a KeyError too, for ``in``-style callers)."""
+
+    def __str__(self):
+        return str(self.args[0]) if self.args else ""
 
 
 def _decode(v):
@@ -116,12 +126,19 @@ class RTDCFile:
             self.meta = {k: _decode(v) for k, v in self._h5.attrs.items()}
             self._events = self._h5["events"]
             self._extra = self._h5[EXTRA_GROUP] if EXTRA_GROUP in self._h5 else None
+            if self._extra is not None and not isinstance(self._extra, h5py.Group):
+                self._extra = None
             self.features = self._scalar_features()
             self._check_filters()
             self._n = self._count_events()
-        except Exception:
+            self._stack_problem = self._check_stacks()
+        except RTDCFormatError:
             self._h5.close()
             raise
+        except Exception as exc:  # noqa: BLE001 - a damaged structure (h5py OSError, KeyError …)
+            self._h5.close()
+            raise RTDCFormatError(f"{self.path}: damaged .rtdc file, its structure cannot be "
+                                  f"read ({type(exc).__name__}: {exc})") from exc
 
     # -- structure -----------------------------------------------------
     def _scalar_features(self) -> list[str]:
@@ -156,9 +173,13 @@ class RTDCFile:
             lengths[name] = len(self._dataset(name))
         for name in IMAGE_FEATURES:
             if name in self._events and name != "image_bg":
-                lengths[name] = self._events[name].shape[0]
+                lengths[name] = self._events[name].shape[0] if self._events[name].ndim else 0
         if "contour" in self._events:
             lengths["contour"] = len(self._events["contour"])
+        if "trace" in self._events and isinstance(self._events["trace"], h5py.Group):
+            for key, obj in self._events["trace"].items():
+                if isinstance(obj, h5py.Dataset) and obj.ndim:
+                    lengths[f"trace/{key}"] = obj.shape[0]
         declared = self.meta.get("experiment:event count")
         if not lengths:
             return int(declared or 0)
@@ -168,14 +189,54 @@ class RTDCFile:
             desc = ", ".join(f"{k} ({v} of {n})" for k, v in sorted(short.items()))
             raise RTDCFormatError(
                 f"{self.path}: features have inconsistent event counts — truncated file? {desc}")
+        if isinstance(declared, (int, float, np.integer, np.floating)) and declared > 0 \
+                and declared != n:
+            raise RTDCFormatError(
+                f"{self.path}: metadata 'experiment:event count' says {declared:g} events, "
+                f"the data hold {n}")
         return n
+
+    def _check_stacks(self) -> str:
+        """Why the image stacks cannot be used ("" if they can): shapes vs each other and the ROI."""
+        shapes = {name: self._events[name].shape for name in IMAGE_FEATURES
+                  if name in self._events and isinstance(self._events[name], h5py.Dataset)}
+        for name, shape in shapes.items():
+            if len(shape) != 3:
+                return (f"events/{name} has shape {shape}; an image stack must be "
+                        "(events, height, width)")
+        frames = {shape[1:] for shape in shapes.values()}
+        if len(frames) > 1:
+            desc = ", ".join(f"{k} {v[1]}×{v[2]}" for k, v in shapes.items())
+            return f"the image stacks differ in size (height × width px): {desc}"
+        roi = (self.meta.get("imaging:roi size y"), self.meta.get("imaging:roi size x"))
+        if frames and all(isinstance(v, (int, float, np.integer, np.floating)) and v > 0
+                          for v in roi):
+            (hw,) = frames
+            if tuple(int(v) for v in roi) != tuple(hw):
+                name = "mask" if "mask" in shapes else next(iter(shapes))
+                return (f"events/{name} images are {hw[0]}×{hw[1]} px (height × width) but "
+                        f"the metadata 'imaging:roi size y/x' say {int(roi[0])}×{int(roi[1])}")
+        return ""
+
+    def has_stack(self, name: str) -> bool:
+        """Whether the file has the image stack ``name`` (image, image_bg, mask)."""
+        return name in self._events and isinstance(self._events[name], h5py.Dataset)
+
+    def stack(self, name: str) -> h5py.Dataset:
+        """The image stack ``name`` as a lazy h5py dataset, after its shape checks."""
+        if not self.has_stack(name):
+            raise RTDCFormatError(f"{self.path}: no '{name}' stack in this file")
+        if self._stack_problem:
+            raise RTDCFormatError(f"{self.path}: {self._stack_problem}")
+        return self._events[name]
 
     def _dataset(self, name: str) -> h5py.Dataset:
         if name in self._events and isinstance(self._events[name], h5py.Dataset):
             return self._events[name]
         if self._extra is not None and name in self._extra:
             return self._extra[name]
-        raise KeyError(f"{self.path}: no feature '{name}' (available: {', '.join(self.features)})")
+        raise MissingFeatureError(f"{self.path}: no feature '{name}' (available: "
+                                  f"{', '.join(self.features)})")
 
     # -- metadata --------------------------------------------------------
     def _meta_number(self, key: str, what: str, required: bool) -> float | None:
@@ -214,41 +275,49 @@ class RTDCFile:
     def __getitem__(self, name: str):
         """A scalar feature as a numpy array; an image stack as a lazy h5py dataset."""
         if name in IMAGE_FEATURES:
-            if name not in self._events:
-                raise KeyError(f"{self.path}: no '{name}' stack in this file")
-            return self._events[name]
+            return self.stack(name)
         ds = self._dataset(name)
         try:
             return ds[:]
-        except OSError as exc:
+        except Exception as exc:  # noqa: BLE001 - damaged data: h5py OSError, ValueError …
             raise RTDCFormatError(f"{self.path}: cannot read feature '{name}' ({exc})") from exc
 
     def iter_chunks(self, name: str, chunk_size: int = 1000) -> Iterator[tuple[int, np.ndarray]]:
         """Yield ``(start_index, array)`` chunks of a feature or image stack."""
         if chunk_size < 1:
-            raise ValueError("chunk_size must be >= 1")
-        ds = self[name] if name in IMAGE_FEATURES else self._dataset(name)
+            raise InputError("chunk_size must be >= 1")
+        ds = self.stack(name) if name in IMAGE_FEATURES else self._dataset(name)
         for start in range(0, ds.shape[0], chunk_size):
             try:
-                yield start, ds[start:start + chunk_size]
-            except OSError as exc:
+                chunk = ds[start:start + chunk_size]
+            except Exception as exc:  # noqa: BLE001 - damaged data
                 raise RTDCFormatError(
                     f"{self.path}: cannot read '{name}' events {start}–{start + chunk_size} "
                     f"({exc})") from exc
+            yield start, chunk
 
     @property
     def has_contours(self) -> bool:
-        return "contour" in self._events and len(self._events["contour"]) > 0
+        return ("contour" in self._events and isinstance(self._events["contour"], h5py.Group)
+                and len(self._events["contour"]) > 0)
 
     def contour(self, index: int) -> np.ndarray:
         """Stored contour of event ``index`` (0-based) as an (J, 2) int64 array."""
         if not self.has_contours:
-            raise KeyError(f"{self.path}: no stored contours")
+            raise RTDCFormatError(f"{self.path}: no stored contours")
         grp = self._events["contour"]
         key = str(index)
-        if key not in grp:
-            raise KeyError(f"{self.path}: no stored contour for event {index}")
-        return np.asarray(grp[key][:], dtype=np.int64)
+        if key not in grp or not isinstance(grp[key], h5py.Dataset):
+            raise RTDCFormatError(f"{self.path}: no stored contour for event {index}")
+        try:
+            arr = np.asarray(grp[key][:], dtype=np.int64)
+        except Exception as exc:  # noqa: BLE001 - damaged data
+            raise RTDCFormatError(f"{self.path}: cannot read the contour of event {index} "
+                                  f"({exc})") from exc
+        if arr.ndim != 2 or arr.shape[1] != 2:
+            raise RTDCFormatError(f"{self.path}: the contour of event {index} has shape "
+                                  f"{arr.shape}, not (points, 2)")
+        return arr
 
     def contours(self, start: int = 0, stop: int | None = None):
         """Stored contours of events [start, stop) packed as (points, offsets)."""
@@ -259,21 +328,25 @@ class RTDCFile:
         points = np.concatenate(arrs) if arrs else np.zeros((0, 2), dtype=np.int64)
         return points, offsets
 
-    @property
-    def logs(self) -> dict[str, list[str]]:
+    def _group_data(self, group: str, convert) -> dict:
         out = {}
-        if "logs" in self._h5:
-            for key, ds in self._h5["logs"].items():
-                out[key] = [_decode(line) for line in ds[:]]
+        if group not in self._h5:
+            return out
+        try:
+            for key, ds in self._h5[group].items():
+                if isinstance(ds, h5py.Dataset):
+                    out[key] = convert(ds[:])
+        except Exception as exc:  # noqa: BLE001 - damaged data
+            raise RTDCFormatError(f"{self.path}: cannot read the {group} ({exc})") from exc
         return out
 
     @property
+    def logs(self) -> dict[str, list[str]]:
+        return self._group_data("logs", lambda a: [_decode(line) for line in np.atleast_1d(a)])
+
+    @property
     def tables(self) -> dict[str, np.ndarray]:
-        out = {}
-        if "tables" in self._h5:
-            for key, ds in self._h5["tables"].items():
-                out[key] = ds[:]
-        return out
+        return self._group_data("tables", lambda a: a)
 
     def to_dataframe(self, features: list[str] | None = None) -> pd.DataFrame:
         """Scalar features as a DataFrame (all by default)."""
@@ -357,16 +430,74 @@ def _write_image_stack(group: h5py.Group, name: str, data, compression):
     else:
         if arr.dtype != np.uint8:
             if arr.min(initial=0) < 0 or arr.max(initial=0) > 255:
-                raise ValueError(f"'{name}' values must lie in 0–255 to be stored as uint8")
+                raise InputError(f"'{name}' values must lie in 0–255 to be stored as uint8")
             arr = arr.astype(np.uint8)
     if arr.ndim != 3:
-        raise ValueError(f"'{name}' must be an (N, H, W) stack, got shape {arr.shape}")
+        raise InputError(f"'{name}' must be an (N, H, W) stack, got shape {arr.shape}")
     ds = group.create_dataset(name, data=arr, chunks=(min(len(arr), 100) or 1,) + arr.shape[1:],
                               **compression)
     ds.attrs.create("CLASS", np.bytes_("IMAGE"))
     ds.attrs.create("IMAGE_VERSION", np.bytes_("1.2"))
     ds.attrs.create("IMAGE_SUBCLASS", np.bytes_("IMAGE_GRAYSCALE"))
     return arr.shape
+
+
+def _attr_value(key: str, value):
+    """A metadata value as HDF5 stores it (str as UTF-8 bytes, as dclab writes)."""
+    if isinstance(value, str):
+        try:
+            value = value.encode("utf-8")
+        except UnicodeEncodeError as exc:
+            raise InputError(f"metadata '{key}': not valid text ({exc.reason})") from None
+        if b"\x00" in value:
+            raise InputError(f"metadata '{key}': text must not contain NUL characters")
+    return value
+
+
+def _carry(h5: h5py.File, src: h5py.File, n: int, carry_events: bool, src_name) -> list[str]:
+    """Copy what ``src`` holds and ``h5`` does not yet: metadata, logs, tables, events.
+
+    Events only when ``carry_events`` (the output's events are the source's,
+    one to one). Returns the names of the copied per-event data.
+    """
+    for key, value in src.attrs.items():
+        if key not in h5.attrs:
+            h5.attrs[key] = value
+    for group in ("logs", "tables"):
+        if group in src:
+            dest = h5.require_group(group)
+            for key in src[group]:
+                if key not in dest:
+                    src.copy(src[group][key], dest, name=key)
+    copied = []
+    if not carry_events:
+        return copied
+    n_src = src.attrs.get("experiment:event count")
+    if "events" in src:
+        ev_src, ev = src["events"], h5["events"]
+        lengths = {len(obj) for obj in ev_src.values() if isinstance(obj, h5py.Dataset)}
+        if lengths and lengths != {n}:
+            raise InputError(f"{src_name}: has {sorted(lengths)} events, the output {n}; its "
+                             "features cannot be carried over one to one")
+        extra = h5[EXTRA_GROUP] if EXTRA_GROUP in h5 else None
+        for key, obj in ev_src.items():
+            if key in ev or (extra is not None and key in extra):
+                continue
+            src.copy(obj, ev, name=key)
+            copied.append(key)
+    elif n_src not in (None, n):
+        raise InputError(f"{src_name}: has {n_src} events, the output {n}")
+    if EXTRA_GROUP in src:
+        extra = h5.require_group(EXTRA_GROUP)
+        for key, obj in src[EXTRA_GROUP].items():
+            if key not in extra and key not in h5["events"]:
+                src.copy(obj, extra, name=key)
+                copied.append(key)
+    for key in src:  # basins, basin_events, …: the events they map are the same
+        if key not in h5 and key not in ("events", "logs", "tables") and \
+                not EXTRA_GROUP.startswith(key + "/"):
+            src.copy(src[key], h5, name=key)
+    return copied
 
 
 def write_rtdc(
@@ -382,6 +513,8 @@ def write_rtdc(
     tables: Mapping[str, np.ndarray] | None = None,
     compression: str = "zstd",
     overwrite: bool = False,
+    carry_from=None,
+    carry_events: bool = True,
 ) -> pathlib.Path:
     """Write an ``.rtdc`` file that dclab opens and its checker accepts.
 
@@ -400,24 +533,35 @@ def write_rtdc(
         A list of (J, 2) arrays or packed ``(points, offsets)``.
     compression
         ``"zstd"`` (as dclab writes), ``"gzip"`` or ``"none"``.
+    carry_from
+        An input ``.rtdc`` file (path or :class:`RTDCFile`): everything it
+        holds that this call does not write is copied unchanged — metadata,
+        logs, tables and, with ``carry_events``, every per-event feature, image
+        stack, contour and trace (its events must be the output's, one to
+        one). Nothing of the input is lost. The output may not be the input.
 
-    The file is written to a temporary name and renamed when complete, so an
-    interrupted write never leaves a truncated file behind.
+    The file is written atomically (:mod:`rtdc_analysis.io.atomic`): a unique
+    temporary file, renamed when complete; a concurrent writer of the same
+    file gets an :class:`~rtdc_analysis.io.atomic.OutputBusyError`.
     """
+    from rtdc_analysis.io import atomic
+
     path = pathlib.Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path}: exists (pass overwrite=True to replace it)")
+    src_path = None
+    if carry_from is not None:
+        src_path = carry_from.path if isinstance(carry_from, RTDCFile) else pathlib.Path(carry_from)
     table = pd.DataFrame(features) if not isinstance(features, pd.DataFrame) else features
     n = len(table)
     missing = [k for k in REQUIRED_META if k not in meta and k != "experiment:event count"]
     if missing:
-        raise ValueError(f"{path}: metadata keys required by the .rtdc format are missing: "
+        raise InputError(f"{path}: metadata keys required by the .rtdc format are missing: "
                          f"{', '.join(missing)} (rtdc_analysis.io.make_meta fills them)")
     comp = {"zstd": dict(**hdf5plugin.Zstd(clevel=5)),
             "gzip": {"compression": "gzip", "compression_opts": 5},
             "none": {}}.get(compression)
     if comp is None:
-        raise ValueError(f"compression must be 'zstd', 'gzip' or 'none', got {compression!r}")
+        raise InputError(f"compression must be 'zstd', 'gzip' or 'none', got {compression!r}")
+    attrs = {key: _attr_value(key, value) for key, value in meta.items()}
     logs = {k: list(v) for k, v in (logs or {}).items()}
     numeric, text = {}, {}
     for col in table.columns:
@@ -431,17 +575,21 @@ def write_rtdc(
     if "index" not in numeric:
         numeric["index"] = np.arange(1, n + 1)
 
-    tmp = path.with_name(path.name + ".tmp")
-    try:
+    with atomic.atomic_path(path, overwrite=overwrite,
+                            inputs=[src_path] if src_path else []) as tmp:
         with h5py.File(tmp, "w") as h5:
-            for key, value in meta.items():
-                h5.attrs[key] = value.encode("utf-8") if isinstance(value, str) else value
+            for key, value in attrs.items():
+                try:
+                    h5.attrs[key] = value
+                except (TypeError, ValueError) as exc:
+                    raise InputError(f"metadata '{key}': {value!r} cannot be stored in an "
+                                     f".rtdc file ({exc})") from None
             h5.attrs["experiment:event count"] = n
             ev = h5.create_group("events")
             for name, values in numeric.items():
                 arr = np.asarray(values)
                 if arr.ndim != 1 or len(arr) != n:
-                    raise ValueError(f"feature '{name}' must have one value per event ({n})")
+                    raise InputError(f"feature '{name}' must have one value per event ({n})")
                 if name == "frame":
                     arr = arr.astype(np.uint64)
                 elif name in DCLAB_SCALAR_FEATURES:
@@ -453,10 +601,10 @@ def write_rtdc(
                     continue
                 shape = _write_image_stack(ev, name, stack, comp)
                 if name != "image_bg" and shape[0] != n:
-                    raise ValueError(f"'{name}' has {shape[0]} images for {n} events")
+                    raise InputError(f"'{name}' has {shape[0]} images for {n} events")
                 if (meta.get("imaging:roi size x"), meta.get("imaging:roi size y")) != \
                         (shape[2], shape[1]):
-                    raise ValueError(
+                    raise InputError(
                         f"'{name}' images are {shape[1]}×{shape[2]} px but the metadata says "
                         f"roi size y × x = {meta.get('imaging:roi size y')}×"
                         f"{meta.get('imaging:roi size x')}")
@@ -465,7 +613,7 @@ def write_rtdc(
                     pts, offs = contours
                     contours = [pts[offs[i]:offs[i + 1]] for i in range(len(offs) - 1)]
                 if len(contours) != n:
-                    raise ValueError(f"{len(contours)} contours for {n} events")
+                    raise InputError(f"{len(contours)} contours for {n} events")
                 cg = ev.create_group("contour")
                 small = all(len(c) == 0 or (np.min(c) >= 0 and np.max(c) < 65536)
                             for c in contours)
@@ -483,8 +631,10 @@ def write_rtdc(
                 tg = h5.create_group("tables")
                 for name, arr in tables.items():
                     tg.create_dataset(name, data=arr)
-        tmp.replace(path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+            if carry_from is not None:
+                if isinstance(carry_from, RTDCFile):
+                    _carry(h5, carry_from._h5, n, carry_events, src_path)
+                else:
+                    with h5py.File(src_path, "r") as src:
+                        _carry(h5, src, n, carry_events, src_path)
     return path

@@ -607,14 +607,18 @@ def open_stack(source, *, frame_rate_hz: float | None = None,
                      f"{RTDC_SUFFIXES + TIFF_SUFFIXES + VIDEO_SUFFIXES}")
 
 
-def save_stack(path, frames: np.ndarray, *, frame_rate_hz: float | None = None) -> pathlib.Path:
+def save_stack(path, frames: np.ndarray, *, frame_rate_hz: float | None = None,
+               overwrite: bool = False) -> pathlib.Path:
     """Write frames (n, H, W) uint8 as a multi-page TIFF or a lossless AVI (FFV1).
 
     TIFF stores the frame interval in ImageJ metadata so that
     :func:`open_stack` recovers ``frame_rate_hz``; AVI stores a nominal 25
     frames/s (containers cannot hold camera rates of kHz), so pass the real
-    rate again when reading.
+    rate again when reading. Written atomically; an existing file is replaced
+    only with ``overwrite``.
     """
+    from rtdc_analysis.io import atomic
+
     path = pathlib.Path(path)
     frames = _to_uint8(np.asarray(frames), "frames")
     if frames.ndim != 3:
@@ -626,18 +630,20 @@ def save_stack(path, frames: np.ndarray, *, frame_rate_hz: float | None = None) 
         md = {"axes": "TYX"}
         if frame_rate_hz:
             md["finterval"] = 1.0 / float(frame_rate_hz)
-        tifffile.imwrite(path, frames, imagej=True, metadata=md)
+        with atomic.atomic_path(path, overwrite=overwrite) as tmp:
+            tifffile.imwrite(tmp, frames, imagej=True, metadata=md)
         return path
     if suffix == ".avi":
         import cv2
 
         h, w = frames.shape[1:]
-        writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"FFV1"), 25, (w, h),
-                                 isColor=False)
-        if not writer.isOpened():
-            raise OSError(f"OpenCV cannot write an FFV1 AVI to {path}")
-        for f in frames:
-            writer.write(np.ascontiguousarray(f))
-        writer.release()
+        with atomic.atomic_path(path, overwrite=overwrite, keep_suffix=True) as tmp:
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"FFV1"), 25, (w, h),
+                                     isColor=False)
+            if not writer.isOpened():
+                raise OSError(f"OpenCV cannot write an FFV1 AVI to {path}")
+            for f in frames:
+                writer.write(np.ascontiguousarray(f))
+            writer.release()
         return path
     raise ValueError(f"save_stack writes .tif/.tiff or .avi, not '{path.suffix}'")

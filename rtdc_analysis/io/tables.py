@@ -10,6 +10,8 @@ import pathlib
 
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = ["read_table", "write_table"]
 
 
@@ -48,23 +50,28 @@ def read_table(path, features: list[str] | None = None) -> pd.DataFrame:
     return df
 
 
-def write_table(path, table: pd.DataFrame) -> pathlib.Path:
-    """Write a DataFrame as CSV or HDF5 (a group ``table`` of 1-D datasets)."""
+def write_table(path, table: pd.DataFrame, *, overwrite: bool = False) -> pathlib.Path:
+    """Write a DataFrame as CSV or HDF5 (a group ``table`` of 1-D datasets), atomically.
+
+    An existing file is replaced only with ``overwrite``.
+    """
+    from rtdc_analysis.io import atomic
+
     path = pathlib.Path(path)
     suffix = path.suffix.lower()
     if suffix == ".csv":
-        table.to_csv(path, index=False)
-    elif suffix in (".h5", ".hdf5", ".hdf"):
-        import h5py
-        import numpy as np
+        return atomic.write_csv(path, table, overwrite=overwrite)
+    if suffix not in (".h5", ".hdf5", ".hdf"):
+        raise InputError(f"{path}: unknown table type '{suffix}' (use .csv or .h5)")
+    import h5py
+    import numpy as np
 
-        with h5py.File(path, "w") as h5:
+    with atomic.atomic_path(path, overwrite=overwrite) as tmp:
+        with h5py.File(tmp, "w") as h5:
             g = h5.create_group("table")
             for c in table.columns:
                 values = table[c].to_numpy()
                 if values.dtype == object:
                     values = np.array([str(v).encode() for v in values], dtype="S")
-                g.create_dataset(c, data=values)
-    else:
-        raise ValueError(f"{path}: unknown table type '{suffix}' (use .csv or .h5)")
+                g.create_dataset(str(c), data=values)
     return path
