@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "Background",
     "BackgroundChunk",
@@ -44,6 +46,8 @@ __all__ = [
 
 #: rows at the top of the frame (channel wall, no cells) used for ``bg_off``
 OFFSET_ROWS = 20
+#: frames a background computed from the frames needs (one frame is its own background)
+MIN_FRAMES_COMPUTED = 2
 
 
 @dataclass
@@ -69,7 +73,7 @@ def median_image(frames: np.ndarray) -> np.ndarray:
     frames = np.asarray(frames)
     k = len(frames)
     if k == 0:
-        raise ValueError("median of an empty set of frames")
+        raise InputError("median of an empty set of frames")
     flat = frames.reshape(k, -1)
     kth = k // 2
     return np.partition(flat, kth, axis=0)[kth].reshape(frames.shape[1:]).astype(np.uint8)
@@ -129,16 +133,16 @@ class SparseMedianBackground(Background):
         """
         n = stack.n_frames
         if n == 0:
-            raise ValueError("cannot compute a background of an empty stack")
+            raise InputError("cannot compute a background of an empty stack")
         if kernel_size < 1 or split_time_s <= 0:
-            raise ValueError(f"kernel_size must be >= 1 and split_time_s > 0, got "
+            raise InputError(f"kernel_size must be >= 1 and split_time_s > 0, got "
                              f"{kernel_size}, {split_time_s}")
         if not 0 < frac_cleansing <= 1 or thresh_cleansing < 0:
-            raise ValueError("frac_cleansing must lie in (0, 1] and thresh_cleansing be >= 0")
+            raise InputError("frac_cleansing must lie in (0, 1] and thresh_cleansing be >= 0")
         kernel = min(int(kernel_size), n)
         time = np.asarray(stack.time_s, dtype=float)
         if not np.all(np.isfinite(time)):
-            raise ValueError(
+            raise InputError(
                 "the stack has neither time stamps nor a frame rate: pass frame_rate_hz so that "
                 "the sparse median background can place one image per split_time_s")
         time = time - time[0]
@@ -232,7 +236,7 @@ class RollingMedianBackground(Background):
 
     def __init__(self, stack, kernel_size: int = 100, offset_correction: bool = False):
         if kernel_size < 1:
-            raise ValueError(f"kernel_size must be >= 1, got {kernel_size}")
+            raise InputError(f"kernel_size must be >= 1, got {kernel_size}")
         self.stack = stack
         self.kernel = min(int(kernel_size), stack.n_frames)
         self.offset_correction = offset_correction
@@ -315,7 +319,7 @@ class StoredBackground(Background):
 
     def __init__(self, stack, offset_correction="stored"):
         if not stack.has_background:
-            raise ValueError(f"{stack.path or 'the stack'} stores no background images "
+            raise InputError(f"{stack.path or 'the stack'} stores no background images "
                              f"(events/image_bg); use 'sparsemed' or 'rollmed'")
         self.stack = stack
         self.offset_correction = offset_correction
@@ -346,11 +350,17 @@ def make_background(stack, method: str = "auto", progress=None, **kwargs) -> Bac
         return method
     if method == "auto":
         method = "stored" if stack.has_background else "sparsemed"
+    if method in ("sparsemed", "rollmed") and stack.n_frames < MIN_FRAMES_COMPUTED:
+        raise InputError(
+            f"{stack.path or 'the stack'}: has {stack.n_frames} frame(s); a background computed "
+            f"from the frames ('{method}') needs at least {MIN_FRAMES_COMPUTED} (with fewer, "
+            "the cells are part of their own background and none is found) — give more frames "
+            "or a recording with stored background images (--background stored)")
     if method == "sparsemed":
         return SparseMedianBackground.compute(stack, progress=progress, **kwargs)
     if method == "rollmed":
         return RollingMedianBackground(stack, **kwargs)
     if method == "stored":
         return StoredBackground(stack, **kwargs)
-    raise ValueError(f"unknown background method {method!r}: use 'auto', 'sparsemed', "
+    raise InputError(f"unknown background method {method!r}: use 'auto', 'sparsemed', "
                      f"'rollmed' or 'stored'")

@@ -32,6 +32,7 @@ import warnings
 import numpy as np
 
 from rtdc_analysis import medium as _medium
+from rtdc_analysis.errors import InputError
 from rtdc_analysis.io.lut import LookupTable, resolve_lut
 
 __all__ = [
@@ -65,7 +66,7 @@ def pixelation_delta_deform(area_um, pixel_size_um):
     """
     pixel_size_um = float(pixel_size_um)
     if not pixel_size_um > 0:
-        raise ValueError(f"pixel_size_um must be positive, got {pixel_size_um}")
+        raise InputError(f"pixel_size_um must be positive, got {pixel_size_um}")
     pxscale = (0.34 / pixel_size_um) ** 2
     area_um = np.asarray(area_um, dtype=float)
     return (0.0012
@@ -177,25 +178,26 @@ def _interpolator_for(lut: LookupTable) -> _TableInterpolator:
 
 
 def _medium_viscosity(lut: LookupTable, channel_width_um, flow_rate_ul_s, viscosity_mpa_s,
-                      medium, temperature_c, viscosity_model):
+                      medium, temperature_c, viscosity_model, extrapolate_temperature=False):
     """Viscosity [mPa s] of the measurement, scalar or per event, or the table's own."""
     if viscosity_mpa_s is not None and medium is not None:
-        raise ValueError("give either viscosity_mpa_s or medium (with temperature_c), not both")
+        raise InputError("give either viscosity_mpa_s or medium (with temperature_c), not both")
     if viscosity_mpa_s is not None:
         if temperature_c is not None:
-            raise ValueError("temperature_c is only used with a named medium; with "
+            raise InputError("temperature_c is only used with a named medium; with "
                              "viscosity_mpa_s give the viscosity at the measurement temperature")
         eta = np.asarray(viscosity_mpa_s, dtype=float)
         if not np.all(eta > 0):
-            raise ValueError(f"viscosity_mpa_s must be positive, got {viscosity_mpa_s}")
+            raise InputError(f"viscosity_mpa_s must be positive, got {viscosity_mpa_s}")
         return float(eta) if eta.ndim == 0 else eta
     if medium is not None:
         return _medium.viscosity_mpa_s(medium, channel_width_um, flow_rate_ul_s,
-                                       temperature_c=temperature_c, model=viscosity_model)
+                                       temperature_c=temperature_c, model=viscosity_model,
+                                       extrapolate_temperature=extrapolate_temperature)
     if temperature_c is not None:
-        raise ValueError("temperature_c needs a medium name (e.g. medium='CellCarrier')")
+        raise InputError("temperature_c needs a medium name (e.g. medium='CellCarrier')")
     if (channel_width_um != lut.channel_width_um or flow_rate_ul_s != lut.flow_rate_ul_s):
-        raise ValueError(
+        raise InputError(
             f"the LUT {lut.identifier!r} was computed for W = {lut.channel_width_um:g} µm, "
             f"Q = {lut.flow_rate_ul_s:g} µl/s; scaling it to W = {channel_width_um:g} µm, "
             f"Q = {flow_rate_ul_s:g} µl/s needs the medium viscosity: give medium= and "
@@ -205,12 +207,12 @@ def _medium_viscosity(lut: LookupTable, channel_width_um, flow_rate_ul_s, viscos
 
 def _normalised_query(lut, interp, area_um, deform, channel_width_um, pixel_size_um):
     if lut.columns[:2] != ("area_um", "deform"):
-        raise ValueError(f"LUT {lut.identifier!r} has columns {lut.columns}; get_emodulus "
+        raise InputError(f"LUT {lut.identifier!r} has columns {lut.columns}; get_emodulus "
                          "needs an (area_um, deform, emodulus) table")
     area_um = np.asarray(area_um, dtype=float)
     deform = np.asarray(deform, dtype=float)
     if area_um.shape != deform.shape:
-        raise ValueError(f"area_um and deform must have the same shape, got {area_um.shape} "
+        raise InputError(f"area_um and deform must have the same shape, got {area_um.shape} "
                          f"and {deform.shape}")
     if pixel_size_um:
         deform = deform - pixelation_delta_deform(area_um, pixel_size_um)
@@ -235,7 +237,7 @@ def outside_lut(area_um, deform, lut="HE-2D-FEM-22", channel_width_um=20.0,
 def get_emodulus(area_um, deform, lut="HE-2D-FEM-22", channel_width_um=20.0,
                  flow_rate_ul_s=0.04, viscosity_mpa_s=None, medium=None, temperature_c=None,
                  pixel_size_um=None, *, viscosity_model="buyukurganci-2022",
-                 extrapolate=False) -> np.ndarray:
+                 extrapolate=False, extrapolate_temperature=False) -> np.ndarray:
     """Apparent Young's modulus [Pa] of each event from a look-up table (seed §3.4).
 
     Parameters
@@ -264,6 +266,9 @@ def get_emodulus(area_um, deform, lut="HE-2D-FEM-22", channel_width_um=20.0,
         Fill points outside the table with a smoothing spline fitted on the
         part of the table with D > 0.05 (dclab's experimental extrapolation).
         Discouraged: such values are not backed by simulations.
+    extrapolate_temperature
+        Allow a temperature outside the viscosity model's range (warns);
+        by default it is an error (see :mod:`rtdc_analysis.medium`).
 
     Returns
     -------
@@ -275,14 +280,14 @@ def get_emodulus(area_um, deform, lut="HE-2D-FEM-22", channel_width_um=20.0,
     channel_width_um = float(channel_width_um)
     flow_rate_ul_s = float(flow_rate_ul_s)
     if not channel_width_um > 0 or not flow_rate_ul_s > 0:
-        raise ValueError(f"channel_width_um and flow_rate_ul_s must be positive, got "
+        raise InputError(f"channel_width_um and flow_rate_ul_s must be positive, got "
                          f"{channel_width_um}, {flow_rate_ul_s}")
     visc = _medium_viscosity(lut, channel_width_um, flow_rate_ul_s, viscosity_mpa_s, medium,
-                             temperature_c, viscosity_model)
+                             temperature_c, viscosity_model, extrapolate_temperature)
     interp = _interpolator_for(lut)
     x, d = _normalised_query(lut, interp, area_um, deform, channel_width_um, pixel_size_um)
     if np.ndim(visc) and np.shape(visc) != x.shape:
-        raise ValueError(f"per-event viscosity or temperature has shape {np.shape(visc)}, "
+        raise InputError(f"per-event viscosity or temperature has shape {np.shape(visc)}, "
                          f"but there are {x.shape} events")
     emod_kpa = interp(x.ravel(), d.ravel()).reshape(x.shape)
 
@@ -354,7 +359,7 @@ def deformation_floor(lut="HE-2D-FEM-22", min_emodulus_kpa: float = 3.0,
     area, deform, emod = lut.area_um, lut.deform, lut.emodulus_kpa
     sel = (emod >= min_emodulus_kpa) & (area <= max_area_um)
     if sel.sum() < 20:
-        raise ValueError(f"only {int(sel.sum())} points of {lut.identifier!r} have "
+        raise InputError(f"only {int(sel.sum())} points of {lut.identifier!r} have "
                          f"E >= {min_emodulus_kpa} kPa and area_um <= {max_area_um}; "
                          "widen the window")
     a = area[sel] / 100.0

@@ -18,12 +18,19 @@ Models (the same formulas as dclab, written from the publications' equations):
 - water (Kestin et al. 1978, Eq. 15), 0–40 °C; shear rate and model ignored.
 
 Flow rate in µl/s, channel width in µm, temperature in °C, result in mPa s.
+
+A temperature outside a model's range is refused (an
+:class:`~rtdc_analysis.errors.InputError` naming the range) unless
+``extrapolate_temperature=True`` asks for the extrapolation, which then warns
+(:class:`TemperatureRangeWarning`).
 """
 from __future__ import annotations
 
 import warnings
 
 import numpy as np
+
+from rtdc_analysis.errors import InputError
 
 __all__ = [
     "MEDIUM_ALIASES",
@@ -88,24 +95,33 @@ def canonical_medium(medium: str) -> str:
         return _ALIAS_TO_MEDIUM[medium.strip().lower()]
     except KeyError:
         known = sorted({a for aliases in MEDIUM_ALIASES.values() for a in aliases})
-        raise ValueError(f"unknown medium {medium!r}; known media: {known}. For another "
+        raise InputError(f"unknown medium {medium!r}; known media: {known}. For another "
                          "medium give its viscosity in mPa s instead") from None
 
 
-def _check_temperature(model: str, temperature_c) -> None:
+def _check_temperature(model: str, temperature_c, extrapolate: bool = False) -> None:
     lo, hi = _TEMPERATURE_RANGE_C[model]
     t = np.asarray(temperature_c, dtype=float)
-    if t.size and (np.nanmin(t) < lo or np.nanmax(t) > hi):
-        warnings.warn(f"the {model} viscosity model is valid for {lo:g}–{hi:g} °C; got "
-                      f"{np.nanmin(t):.1f}–{np.nanmax(t):.1f} °C", TemperatureRangeWarning,
-                      stacklevel=3)
+    if not t.size or np.all(np.isnan(t)):
+        return
+    t_lo, t_hi = np.nanmin(t), np.nanmax(t)
+    if t_lo >= lo and t_hi <= hi:
+        return
+    text = (f"the {model} viscosity model is valid for {lo:g}–{hi:g} °C; got "
+            f"{t_lo:.1f}–{t_hi:.1f} °C")
+    if not extrapolate:
+        raise InputError(f"{text}: check the temperature (metadata 'setup:temperature', "
+                         "feature 'temp', --temperature-c), give the viscosity instead "
+                         "(--viscosity-mpa-s), or extrapolate the model on purpose "
+                         "(extrapolate_temperature=True, --extrapolate-temperature)")
+    warnings.warn(f"{text}; extrapolated as asked", TemperatureRangeWarning, stacklevel=3)
 
 
 def _check_flow(channel_width_um, flow_rate_ul_s) -> None:
     if not np.all(np.asarray(channel_width_um, dtype=float) > 0):
-        raise ValueError(f"channel_width_um must be positive, got {channel_width_um}")
+        raise InputError(f"channel_width_um must be positive, got {channel_width_um}")
     if not np.all(np.asarray(flow_rate_ul_s, dtype=float) > 0):
-        raise ValueError(f"flow_rate_ul_s must be positive for a shear-thinning medium, "
+        raise InputError(f"flow_rate_ul_s must be positive for a shear-thinning medium, "
                          f"got {flow_rate_ul_s}")
 
 
@@ -121,13 +137,14 @@ def shear_rate_square_channel_s(flow_rate_ul_s, channel_width_um, flow_index):
 
 
 def viscosity_mc_pbs_buyukurganci_2022_mpa_s(medium="0.49% MC-PBS", channel_width_um=20.0,
-                                             flow_rate_ul_s=0.16, temperature_c=23.0):
+                                             flow_rate_ul_s=0.16, temperature_c=23.0, *,
+                                             extrapolate_temperature: bool = False):
     """MC-PBS viscosity [mPa s] after Büyükurgancı et al. 2022 (0.49/0.59/0.83 %)."""
     medium = canonical_medium(medium)
     if medium not in _BUYUKURGANCI_A_BETA:
-        raise ValueError(f"the buyukurganci-2022 model has no parameters for {medium!r}")
+        raise InputError(f"the buyukurganci-2022 model has no parameters for {medium!r}")
     _check_flow(channel_width_um, flow_rate_ul_s)
-    _check_temperature("buyukurganci-2022", temperature_c)
+    _check_temperature("buyukurganci-2022", temperature_c, extrapolate_temperature)
     a, beta = _BUYUKURGANCI_A_BETA[medium]
     kelvin = np.asarray(temperature_c, dtype=float) + 273.15
     consistency = a * np.exp(_BUYUKURGANCI_LAMBDA_K / kelvin)
@@ -137,7 +154,8 @@ def viscosity_mc_pbs_buyukurganci_2022_mpa_s(medium="0.49% MC-PBS", channel_widt
 
 
 def viscosity_mc_pbs_herold_2017_mpa_s(medium="0.49% MC-PBS", channel_width_um=20.0,
-                                       flow_rate_ul_s=0.16, temperature_c=23.0):
+                                       flow_rate_ul_s=0.16, temperature_c=23.0, *,
+                                       extrapolate_temperature: bool = False):
     """MC-PBS viscosity [mPa s] after Herold 2017 (0.49 and 0.59 %).
 
     Herold's wall shear rate 1.1856·6·Q/W³·(2/3)·(0.6771/0.5928 + 0.2121/(0.5928·n))
@@ -146,10 +164,10 @@ def viscosity_mc_pbs_herold_2017_mpa_s(medium="0.49% MC-PBS", channel_width_um=2
     """
     medium = canonical_medium(medium)
     if medium not in _HEROLD_K_N_TREF:
-        raise ValueError(f"the herold-2017 model has no parameters for {medium!r}; "
+        raise InputError(f"the herold-2017 model has no parameters for {medium!r}; "
                          "use viscosity_model='buyukurganci-2022'")
     _check_flow(channel_width_um, flow_rate_ul_s)
-    _check_temperature("herold-2017", temperature_c)
+    _check_temperature("herold-2017", temperature_c, extrapolate_temperature)
     consistency, flow_index, t_ref_c = _HEROLD_K_N_TREF[medium]
     q_m3_s = np.asarray(flow_rate_ul_s, dtype=float) * 1e-9
     w_m = np.asarray(channel_width_um, dtype=float) * 1e-6
@@ -159,9 +177,9 @@ def viscosity_mc_pbs_herold_2017_mpa_s(medium="0.49% MC-PBS", channel_width_um=2
     return consistency * (term1 * term2) ** (flow_index - 1) * temp_corr * 1e3
 
 
-def viscosity_water_kestin_1978_mpa_s(temperature_c=23.0):
+def viscosity_water_kestin_1978_mpa_s(temperature_c=23.0, *, extrapolate_temperature: bool = False):
     """Viscosity of water [mPa s] after Kestin et al. 1978, Eq. 15 (0–40 °C)."""
-    _check_temperature("kestin-1978", temperature_c)
+    _check_temperature("kestin-1978", temperature_c, extrapolate_temperature)
     t = np.asarray(temperature_c, dtype=float)
     dt = 20.0 - t
     exponent = dt / (t + 96.0) * (1.2364 - 1.37e-3 * dt + 5.7e-6 * dt**2)
@@ -169,29 +187,32 @@ def viscosity_water_kestin_1978_mpa_s(temperature_c=23.0):
 
 
 def viscosity_mpa_s(medium: str, channel_width_um=20.0, flow_rate_ul_s=0.16,
-                    temperature_c=None, model: str = "buyukurganci-2022"):
+                    temperature_c=None, model: str = "buyukurganci-2022", *,
+                    extrapolate_temperature: bool = False):
     """Viscosity [mPa s] of a named medium in a square channel.
 
     ``medium`` is a name as stored in .rtdc metadata ("CellCarrier",
     "0.59% MC-PBS", "water", ...). ``temperature_c`` is required (a scalar or
     one value per event); there is no silent default. ``model`` selects the
     MC-PBS model (see the module docstring); water ignores it. Returns a float
-    for scalar inputs, else an array.
+    for scalar inputs, else an array. A temperature outside the model's
+    range is an error unless ``extrapolate_temperature`` (then a warning).
     """
     name = canonical_medium(medium)
     if temperature_c is None:
-        raise ValueError(f"the viscosity of {medium!r} depends on temperature: give "
+        raise InputError(f"the viscosity of {medium!r} depends on temperature: give "
                          "temperature_c (°C), e.g. the 'setup:temperature' metadata or "
                          "the per-event 'temp' feature")
+    kw = {"extrapolate_temperature": extrapolate_temperature}
     if name == "water":
-        eta = viscosity_water_kestin_1978_mpa_s(temperature_c)
+        eta = viscosity_water_kestin_1978_mpa_s(temperature_c, **kw)
     elif model == "buyukurganci-2022":
         eta = viscosity_mc_pbs_buyukurganci_2022_mpa_s(name, channel_width_um, flow_rate_ul_s,
-                                                       temperature_c)
+                                                       temperature_c, **kw)
     elif model == "herold-2017":
         eta = viscosity_mc_pbs_herold_2017_mpa_s(name, channel_width_um, flow_rate_ul_s,
-                                                 temperature_c)
+                                                 temperature_c, **kw)
     else:
-        raise ValueError(f"unknown viscosity model {model!r}; known: {VISCOSITY_MODELS}")
+        raise InputError(f"unknown viscosity model {model!r}; known: {VISCOSITY_MODELS}")
     eta = np.asarray(eta, dtype=float)
     return float(eta) if eta.ndim == 0 else eta

@@ -46,6 +46,8 @@ from typing import Sequence
 
 import numpy as np
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "STRAIN_MEASURES",
     "StrainMeasureWarning",
@@ -136,13 +138,13 @@ def strain_measure(events, measure: str = "inert_ratio_sq") -> np.ndarray:
     """
     measure = _MEASURE_ALIASES.get(measure, measure)
     if measure not in STRAIN_MEASURES:
-        raise ValueError(f"unknown strain measure {measure!r}; choose one of "
+        raise InputError(f"unknown strain measure {measure!r}; choose one of "
                          f"{sorted(STRAIN_MEASURES)}")
     column = STRAIN_MEASURES[measure][0][0]
     try:
         values = np.asarray(events[column], dtype=float)
     except KeyError:
-        raise ValueError(f"strain measure {measure!r} needs the column {column!r}") from None
+        raise InputError(f"strain measure {measure!r} needs the column {column!r}") from None
     if measure == "deform":
         warnings.warn("the deformation D is not monotonic after the channel inlet (seed "
                       "Fig. 3.8): a Kelvin–Voigt fit of D is biased; prefer "
@@ -158,7 +160,7 @@ def time_from_position(pos_x_um, velocity_m_s, inlet_x_um: float = 0.0) -> np.nd
     """
     velocity_m_s = float(velocity_m_s)
     if not velocity_m_s > 0:
-        raise ValueError(f"velocity_m_s must be positive, got {velocity_m_s}")
+        raise InputError(f"velocity_m_s must be positive, got {velocity_m_s}")
     return (np.asarray(pos_x_um, dtype=float) - inlet_x_um) * 1e-6 / velocity_m_s
 
 
@@ -191,7 +193,7 @@ class _Packed:
 def _pack(ts: Sequence, ys: Sequence, ws: Sequence | None) -> _Packed:
     m = len(ts)
     if len(ys) != m or (ws is not None and len(ws) != m):
-        raise ValueError("t_s, strain (and weights) must hold the same number of curves")
+        raise InputError("t_s, strain (and weights) must hold the same number of curves")
     t_list = [np.asarray(t, dtype=float).ravel() for t in ts]
     y_list = [np.asarray(y, dtype=float).ravel() for y in ys]
     sizes = np.array([t.size for t in t_list], dtype=np.int64)
@@ -202,7 +204,7 @@ def _pack(ts: Sequence, ys: Sequence, ws: Sequence | None) -> _Packed:
                   for i, w in enumerate(ws)]
     for i in range(m):
         if y_list[i].size != sizes[i] or (w_list is not None and w_list[i].size != sizes[i]):
-            raise ValueError(f"curve {i}: t_s, strain and weights differ in length")
+            raise InputError(f"curve {i}: t_s, strain and weights differ in length")
     # all curves as one flat array, sorted by (curve, time): no per-curve loop
     curve = np.repeat(np.arange(m), sizes)
     t = np.concatenate(t_list) if m else np.zeros(0)
@@ -456,12 +458,18 @@ def _eps2_at_zero(eps2_ref, tau, t_ref, cov):
     return eps2, np.sqrt(np.where(var >= 0, var, np.nan))
 
 
-def _identifiability(tau, tau_ci, dt, window, at_bound, stderr, base_reason):
+def _identifiability(tau, tau_ci, dt, window, at_bound, stderr, base_reason,
+                     eps=(0.0, 0.0), t_ref=0.0):
     reasons = []
     if base_reason:
         return False, base_reason
     if not np.isfinite(tau):
         return False, "fit failed"
+    eps1, eps2 = eps
+    if not (np.isfinite(eps1) and np.isfinite(eps2)):
+        reasons.append(f"ε1 = {eps1:.3g}, ε2 = {eps2:.3g} at t = 0: not finite — the first "
+                       f"sample is at t = {t_ref:.3g} s = {t_ref / tau:.3g} τ after the clock's "
+                       "origin; give times since the inlet")
     if at_bound:
         reasons.append("τ at the edge of the search range")
     if tau < TAU_MIN_SAMPLE_INTERVALS * dt:
@@ -570,17 +578,17 @@ def fit_kelvin_voigt(t_s, strain, weights=None, *, confidence: float = 0.95,
     import lmfit
 
     if ci not in ("profile", "bootstrap"):
-        raise ValueError(f"ci must be 'profile' or 'bootstrap', got {ci!r}")
+        raise InputError(f"ci must be 'profile' or 'bootstrap', got {ci!r}")
     if not 0 < confidence < 1:
-        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
+        raise InputError(f"confidence must lie in (0, 1), got {confidence}")
     t_arr = np.asarray(t_s, dtype=float)
     y_arr = np.asarray(strain, dtype=float)
     if t_arr.ndim != 1 or y_arr.shape != t_arr.shape:
-        raise ValueError(f"t_s and strain must be 1-D of equal length, got {t_arr.shape} "
+        raise InputError(f"t_s and strain must be 1-D of equal length, got {t_arr.shape} "
                          f"and {y_arr.shape}")
     w_arr = None if weights is None else np.asarray(weights, dtype=float)
     if w_arr is not None and w_arr.shape != t_arr.shape:
-        raise ValueError(f"weights must match t_s, got {w_arr.shape}")
+        raise InputError(f"weights must match t_s, got {w_arr.shape}")
     sigma_known = (w_arr is not None) if scale_covar is None else (not scale_covar)
     p = _pack([t_arr], [y_arr], None if w_arr is None else [w_arr])
     args = (p.n[0], p.dt[0], p.window[0], p.t_ref[0], confidence, ci, "lmfit")
@@ -631,7 +639,9 @@ def fit_kelvin_voigt(t_s, strain, weights=None, *, confidence: float = 0.95,
         tau_ci = _bootstrap_interval(t_fit, y_fit, w_fit, result.best_fit, confidence,
                                      n_bootstrap, random_state)
     identified, reason = _identifiability(tau, tau_ci, p.dt[0], p.window[0], at_bound,
-                                          stderr("tau"), "")
+                                          stderr("tau"), "",
+                                          (float(par["eps1"].value), float(eps2[0])),
+                                          float(p.t_ref[0]))
     if not result.success:
         identified, reason = False, "; ".join(filter(None, [reason, "lmfit: " + result.message]))
     return KelvinVoigtFit(
@@ -741,7 +751,8 @@ def _batch_chunk(p: _Packed, confidence, ci, sigma_known) -> dict:
         for j, i in enumerate(np.flatnonzero(ok)):
             ci_pair = (lo[j], hi[j]) if ci else (1.0, 1.0)  # no interval: do not judge it
             identified[i], reason[i] = _identifiability(
-                tau_ok[j], ci_pair, p.dt[i], p.window[i], at_bound[i], se[j, 2], "")
+                tau_ok[j], ci_pair, p.dt[i], p.window[i], at_bound[i], se[j, 2], "",
+                (a[j], eps2[j]), p.t_ref[i])
     out["identified"] = identified
     out["reason"] = np.array(reason, dtype=object)
     out["n_points"] = p.n
@@ -758,7 +769,7 @@ def tau_profile(t_s, strain, tau_s, weights=None) -> np.ndarray:
     """
     p = _pack([t_s], [strain], None if weights is None else [weights])
     if p.reason[0]:
-        raise ValueError(p.reason[0])
+        raise InputError(p.reason[0])
     taus = np.asarray(tau_s, dtype=float)
     return _rss(p, taus.reshape(1, -1))[0].reshape(taus.shape)
 
@@ -853,13 +864,13 @@ def fit_correction(table) -> ViscosityCorrection:
     for key, names in _CORRECTION_COLUMNS.items():
         found = [n for n in names if n in frame.columns]
         if not found:
-            raise ValueError(f"fit_correction needs a column {key!r} (or one of {names[1:]})")
+            raise InputError(f"fit_correction needs a column {key!r} (or one of {names[1:]})")
         cols[key] = frame[found[0]].to_numpy(dtype=float)
     x = np.column_stack([cols["radius_um"], cols["emodulus_pa"], cols["eta_a_pa_s"]])
     y = cols["eta_true_pa_s"]
     good = np.all(np.isfinite(x), axis=1) & np.isfinite(y)
     if good.sum() < 5:
-        raise ValueError(f"fit_correction needs at least 5 complete rows, got {good.sum()}")
+        raise InputError(f"fit_correction needs at least 5 complete rows, got {good.sum()}")
     reg = LinearRegression().fit(x[good], y[good])
     return ViscosityCorrection(float(reg.coef_[0]), float(reg.coef_[1]), float(reg.coef_[2]),
                                float(reg.intercept_), r2=float(reg.score(x[good], y[good])),
@@ -883,14 +894,14 @@ def fit_relaxation_curve(pos_x_um, strain, *, velocity_m_s=None, t_s=None,
     x = np.asarray(pos_x_um, dtype=float)
     y = np.asarray(strain, dtype=float)
     if x.shape != y.shape or x.ndim != 1:
-        raise ValueError(f"pos_x_um and strain must be 1-D of equal length, got {x.shape} "
+        raise InputError(f"pos_x_um and strain must be 1-D of equal length, got {x.shape} "
                          f"and {y.shape}")
     if (t_s is None) == (velocity_m_s is None):
-        raise ValueError("give exactly one of t_s (time of each sample) or velocity_m_s")
+        raise InputError("give exactly one of t_s (time of each sample) or velocity_m_s")
     t = time_from_position(x, velocity_m_s, inlet_x_um) if t_s is None else np.asarray(
         t_s, dtype=float)
     if t.shape != x.shape:
-        raise ValueError(f"t_s must match pos_x_um, got {t.shape}")
+        raise InputError(f"t_s must match pos_x_um, got {t.shape}")
     x_rel = x - inlet_x_um
     keep = (x_rel >= window_x_um[0]) & (x_rel <= window_x_um[1])
     w = None if weights is None else np.asarray(weights, dtype=float)[keep]
@@ -924,11 +935,11 @@ def fit_tracks(events, *, measure: str = "inert_ratio_sq", inlet_x_um: float = 0
     import pandas as pd
 
     if method not in ("lmfit", "batch"):
-        raise ValueError(f"method must be 'lmfit' or 'batch', got {method!r}")
+        raise InputError(f"method must be 'lmfit' or 'batch', got {method!r}")
     frame = pd.DataFrame(events)
     missing = [c for c in ("track_id", "time", "pos_x") if c not in frame.columns]
     if missing:
-        raise ValueError(f"the events table lacks the column(s) {missing}")
+        raise InputError(f"the events table lacks the column(s) {missing}")
     frame = _linked_only(frame)
     strain = strain_measure(frame, measure)
     x_rel = frame["pos_x"].to_numpy(dtype=float) - inlet_x_um
@@ -980,7 +991,7 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
                    viscosity_mpa_s=None, medium=None, temperature_c=None,
                    viscosity_model: str = "buyukurganci-2022", pixel_size_um=None,
                    correction: ViscosityCorrection = PAPER_CORRECTION,
-                   progress: bool = False):
+                   progress: bool = False, extrapolate_temperature: bool = False):
     """Mechanics of every track: τ_a, E_a, η_a = E_a·τ_a and η_corr (seed §3.4, §3.5).
 
     ``events``: one row per sighting with ``track_id``, ``time`` [s], ``pos_x``
@@ -1006,14 +1017,14 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
     frame = pd.DataFrame(events).reset_index(drop=True)
     if temperature_c is not None and np.ndim(temperature_c):
         if np.shape(temperature_c) != (len(frame),):
-            raise ValueError(f"temperature_c has {np.shape(temperature_c)} values for "
+            raise InputError(f"temperature_c has {np.shape(temperature_c)} values for "
                              f"{len(frame)} events")
         frame = frame.assign(_temperature_c=np.asarray(temperature_c, dtype=float))
     if "track_id" in frame.columns:
         frame = _linked_only(frame).reset_index(drop=True)
     for col in ("area_um", "deform"):
         if col not in frame.columns:
-            raise ValueError(f"the events table lacks {col!r}, needed for the Young's modulus")
+            raise InputError(f"the events table lacks {col!r}, needed for the Young's modulus")
     fits = fit_tracks(frame, measure=measure, inlet_x_um=inlet_x_um, window_x_um=window_x_um,
                       method=method, confidence=confidence, progress=progress)
 
@@ -1029,7 +1040,8 @@ def analyse_tracks(events, *, inlet_x_um: float, measure: str = "inert_ratio_sq"
             frame["deform"].to_numpy(dtype=float)[stationary], lut=lut,
             channel_width_um=channel_width_um, flow_rate_ul_s=flow_rate_ul_s,
             viscosity_mpa_s=viscosity_mpa_s, medium=medium, temperature_c=temps,
-            pixel_size_um=pixel_size_um, viscosity_model=viscosity_model)
+            pixel_size_um=pixel_size_um, viscosity_model=viscosity_model,
+            extrapolate_temperature=extrapolate_temperature)
     stat = pd.DataFrame({"track_id": frame["track_id"].to_numpy()[stationary], "e": emod,
                          "area": frame["area_um"].to_numpy(dtype=float)[stationary]})
     grouped = stat.groupby("track_id")

@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "SegmentParams",
     "PRESETS",
@@ -107,17 +109,17 @@ class SegmentParams:
 
     def __post_init__(self):
         if not np.isfinite(self.threshold) or self.threshold >= 0:
-            raise ValueError(f"threshold must be negative (cells are darker than the "
+            raise InputError(f"threshold must be negative (cells are darker than the "
                              f"background), got {self.threshold}")
         if self.morphology not in ("open", "close", "none"):
-            raise ValueError(f"morphology must be 'open', 'close' or 'none', got "
+            raise InputError(f"morphology must be 'open', 'close' or 'none', got "
                              f"{self.morphology!r}")
         if self.kernel_shape not in ("disk", "ellipse"):
-            raise ValueError(f"kernel_shape must be 'disk' or 'ellipse', got {self.kernel_shape!r}")
+            raise InputError(f"kernel_shape must be 'disk' or 'ellipse', got {self.kernel_shape!r}")
         if self.kernel_radius_px < 0 or self.min_size_px < 0 or self.min_area_um < 0:
-            raise ValueError("kernel_radius_px, min_size_px and min_area_um must be >= 0")
+            raise InputError("kernel_radius_px, min_size_px and min_area_um must be >= 0")
         if not 0 < self.max_foreground_fraction <= 1:
-            raise ValueError("max_foreground_fraction must lie in (0, 1]")
+            raise InputError("max_foreground_fraction must lie in (0, 1]")
 
     def describe(self) -> dict:
         return dataclasses.asdict(self)
@@ -281,7 +283,7 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     sep = max(1, radius)
     per_part = (_MAX_TALL_ROWS - sep) // (h + sep)
     if per_part < 1:
-        raise ValueError(f"frames of {h} rows are too tall for the segmentation buffer")
+        raise InputError(f"frames of {h} rows are too tall for the segmentation buffer")
     if n > per_part:
         # OpenCV's flood fill stops at row 65536: segment taller chunks in parts
         parts = []
@@ -626,11 +628,15 @@ class SegmentResult:
         for k, v in given.items():
             if v is not None:
                 meta[k] = v
+        flags = {"setup:channel width": "--channel-width-um", "setup:flow rate": "--flow-rate-ul-s",
+                 "setup:medium": "--medium"}
         missing = [k for k in given if k not in meta]
         if missing:
-            raise ValueError("the output .rtdc file needs " + ", ".join(missing) + " which the "
-                             "input does not record: give channel width [µm], flow rate "
-                             "[µl/s] and medium")
+            src = self.source.get("source", "the input")
+            raise InputError(f"{src}: does not record " + ", ".join(f"'{k}'" for k in missing)
+                             + ", which the output .rtdc file needs: give "
+                             + ", ".join(flags[k] for k in missing)
+                             + " (channel_width_um, flow_rate_ul_s, medium in Python)")
         h, w = self.image_shape
         defaults = make_meta(pixel_size_um=meta["imaging:pixel size"],
                              frame_rate_hz=meta.get("imaging:frame rate", float("nan")),
@@ -647,12 +653,14 @@ class SegmentResult:
         return meta
 
     def to_rtdc(self, path, *, with_masks: bool = True, with_contours: bool = True,
-                overwrite: bool = False, **setup):
+                overwrite: bool = False, carry_from=None, **setup):
         """Write the events as an .rtdc file with :func:`rtdc_analysis.io.write_rtdc`.
 
         ``setup``: ``channel_width_um``, ``flow_rate_ul_s``, ``medium``,
         ``sample`` for inputs that do not record them (see :meth:`rtdc_meta`).
         The parameters and the report go to the log ``rtdc-analysis-segment``.
+        ``carry_from``: the input .rtdc file, whose metadata, logs and tables
+        this output keeps (its events are frames, not these events).
         """
         from rtdc_analysis.io import write_rtdc
 
@@ -664,7 +672,7 @@ class SegmentResult:
         return write_rtdc(path, self.events, self.rtdc_meta(**setup),
                           masks=self.masks if with_masks else None,
                           contours=self.contours if with_contours else None, logs=logs,
-                          overwrite=overwrite)
+                          overwrite=overwrite, carry_from=carry_from, carry_events=False)
 
 
 def _jsonable(d):
@@ -789,13 +797,13 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         params = PRESETS["default"]
     elif isinstance(params, str):
         if params not in PRESETS:
-            raise ValueError(f"unknown segmentation preset {params!r}; choose from "
+            raise InputError(f"unknown segmentation preset {params!r}; choose from "
                              f"{sorted(PRESETS)}")
         params = PRESETS[params]
     stack = open_stack(source, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
     px = stack.pixel_size_um
     if not px:
-        raise ValueError("the pixel size is unknown: pass pixel_size_um (µm per pixel, e.g. 0.34)")
+        raise InputError("the pixel size is unknown: pass pixel_size_um (µm per pixel, e.g. 0.34)")
     bar = None
     if progress:
         from tqdm.auto import tqdm

@@ -38,6 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = ["TrackParams", "link", "tracks_table", "link_scores", "estimate_velocity_um_s"]
 
 
@@ -58,12 +60,12 @@ class TrackParams:
 
     def __post_init__(self):
         if self.max_gap_frames < 0 or self.gate <= 0:
-            raise ValueError("max_gap_frames must be >= 0 and gate > 0")
+            raise InputError("max_gap_frames must be >= 0 and gate > 0")
         for name in ("sigma_x_um", "sigma_y_um", "sigma_log_area", "sigma_deform"):
             if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0")
+                raise InputError(f"{name} must be > 0")
         if not 0 < self.velocity_smoothing <= 1:
-            raise ValueError("velocity_smoothing must lie in (0, 1]")
+            raise InputError("velocity_smoothing must lie in (0, 1]")
 
     def describe(self) -> dict:
         return dataclasses.asdict(self)
@@ -77,7 +79,7 @@ def _frame_times(events: pd.DataFrame, frame_rate_hz):
     t = events["time"].to_numpy(float) if "time" in events else np.full(len(events), np.nan)
     if not np.all(np.isfinite(t)):
         if not frame_rate_hz:
-            raise ValueError("events need a finite 'time' column [s] or pass frame_rate_hz")
+            raise InputError("events need a finite 'time' column [s] or pass frame_rate_hz")
         t = frame / float(frame_rate_hz)
     return frame, t
 
@@ -155,7 +157,7 @@ def link(events: pd.DataFrame, *, params: TrackParams | None = None,
     p = params or TrackParams()
     missing = [c for c in REQUIRED if c not in events]
     if missing:
-        raise ValueError(f"events table lacks the column(s) {', '.join(missing)} needed for "
+        raise InputError(f"events table lacks the column(s) {', '.join(missing)} needed for "
                          f"tracking")
     out = events.copy()
     n = len(out)
@@ -330,7 +332,7 @@ def tracks_table(events: pd.DataFrame) -> pd.DataFrame:
     present.
     """
     if "track_id" not in events:
-        raise ValueError("events have no 'track_id' column: run rtdc_analysis.track.link first")
+        raise InputError("events have no 'track_id' column: run rtdc_analysis.track.link first")
     ev = events[events["track_id"] >= 0]
     if len(ev) == 0:
         return pd.DataFrame(columns=["track_id", "n_events", "first_frame", "last_frame"])

@@ -80,5 +80,8 @@ def test_errors_and_warnings():
         medium.viscosity_mpa_s("CellCarrier", 20, 0.04, 23.0, model="guess")
     with pytest.raises(ValueError, match="flow_rate"):
         medium.viscosity_mpa_s("CellCarrier", 20, 0.0, 23.0)
-    with pytest.warns(medium.TemperatureRangeWarning, match="22–37"):
+    # outside the model's range: refused unless the extrapolation is asked for (issue 17)
+    with pytest.raises(ValueError, match="22–37"):
         medium.viscosity_mpa_s("CellCarrier", 20, 0.04, 15.0)
+    with pytest.warns(medium.TemperatureRangeWarning, match="22–37"):
+        medium.viscosity_mpa_s("CellCarrier", 20, 0.04, 15.0, extrapolate_temperature=True)

@@ -286,8 +286,9 @@ def test_cli_segment(tmp_path, capsys):
     ref = segment_stack(raw)
     np.testing.assert_allclose(tab["deform"], ref.events["deform"])
     from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.errors import InputError
 
-    with pytest.raises(CLIError, match="exists"):
+    with pytest.raises(InputError, match="exists"):
         cli.run(parser.parse_args([str(raw), "-o", str(out), "--quiet"]))
     # the registered sub-command of the rtdc-analysis program
     from rtdc_analysis.cli import main

@@ -40,6 +40,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--figure", metavar="PNG", help="figure of the fitted curves "
                         "(default: RESULTS with the suffix _fits.png)")
     parser.add_argument("--no-figure", action="store_true", help="do not draw the figure")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace existing results (table and figure)")
     where = parser.add_argument_group("where the channel is")
     inlet = where.add_mutually_exclusive_group(required=True)
     inlet.add_argument("--inlet-x-um", type=float, metavar="X",
@@ -79,12 +81,18 @@ def add_arguments(parser) -> None:
                       "or the file's setup:temperature)")
     mech.add_argument("--viscosity-mpa-s", type=float,
                       help="medium viscosity [mPa s], instead of --medium")
+    mech.add_argument("--extrapolate-temperature", action="store_true",
+                      help="use the viscosity model outside its temperature range (by default "
+                      "such a temperature is an error)")
     mech.add_argument("--viscosity-model", default="buyukurganci-2022",
                       choices=("buyukurganci-2022", "herold-2017"),
                       help="medium viscosity model (default: buyukurganci-2022)")
     mech.add_argument("--pixel-size-um", type=float,
                       help="camera pixel size [µm] for the pixelation correction; 0 "
                       "disables it (simulated data)")
+
+
+from rtdc_analysis.cli import CLIError  # noqa: E402  (light: argparse only)
 
 
 def _metadata(path: pathlib.Path) -> dict:
@@ -97,24 +105,65 @@ def _metadata(path: pathlib.Path) -> dict:
 
 
 def run(args) -> int:
+    import contextlib
+
+    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.io import atomic
+
+    path = pathlib.Path(args.tracks)
+    if not path.exists():
+        raise CLIError(f"{path}: no such file")
+    out = pathlib.Path(args.output)
+    if out.suffix.lower() not in (".csv", ".h5", ".hdf5", ".hdf"):
+        raise CLIError(f"{out}: the results table must end in .csv or .h5")
+    figure = None
+    if not args.no_figure:
+        figure = pathlib.Path(args.figure) if args.figure else out.with_name(
+            out.stem + "_fits.png")
+    with contextlib.ExitStack() as claims:
+        for p in (out, figure):
+            if p is not None:
+                claims.enter_context(atomic.claim(p, overwrite=args.overwrite, inputs=[path]))
+        return _fit(args, path, out, figure)
+
+
+def _number(meta: dict, key: str, path, flag: str) -> float | None:
+    """A metadata value as a number, or None; a non-number names file, key and flag."""
+    if key not in meta:
+        return None
+    try:
+        value = float(meta[key])
+    except (TypeError, ValueError):
+        raise CLIError(f"{path}: metadata '{key}' = {meta[key]!r} is not a number; give "
+                       f"{flag}") from None
+    return value
+
+
+def _fit(args, path, out, figure) -> int:
+    import sys
     import warnings
 
     import numpy as np
 
     from rtdc_analysis import relax
-    from rtdc_analysis.cli import CLIError
-    from rtdc_analysis.io import read_table, write_table
+    from rtdc_analysis.io import read_table, require_numeric, write_table
 
-    path = pathlib.Path(args.tracks)
-    if not path.exists():
-        raise CLIError(f"{path}: no such file")
     events = read_table(path)
     meta = _metadata(path)
+    if len(events) == 0:
+        print(f"rtdc-analysis fit: warning: {path} holds no events; nothing written",
+              file=sys.stderr)
+        return 1
+    events = require_numeric(events, ("track_id", "time", "frame", "pos_x", "area_um", "deform",
+                                      "volume", "temp", "inert_ratio_raw", "deform_even",
+                                      "deform_odd"), path)
     if "time" not in events.columns and "frame" in events.columns:
-        rate = args.frame_rate_hz or meta.get("imaging:frame rate")
+        rate = args.frame_rate_hz or _number(meta, "imaging:frame rate", path,
+                                             "--frame-rate-hz")
         if not rate:
-            raise CLIError(f"{path} has no 'time' column: give --frame-rate-hz to compute "
-                           "it from 'frame'")
+            raise CLIError(f"{path} has no 'time' column and no frame rate (metadata "
+                           "'imaging:frame rate'): give --frame-rate-hz to compute it from "
+                           "'frame'")
         events["time"] = events["frame"].to_numpy(dtype=float) / float(rate)
     missing = [c for c in ("track_id", "time", "pos_x", "area_um", "deform")
                if c not in events.columns]
@@ -123,16 +172,18 @@ def run(args) -> int:
                        "step first (the table needs one row per sighting with a track_id)")
 
     def setting(option, key, what):
+        flag = f"--{option.replace('_', '-')}"
         value = getattr(args, option)
-        if value is None and key in meta:
-            value = float(meta[key])
         if value is None:
-            raise CLIError(f"the {what} is unknown: give --{option.replace('_', '-')}")
+            value = _number(meta, key, path, flag)
+        if value is None:
+            raise CLIError(f"the {what} is unknown ({path} has no metadata '{key}'): "
+                           f"give {flag}")
         return value
 
     pixel_size_um = args.pixel_size_um
-    if pixel_size_um is None and "imaging:pixel size" in meta:
-        pixel_size_um = float(meta["imaging:pixel size"])
+    if pixel_size_um is None:
+        pixel_size_um = _number(meta, "imaging:pixel size", path, "--pixel-size-um")
     if args.inlet_x_px is not None:
         if not pixel_size_um:
             raise CLIError("--inlet-x-px needs the pixel size: give --pixel-size-um or use "
@@ -141,8 +192,9 @@ def run(args) -> int:
     else:
         inlet_x_um = args.inlet_x_um
     if pixel_size_um is None:
-        raise CLIError("the pixel size is unknown: give --pixel-size-um (0 for simulated "
-                       "contours, which need no pixelation correction)")
+        raise CLIError(f"the pixel size is unknown ({path} has no metadata 'imaging:pixel "
+                       "size'): give --pixel-size-um (0 for simulated contours, which need no "
+                       "pixelation correction)")
     width = setting("channel_width_um", "setup:channel width", "channel width")
     flow = setting("flow_rate_ul_s", "setup:flow rate", "flow rate")
 
@@ -152,29 +204,27 @@ def run(args) -> int:
     if viscosity is None and medium is None:
         medium = meta.get("setup:medium")
         if medium is None:
-            raise CLIError("the medium is unknown: give --medium (e.g. CellCarrier) or "
-                           "--viscosity-mpa-s")
+            raise CLIError(f"the medium is unknown ({path} has no metadata 'setup:medium'): "
+                           "give --medium (e.g. CellCarrier) or --viscosity-mpa-s")
     if medium is not None and temperature is None:
         if "temp" in events.columns:
             temperature = events["temp"].to_numpy(dtype=float)
         elif "setup:temperature" in meta:
-            temperature = float(meta["setup:temperature"])
+            temperature = _number(meta, "setup:temperature", path, "--temperature-c")
         else:
-            raise CLIError("the medium temperature is unknown: give --temperature-c")
+            raise CLIError(f"the medium temperature is unknown ({path} has no 'temp' feature "
+                           "and no metadata 'setup:temperature'): give --temperature-c")
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        try:
-            results = relax.analyse_tracks(
-                events, inlet_x_um=inlet_x_um, measure=args.measure,
-                window_x_um=tuple(args.window_um), stationary_x_um=tuple(args.stationary_um),
-                method="batch" if args.fast else "lmfit", confidence=args.confidence,
-                lut=args.lut, channel_width_um=width, flow_rate_ul_s=flow,
-                viscosity_mpa_s=viscosity, medium=medium, temperature_c=temperature,
-                viscosity_model=args.viscosity_model, pixel_size_um=pixel_size_um,
-                progress=True)
-        except (ValueError, FileNotFoundError) as exc:
-            raise CLIError(str(exc)) from None
+        results = relax.analyse_tracks(
+            events, inlet_x_um=inlet_x_um, measure=args.measure,
+            window_x_um=tuple(args.window_um), stationary_x_um=tuple(args.stationary_um),
+            method="batch" if args.fast else "lmfit", confidence=args.confidence,
+            lut=args.lut, channel_width_um=width, flow_rate_ul_s=flow,
+            viscosity_mpa_s=viscosity, medium=medium, temperature_c=temperature,
+            viscosity_model=args.viscosity_model, pixel_size_um=pixel_size_um,
+            progress=True, extrapolate_temperature=args.extrapolate_temperature)
     seen = set()
     for w in caught:
         text = str(w.message)
@@ -183,22 +233,25 @@ def run(args) -> int:
             print(f"warning: {text}")
 
     table = results.reset_index()
-    out = write_table(args.output, table)
+    if len(table) == 0:
+        print(f"rtdc-analysis fit: warning: {path}: no track could be fitted (no linked "
+              "sightings inside the fit window); nothing written", file=sys.stderr)
+        return 1
+    write_table(out, table, overwrite=args.overwrite)
     ok = table["identified"].to_numpy(dtype=bool)
     median_tau_ms = np.nanmedian(table["tau_s"][ok]) * 1e3 if ok.any() else float("nan")
     median_eta = np.nanmedian(table["eta_a_pa_s"][ok]) if ok.any() else float("nan")
     print(f"{len(table)} tracks, τ identified in {int(ok.sum())}; median τ = "
           f"{median_tau_ms:.3g} ms, median η_a = {median_eta:.3g} Pa s -> {out}")
-    if not args.no_figure:
-        figure = pathlib.Path(args.figure) if args.figure else out.with_name(
-            out.stem + "_fits.png")
+    if figure is not None:
         plot_fits(events, results, figure, inlet_x_um=inlet_x_um, measure=args.measure,
-                  window_x_um=tuple(args.window_um))
+                  window_x_um=tuple(args.window_um), overwrite=args.overwrite)
         print(f"figure of the fitted curves -> {figure}")
     return 0
 
 
-def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tracks=16):
+def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tracks=16,
+              overwrite: bool = False):
     """Strain against time since the inlet with the fitted curve, one panel per track."""
     import warnings
 
@@ -248,6 +301,10 @@ def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tr
         ax.set_visible(False)
     fig.suptitle(f"Kelvin–Voigt fits of {label} (blue: fit window, grey: not fitted)",
                  fontsize=9)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    from rtdc_analysis.io import atomic
+
+    try:
+        atomic.save_figure(fig, path, overwrite=overwrite, dpi=120)
+    finally:
+        plt.close(fig)
     return path

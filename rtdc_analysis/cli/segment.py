@@ -137,55 +137,81 @@ def _outputs(args) -> list[pathlib.Path]:
 
 
 def run(args) -> int:
+    import contextlib
+
+    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.io import atomic
+
+    params = _params(args)
+    outputs = _outputs(args)
+    if len(set(outputs)) != len(outputs):
+        raise CLIError("two inputs have the same name and would write the same output; "
+                       "segment them one at a time with -o FILE")
+    for src in args.inputs:
+        if not pathlib.Path(src).exists():
+            raise CLIError(f"{src}: no such file")
+    with contextlib.ExitStack() as claims:
+        for dst in outputs:  # before any work: a busy or existing output stops us now
+            claims.enter_context(atomic.claim(dst, overwrite=args.overwrite, inputs=args.inputs))
+        rc = 0
+        for src, dst in zip(args.inputs, outputs):
+            rc = max(rc, _segment_one(args, params, pathlib.Path(src), dst))
+    return rc
+
+
+def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
+    import sys
+
     from rtdc_analysis.cli import CLIError
     from rtdc_analysis.io import write_table
     from rtdc_analysis.io.stacks import open_stack
     from rtdc_analysis.segment import segment_stack
 
-    try:
-        params = _params(args)
-    except ValueError as exc:
-        raise CLIError(str(exc)) from exc
-    outputs = _outputs(args)
-    for src, dst in zip(args.inputs, outputs):
-        src = pathlib.Path(src)
-        if not src.exists():
-            raise CLIError(f"{src}: no such file")
-        if dst.exists() and not args.overwrite:
-            raise CLIError(f"{dst} exists (use --overwrite to replace it)")
-        try:
-            stack = open_stack(src, frame_rate_hz=args.frame_rate_hz,
-                               pixel_size_um=args.pixel_size_um)
-        except ValueError as exc:
-            raise CLIError(str(exc)) from exc
-        if not stack.pixel_size_um:
-            raise CLIError(f"{src}: the pixel size is unknown; give --pixel-size-um")
-        method = args.background
-        if method == "auto":
-            method = "stored" if stack.has_background else "sparsemed"
-        bg_kw = _background_kwargs(args) if method != "stored" else {}
-        if method == "rollmed":
-            bg_kw.pop("split_time_s", None)
-        if method == "sparsemed" and not stack.frame_rate_hz \
-                and not (stack.time_source == "stored time"):
-            raise CLIError(f"{src}: the frame rate is unknown; give --frame-rate-hz (needed "
-                           f"to place one background image per second)")
-        result = segment_stack(stack, background=method, params=params,
-                               chunk_size=args.chunk_size, workers=args.workers,
-                               scheduler=args.scheduler, keep_masks=args.save_masks,
-                               brightness=args.brightness, background_kwargs=bg_kw,
-                               progress=not args.quiet)
-        print(f"{src.name}: " + result.summary().replace("\n", f"\n{src.name}: "))
-        suffix = dst.suffix.lower()
-        try:
-            if suffix == ".rtdc":
-                result.to_rtdc(dst, with_masks=args.save_masks, overwrite=args.overwrite,
-                               channel_width_um=args.channel_width_um,
-                               flow_rate_ul_s=args.flow_rate_ul_s, medium=args.medium,
-                               sample=src.stem)
-            else:
-                write_table(dst, result.events)
-        except (ValueError, FileExistsError) as exc:
-            raise CLIError(f"{dst}: {exc}") from exc
-        print(f"wrote {len(result.events)} events to {dst}")
+    stack = open_stack(src, frame_rate_hz=args.frame_rate_hz, pixel_size_um=args.pixel_size_um)
+    if not stack.pixel_size_um:
+        raise CLIError(f"{src}: the pixel size is unknown (metadata 'imaging:pixel size'); "
+                       "give --pixel-size-um")
+    method = args.background
+    if method == "auto":
+        method = "stored" if stack.has_background else "sparsemed"
+    bg_kw = _background_kwargs(args) if method != "stored" else {}
+    if method == "rollmed":
+        bg_kw.pop("split_time_s", None)
+    if method == "sparsemed" and not stack.frame_rate_hz \
+            and not (stack.time_source == "stored time"):
+        raise CLIError(f"{src}: the frame rate is unknown (metadata 'imaging:frame rate'); "
+                       "give --frame-rate-hz (needed to place one background image per second)")
+    suffix = dst.suffix.lower()
+    if suffix == ".rtdc":
+        # the set-up must be known before the work, not after it
+        meta = dict(stack.meta)
+        given = {"setup:channel width": (args.channel_width_um, "--channel-width-um"),
+                 "setup:flow rate": (args.flow_rate_ul_s, "--flow-rate-ul-s"),
+                 "setup:medium": (args.medium, "--medium")}
+        lacking = [(k, flag) for k, (v, flag) in given.items() if v is None and k not in meta]
+        if lacking:
+            raise CLIError(f"{src}: does not record " + ", ".join(f"'{k}'" for k, _ in lacking)
+                           + ", which the .rtdc output needs: give "
+                           + ", ".join(flag for _, flag in lacking) + " (or write a .csv)")
+    result = segment_stack(stack, background=method, params=params,
+                           chunk_size=args.chunk_size, workers=args.workers,
+                           scheduler=args.scheduler, keep_masks=args.save_masks,
+                           brightness=args.brightness, background_kwargs=bg_kw,
+                           progress=not args.quiet)
+    print(f"{src.name}: " + result.summary().replace("\n", f"\n{src.name}: "))
+    if len(result.events) == 0:
+        print(f"rtdc-analysis segment: warning: {src}: no cells found in "
+              f"{result.report['frames']} frames; nothing written to {dst}. Check the "
+              "threshold (--threshold), the background (--background) and the frames "
+              "themselves (are the cells darker than the channel?)", file=sys.stderr)
+        return 1
+    if suffix == ".rtdc":
+        result.to_rtdc(dst, with_masks=args.save_masks, overwrite=args.overwrite,
+                       channel_width_um=args.channel_width_um,
+                       flow_rate_ul_s=args.flow_rate_ul_s, medium=args.medium,
+                       sample=src.stem,
+                       carry_from=src if src.suffix.lower() == ".rtdc" else None)
+    else:
+        write_table(dst, result.events, overwrite=args.overwrite)
+    print(f"wrote {len(result.events)} events to {dst}")
     return 0

@@ -51,56 +51,73 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
+    import contextlib
+
     from rtdc_analysis.cli import CLIError
-    from rtdc_analysis.io import read_table, write_table
-    from rtdc_analysis.track import TrackParams, link, tracks_table
+    from rtdc_analysis.io import atomic
 
     src = pathlib.Path(args.events)
     if not src.exists():
         raise CLIError(f"{src}: no such file")
-    suffix = src.suffix.lower()
     out = pathlib.Path(args.output) if args.output else src.with_name(
         f"{src.stem}_tracked{src.suffix}")
     tracks_path = pathlib.Path(args.tracks) if args.tracks else src.with_name(
         f"{src.stem}_tracks.csv")
-    for p in (out, tracks_path):
-        if p.exists() and not args.overwrite:
-            raise CLIError(f"{p} exists (use --overwrite to replace it)")
+    if out.suffix.lower() == ".rtdc" and src.suffix.lower() != ".rtdc":
+        raise CLIError(f"{out}: .rtdc output needs .rtdc input (the metadata); write .csv")
+    if atomic._key(out) == atomic._key(tracks_path):
+        raise CLIError(f"{out}: given both as the tracked events (-o) and the track table "
+                       "(--tracks)")
+    with contextlib.ExitStack() as claims:
+        for p in (out, tracks_path):
+            claims.enter_context(atomic.claim(p, overwrite=args.overwrite, inputs=[src]))
+        return _track(args, src, out, tracks_path)
+
+
+def _track(args, src, out, tracks_path) -> int:
+    import sys
+
+    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.errors import InputError
+    from rtdc_analysis.io import read_table, write_table
+    from rtdc_analysis.track import TrackParams, link, tracks_table
+
+    suffix = src.suffix.lower()
     events = read_table(src)
     meta = {}
-    contours = None
     if suffix == ".rtdc":
         from rtdc_analysis.io import read_rtdc
 
         with read_rtdc(src) as f:
             meta = dict(f.meta)
-            if f.has_contours:
-                contours = f.contours()
+    if len(events) == 0:
+        print(f"rtdc-analysis track: warning: {src} holds no events; nothing written",
+              file=sys.stderr)
+        return 1
     frame_rate = args.frame_rate_hz or meta.get("imaging:frame rate")
+    params = TrackParams(max_gap_frames=args.max_gap_frames, sigma_y_um=args.sigma_y_um,
+                         sigma_x_um=args.sigma_x_um)
     try:
-        params = TrackParams(max_gap_frames=args.max_gap_frames, sigma_y_um=args.sigma_y_um,
-                             sigma_x_um=args.sigma_x_um)
         tracked = link(events, params=params, frame_rate_hz=frame_rate,
                        velocity_um_s=None if args.velocity_m_s is None
                        else args.velocity_m_s * 1e6, progress=not args.quiet)
-    except ValueError as exc:
-        raise CLIError(f"{src}: {exc}") from exc
+    except InputError as exc:
+        raise CLIError(f"{src}: {exc}") from None
     table = tracks_table(tracked)
     v0 = tracked.attrs.get("velocity_prior_um_s", float("nan"))
     n_multi = int((table["n_events"] >= 2).sum()) if len(table) else 0
     print(f"{src.name}: {len(tracked)} events in {len(table)} tracks "
           f"({n_multi} with two or more sightings); typical velocity {v0 * 1e-6:.4f} m/s")
     if out.suffix.lower() == ".rtdc":
-        if suffix != ".rtdc":
-            raise CLIError(f"{out}: .rtdc output needs .rtdc input (the metadata); write .csv")
         from rtdc_analysis.io import write_rtdc
 
         meta["user:track velocity prior m/s"] = float(v0 * 1e-6)
         for k, v in params.describe().items():
             meta[f"user:track {k}"] = v
-        write_rtdc(out, tracked, meta, contours=contours, overwrite=args.overwrite)
+        # images, masks, contours and every feature of the input come along
+        write_rtdc(out, tracked, meta, overwrite=args.overwrite, carry_from=src)
     else:
-        write_table(out, tracked)
-    write_table(tracks_path, table)
+        write_table(out, tracked, overwrite=args.overwrite)
+    write_table(tracks_path, table, overwrite=args.overwrite)
     print(f"wrote {out} and {tracks_path}")
     return 0

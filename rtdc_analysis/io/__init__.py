@@ -17,7 +17,7 @@ _LAZY = {
     "EXTRA_GROUP": "rtdc", "REQUIRED_META": "rtdc", "RTDCFile": "rtdc",
     "RTDCFormatError": "rtdc", "make_meta": "rtdc", "read_rtdc": "rtdc", "write_rtdc": "rtdc",
     "ContourSet": "contours", "read_contours": "contours", "write_contours": "contours",
-    "read_table": "tables", "write_table": "tables",
+    "read_table": "tables", "write_table": "tables", "require_numeric": "tables",
 }
 
 __all__ = sorted(_LAZY)

@@ -25,10 +25,13 @@ Units: pixels for images, µm/px for ``pixel_size_um``, seconds for time.
 from __future__ import annotations
 
 import pathlib
+import warnings
 from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
+
+from rtdc_analysis.errors import InputError
 
 __all__ = [
     "ImageStack",
@@ -39,7 +42,12 @@ __all__ = [
     "open_stack",
     "save_stack",
     "Chunk",
+    "FrameScalingWarning",
 ]
+
+
+class FrameScalingWarning(UserWarning):
+    """Floating-point frames in [0, 1] were scaled by 255 to grey levels."""
 
 RTDC_SUFFIXES = (".rtdc", ".hdf5", ".h5")
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -59,17 +67,40 @@ class Chunk:
         return self.start + len(self.frames)
 
 
-def _to_uint8(frame: np.ndarray, where: str, shift16: int | None = None) -> np.ndarray:
-    """Camera frames as 8-bit grey: colour averaged, 16-bit shifted down.
+def _float_scale_for(arr: np.ndarray, where: str) -> float:
+    """255 for floating-point frames in [0, 1] (normalised images), else 1.
 
-    ``shift16`` is the right shift applied to 16-bit data; readers fix it once
+    Readers fix it once per file, from the first frame (or all frames in
+    memory), so every chunk is scaled alike; scaling is announced with a
+    :class:`FrameScalingWarning`.
+    """
+    arr = np.asarray(arr)
+    if not np.issubdtype(arr.dtype, np.floating) or not arr.size:
+        return 1.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN frames
+        lo, hi = np.nanmin(arr), np.nanmax(arr)
+    if lo >= 0 and hi <= 1.0:
+        warnings.warn(f"{where}: the frames are floating point in [0, 1]; they are scaled by "
+                      "255 to grey levels (0–255)", FrameScalingWarning, stacklevel=3)
+        return 255.0
+    return 1.0
+
+
+def _to_uint8(frame: np.ndarray, where: str, shift16: int | None = None,
+              float_scale: float | None = None, single: bool = False) -> np.ndarray:
+    """Camera frames as 8-bit grey: colour averaged, 16-bit shifted down, [0, 1] scaled.
+
+    ``frame`` is a stack (n, H, W) or (n, H, W, 3|4), or with ``single`` one
+    frame (H, W) or (H, W, 3|4); a stack of frames 3 or 4 px wide is not
+    colour. ``shift16`` is the right shift applied to 16-bit data and
+    ``float_scale`` the factor of floating-point data; readers fix them once
     per file (from the first frame) so every chunk is scaled alike.
     """
     arr = np.asarray(frame)
-    if arr.ndim == 3 and arr.shape[-1] in (3, 4):
-        arr = arr[..., :3].mean(axis=-1)
-    elif arr.ndim == 4 and arr.shape[-1] in (3, 4):
-        arr = arr[..., :3].mean(axis=-1)
+    if arr.ndim == (3 if single else 4) and arr.shape[-1] in (3, 4):
+        grey = arr[..., :3].mean(axis=-1)
+        arr = grey if arr.dtype.kind == "f" else np.round(grey).astype(arr.dtype)
     if arr.dtype == np.uint8:
         return arr
     if arr.dtype == np.uint16:
@@ -78,16 +109,23 @@ def _to_uint8(frame: np.ndarray, where: str, shift16: int | None = None) -> np.n
             shift16 = _shift_for(arr)
         return np.clip(arr >> shift16, 0, 255).astype(np.uint8)
     if np.issubdtype(arr.dtype, np.floating):
+        if float_scale is None:
+            float_scale = _float_scale_for(arr, where)
+        if float_scale != 1.0:
+            arr = arr * float_scale
         if arr.size and (np.nanmin(arr) < 0 or np.nanmax(arr) > 255):
-            raise ValueError(f"{where}: floating-point frames must lie in [0, 255] grey levels, "
-                             f"got [{np.nanmin(arr):g}, {np.nanmax(arr):g}]")
+            scaled = (f" after scaling by {float_scale:g} (the first frame lies in [0, 1])"
+                      if float_scale != 1.0 else "")
+            raise InputError(f"{where}: floating-point frames must lie in [0, 255] grey levels "
+                             f"(or all in [0, 1]); got [{np.nanmin(arr):g}, "
+                             f"{np.nanmax(arr):g}]{scaled}")
         return np.nan_to_num(np.round(arr), nan=0).astype(np.uint8)
     if np.issubdtype(arr.dtype, np.integer) or arr.dtype == bool:
         if arr.size and (arr.min() < 0 or arr.max() > 255):
-            raise ValueError(f"{where}: integer frames must lie in [0, 255], "
+            raise InputError(f"{where}: integer frames must lie in [0, 255], "
                              f"got [{arr.min()}, {arr.max()}]")
         return arr.astype(np.uint8)
-    raise ValueError(f"{where}: unsupported pixel type {arr.dtype}")
+    raise InputError(f"{where}: unsupported pixel type {arr.dtype}")
 
 
 def _shift_for(arr: np.ndarray) -> int:
@@ -145,7 +183,7 @@ class ImageStack:
                     stop: int | None = None) -> Iterator[Chunk]:
         """Consecutive chunks of at most ``chunk_size`` frames."""
         if chunk_size < 1:
-            raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+            raise InputError(f"chunk_size must be >= 1, got {chunk_size}")
         stop = self.n_frames if stop is None else min(stop, self.n_frames)
         for lo in range(start, stop, chunk_size):
             hi = min(lo + chunk_size, stop)
@@ -218,7 +256,7 @@ class ArrayStack(ImageStack):
         if arr.ndim == 2:
             arr = arr[None]
         if arr.ndim != 3:
-            raise ValueError(f"frames must be (n, H, W), got shape {arr.shape}")
+            raise InputError(f"frames must be (n, H, W), got shape {arr.shape}")
         self._frames = _to_uint8(arr, "frames")
         self.n_frames = len(arr)
         self.frame_shape = tuple(int(s) for s in arr.shape[1:])
@@ -228,7 +266,7 @@ class ArrayStack(ImageStack):
         self._time = None if time_s is None else np.asarray(time_s, float)
         self._bad = np.zeros(self.n_frames, bool) if bad is None else np.asarray(bad, bool).copy()
         if len(self._bad) != self.n_frames:
-            raise ValueError("bad must have one flag per frame")
+            raise InputError("bad must have one flag per frame")
         for i in np.flatnonzero(self._bad):
             self._mark_bad(i, "marked unreadable")
         self._background = None if background is None else _to_uint8(background, "background")
@@ -295,12 +333,13 @@ class RTDCImageStack(ImageStack):
             raise FileNotFoundError(f"no such .rtdc file: {self.path}")
         self._h5 = None
         h5 = self._file()
-        if "events" not in h5 or "image" not in h5["events"]:
-            raise ValueError(f"{self.path} has no 'events/image' dataset: it holds no camera "
+        if "events" not in h5 or "image" not in h5["events"] or \
+                not hasattr(h5["events/image"], "ndim"):
+            raise InputError(f"{self.path} has no 'events/image' dataset: it holds no camera "
                              f"frames (features only?)")
         ds = h5["events/image"]
         if ds.ndim != 3:
-            raise ValueError(f"{self.path}: events/image must be (n, H, W), got shape {ds.shape}")
+            raise InputError(f"{self.path}: events/image must be (n, H, W), got shape {ds.shape}")
         self.n_frames = int(ds.shape[0])
         self.frame_shape = (int(ds.shape[1]), int(ds.shape[2]))
         self.meta = {k: _attr(v) for k, v in h5.attrs.items()}
@@ -316,6 +355,11 @@ class RTDCImageStack(ImageStack):
         self._bg_map = None
         if "image_bg" not in ev and "basin_events" in h5 and "image_bg" in h5["basin_events"]:
             self._bg_map = self._find_basin_map(h5)
+        if "image_bg" in ev and tuple(ev["image_bg"].shape[1:]) != self.frame_shape:
+            raise InputError(f"{self.path}: events/image_bg is {ev['image_bg'].shape[1:]} px, "
+                             f"the images {self.frame_shape} (height, width)")
+        self._float_scale = (_float_scale_for(ds[0], str(self.path))
+                             if self.n_frames and ds.dtype.kind == "f" else 1.0)
 
     # h5py handles cannot be pickled: reopen lazily in every process
     def __getstate__(self):
@@ -328,7 +372,11 @@ class RTDCImageStack(ImageStack):
             import h5py
             import hdf5plugin  # noqa: F401  (Zstd filter used by dclab/dcnum)
 
-            self._h5 = h5py.File(self.path, "r")
+            try:
+                self._h5 = h5py.File(self.path, "r")
+            except OSError as exc:
+                raise InputError(f"{self.path}: cannot be opened as HDF5 (.rtdc) — truncated "
+                                 f"or not an HDF5 file ({exc})") from exc
         return self._h5
 
     @staticmethod
@@ -378,7 +426,7 @@ class RTDCImageStack(ImageStack):
                 except Exception as exc_i:  # noqa: BLE001
                     bad[i - start] = True
                     self._mark_bad(i, f"unreadable HDF5 data ({type(exc_i).__name__}: {exc_i})")
-        return _to_uint8(frames, str(self.path)), bad
+        return _to_uint8(frames, str(self.path), float_scale=self._float_scale), bad
 
     @property
     def has_background(self):
@@ -386,6 +434,15 @@ class RTDCImageStack(ImageStack):
         return "image_bg" in ev or self._bg_map is not None
 
     def read_background(self, start, stop):
+        try:
+            return self._read_background(start, stop)
+        except InputError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - damaged data
+            raise InputError(f"{self.path}: cannot read the background images {start}–{stop} "
+                             f"({type(exc).__name__}: {exc})") from exc
+
+    def _read_background(self, start, stop):
         h5 = self._file()
         if "image_bg" in h5["events"]:
             return _to_uint8(np.asarray(h5["events/image_bg"][start:stop]), str(self.path))
@@ -426,17 +483,19 @@ class TiffStack(ImageStack):
         pages = tif.pages
         self.n_frames = len(pages)
         if self.n_frames == 0:
-            raise ValueError(f"{self.path} contains no image pages")
+            raise InputError(f"{self.path} contains no image pages")
         first = pages[0]
         shape = first.shape
         if len(shape) == 3 and shape[-1] in (3, 4):
             shape = shape[:2]
         elif len(shape) == 3:
             # one page holding a whole (n, H, W) volume is not a frame stack
-            raise ValueError(f"{self.path}: page 0 has shape {first.shape}; expected one 2-D "
+            raise InputError(f"{self.path}: page 0 has shape {first.shape}; expected one 2-D "
                              f"frame per page")
         self.frame_shape = (int(shape[0]), int(shape[1]))
         self._shift16 = _shift_for(first.asarray()) if first.dtype == np.uint16 else None
+        self._float_scale = (_float_scale_for(first.asarray(), str(self.path))
+                             if np.dtype(first.dtype).kind == "f" else 1.0)
         ij = tif.imagej_metadata or {}
         self.meta = {"tiff:" + str(k): v for k, v in ij.items() if np.isscalar(v)}
         fr = frame_rate_hz
@@ -456,7 +515,11 @@ class TiffStack(ImageStack):
         if self._tif is None:
             import tifffile
 
-            self._tif = tifffile.TiffFile(self.path)
+            try:
+                self._tif = tifffile.TiffFile(self.path)
+            except Exception as exc:  # noqa: BLE001 - tifffile raises TiffFileError, OSError …
+                raise InputError(f"{self.path}: cannot be read as a TIFF file "
+                                 f"({type(exc).__name__}: {exc})") from exc
         return self._tif
 
     def _read(self, start, stop):
@@ -468,14 +531,16 @@ class TiffStack(ImageStack):
             arr = tif.asarray(key=range(start, stop))
             if stop - start == 1:
                 arr = arr[None]
-            out[:] = _to_uint8(arr, str(self.path), self._shift16).reshape(out.shape)
+            out[:] = _to_uint8(arr, str(self.path), self._shift16,
+                               self._float_scale).reshape(out.shape)
             return out, bad
         except Exception:  # noqa: BLE001 - fall back to page-wise reading
             pass
         for i in range(start, stop):
             try:
                 page = tif.pages[i]
-                arr = _to_uint8(page.asarray(), f"{self.path} page {i}", self._shift16)
+                arr = _to_uint8(page.asarray(), f"{self.path} page {i}", self._shift16,
+                                self._float_scale, single=True)
                 if arr.shape != (h, w):
                     raise ValueError(f"page shape {arr.shape} differs from {(h, w)}")
                 out[i - start] = arr
@@ -511,12 +576,12 @@ class VideoStack(ImageStack):
             raise FileNotFoundError(f"no such video file: {self.path}")
         cap = cv2.VideoCapture(str(self.path))
         if not cap.isOpened():
-            raise ValueError(f"OpenCV cannot open {self.path} as a video")
+            raise InputError(f"OpenCV cannot open {self.path} as a video")
         n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
         ok, frame = cap.read()
         if not ok:
             cap.release()
-            raise ValueError(f"{self.path}: the first video frame cannot be decoded")
+            raise InputError(f"{self.path}: the first video frame cannot be decoded")
         stored_fps = cap.get(cv2.CAP_PROP_FPS)
         cap.release()
         self.n_frames = max(n, 1)
@@ -598,12 +663,18 @@ def open_stack(source, *, frame_rate_hz: float | None = None,
     path = pathlib.Path(source)
     suffix = path.suffix.lower()
     if suffix in RTDC_SUFFIXES:
-        return RTDCImageStack(path, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
+        try:
+            return RTDCImageStack(path, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
+        except (InputError, FileNotFoundError):
+            raise
+        except Exception as exc:  # noqa: BLE001 - a damaged file: h5py OSError, KeyError …
+            raise InputError(f"{path}: damaged .rtdc file, cannot read its frames "
+                             f"({type(exc).__name__}: {exc})") from exc
     if suffix in TIFF_SUFFIXES:
         return TiffStack(path, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
     if suffix in VIDEO_SUFFIXES:
         return VideoStack(path, frame_rate_hz=frame_rate_hz, pixel_size_um=pixel_size_um)
-    raise ValueError(f"cannot read image stacks from '{path.name}': expected one of "
+    raise InputError(f"cannot read image stacks from '{path.name}': expected one of "
                      f"{RTDC_SUFFIXES + TIFF_SUFFIXES + VIDEO_SUFFIXES}")
 
 
@@ -622,7 +693,7 @@ def save_stack(path, frames: np.ndarray, *, frame_rate_hz: float | None = None,
     path = pathlib.Path(path)
     frames = _to_uint8(np.asarray(frames), "frames")
     if frames.ndim != 3:
-        raise ValueError(f"frames must be (n, H, W), got shape {frames.shape}")
+        raise InputError(f"frames must be (n, H, W), got shape {frames.shape}")
     suffix = path.suffix.lower()
     if suffix in TIFF_SUFFIXES:
         import tifffile
@@ -646,4 +717,4 @@ def save_stack(path, frames: np.ndarray, *, frame_rate_hz: float | None = None,
                 writer.write(np.ascontiguousarray(f))
             writer.release()
         return path
-    raise ValueError(f"save_stack writes .tif/.tiff or .avi, not '{path.suffix}'")
+    raise InputError(f"save_stack writes .tif/.tiff or .avi, not '{path.suffix}'")
