@@ -373,6 +373,8 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
             })
     df = pd.DataFrame(data)
     bad = err != 0
+    if want_hull:
+        _isotropic_tilt(df, pc, col, bad)
     if bad.any():
         df.loc[bad, list(data)] = np.nan
     df["n_points"] = raw[:, K.C_NPTS].astype(np.int64)
@@ -385,6 +387,39 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
             messages[sel] = ERRORS[int(code)]
     df["error"] = messages
     return df
+
+
+#: relative size of the anisotropy of the inertia tensor below which the tilt is
+#: undefined (a square, a circle): dcnum's value then comes from OpenCV's rounding
+_ISOTROPIC_RTOL = 1e-9
+
+
+def _isotropic_tilt(df: pd.DataFrame, pc: PackedContours, col: dict, bad: np.ndarray) -> None:
+    """Tilt of pixel contours with an isotropic inertia tensor, as dcnum and dclab store it.
+
+    For such a shape (I_xx = I_yy, I_xy = 0, e.g. a 13-pixel debris diamond)
+    the tilt ½·atan2(−2 I_xy, I_yy − I_xx) has no meaning, and the value dcnum
+    stores (0 or π/2) is decided by the rounding of OpenCV's raw-moment
+    formulas; our exact moments give atan2(0, 0) = 0. Recomputing these few
+    contours with ``cv2.moments`` gives dcnum's value exactly.
+    """
+    ixx, iyy, ixy = col["MU02"], col["MU20"], col["MU11"]
+    with np.errstate(invalid="ignore"):
+        scale = np.abs(ixx) + np.abs(iyy)
+        iso = (~bad & (col["INTEGER"] == 1) & (scale > 0)
+               & (np.abs(iyy - ixx) <= _ISOTROPIC_RTOL * scale)
+               & (np.abs(ixy) <= _ISOTROPIC_RTOL * scale))
+    rows = np.flatnonzero(iso)
+    if not rows.size:
+        return
+    import cv2
+
+    tilt = df["tilt"].to_numpy(copy=True)
+    for i in rows:
+        pts = np.ascontiguousarray(pc.contour(i), dtype=np.int32).reshape(-1, 1, 2)
+        mu = cv2.moments(pts)
+        tilt[i] = abs(0.5 * np.arctan2(-2 * mu["mu11"], mu["mu20"] - mu["mu02"]))
+    df["tilt"] = tilt
 
 
 # --------------------------------------------------------------------------

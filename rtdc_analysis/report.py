@@ -219,18 +219,35 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
     return "\n".join(lines)
 
 
+#: the files of a demo report (viscosity.png only when a viscosity is identified)
+DEMO_FILES = ("cells.csv", "events.csv", "area_deform.png", "curves.png", "viscosity.png",
+              "frame.png", "summary.txt")
+
+
+def _refuse_existing(out: pathlib.Path, names, overwrite: bool) -> None:
+    """Before any work: a folder holding a previous report is replaced only with overwrite."""
+    from rtdc_analysis.io.atomic import OutputExistsError
+
+    existing = [n for n in names if (out / n).exists()]
+    if existing and not overwrite:
+        raise OutputExistsError(f"{out}: holds a previous report ({', '.join(existing)}); use "
+                                "--overwrite to replace it, or choose another folder (-o)")
+
+
 def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
              copies: int | None = None, source: str = "auto", progress: bool = False,
-             log=print) -> DemoReport:
+             log=print, overwrite: bool = False) -> DemoReport:
     """Render, analyse and report the demo recording into ``out_dir`` (created).
 
     ``source``, ``copies``: the cells (:func:`demo_population`; default the
-    bundled simulated passages, 5 cells of each of the 5 kinds).
+    bundled simulated passages, 5 cells of each of the 5 kinds). A previous
+    report in ``out_dir`` is replaced only with ``overwrite``.
     """
     from rtdc_analysis import closedloop, plots
 
     t0 = time.perf_counter()
     out = pathlib.Path(out_dir)
+    _refuse_existing(out, DEMO_FILES, overwrite)
     out.mkdir(parents=True, exist_ok=True)
     lut, lut_note = closedloop.default_lut()
     if log:
@@ -257,20 +274,12 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
     cells = _cell_table(res)
     files = []
 
-    def save(fig, name):
-        path = out / name
-        fig.savefig(path, dpi=130)
-        files.append(path)
-
-    cells_path = out / "cells.csv"
-    cells.to_csv(cells_path, index=False)
-    files.append(cells_path)
-    ev_path = out / "events.csv"
+    save = _Writer(out, overwrite, files, dpi=130)
+    save.csv(cells, "cells.csv")
     ev_cols = [c for c in ("frame", "time", "track_id", "pos_x", "pos_y", "area_um", "deform",
                            "inert_ratio_raw", "deform_even", "deform_odd", "volume",
                            "velocity_um_s") if c in res.events]
-    res.events[ev_cols].to_csv(ev_path, index=False)
-    files.append(ev_path)
+    save.csv(res.events[ev_cols], "events.csv")
 
     inlet = res.stack.meta["inlet_x_image_um"]
     s = settings
@@ -305,8 +314,7 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
 
     seconds = time.perf_counter() - t0
     summary = _summary_text(res, cells, lut_note, seconds)
-    (out / "summary.txt").write_text(summary + "\n")
-    files.append(out / "summary.txt")
+    save.text("summary.txt", summary + "\n")
     return DemoReport(out, cells, files, summary, seconds)
 
 
@@ -400,7 +408,7 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
         keys = [param] + (["truth_tau_s"] if tau is not None else [])
         table = sub.groupby(keys)[[c for c in _LOOP_ERRORS if c in sub]].agg(
             lambda s: plots._pct(np.abs(s.to_numpy(float)), 50))
-        table.to_csv(out / f"{tag}closedloop_error_vs_{param}.csv")
+        save.csv(table, f"{tag}closedloop_error_vs_{param}.csv", index=True)
     # viscosity: η_a against the truth at the most common camera settings
     cam = [p for p in _CAMERA_AXES if p in done]
     sel = np.ones(len(done), bool)
@@ -427,7 +435,7 @@ def _closed_loop_charts(runs: pd.DataFrame, out: pathlib.Path, tag: str, save) -
                                     f"true η; bars: 16–84 % over seeds\n{desc}")
         save(fig, f"{tag}closedloop_viscosity.png",
              "closed-loop apparent viscosity against the true viscosity per strain measure")
-        rows.to_csv(out / f"{tag}closedloop_viscosity.csv", index=False)
+        save.csv(rows, f"{tag}closedloop_viscosity.csv")
     # where the fits are unidentified or η_corr is negative
     if "frame_rate_hz" in done and "truth_tau_s" in done:
         # the frame-rate axis at the most common other settings (one point per seed)
@@ -499,14 +507,14 @@ def _closed_loop_simulated_charts(runs: pd.DataFrame, out: pathlib.Path, tag: st
     rows = closed_loop_viscosity_rows(runs)
     if rows.empty:
         return notes
-    rows.to_csv(out / f"{tag}closedloop_simulated_viscosity.csv", index=False)
+    save.csv(rows, f"{tag}closedloop_simulated_viscosity.csv")
     corrected, note = None, ""
     try:
         # τ of the median seed ran to the search bound: no measurement of η
         rows["identified"] = rows["n_at_bound"] * 2 < rows["n_seeds"]
         corr, table = closedloop.refit_correction(rows, emodulus_column="emodulus_a_pa",
                                                   identified_only=True)
-        table.to_csv(out / f"{tag}closedloop_simulated_correction.csv", index=False)
+        save.csv(table, f"{tag}closedloop_simulated_correction.csv")
         i2 = rows[rows["measure"] == "inert_ratio_sq"]
         corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_a_pa"])
         note = (f"regression on the closed-loop I² rows (τ not at the bound): {corr.coef_radius_per_um:.3g}·r "
@@ -565,7 +573,7 @@ def _simulation_charts(store, runs: pd.DataFrame, out: pathlib.Path, tag: str, s
     notes += _fig312_charts(records, out, tag, save)
     vol = closedloop.volume_error_summary(records)
     if len(vol):
-        vol.to_csv(out / f"{tag}volume_error.csv", index=False)
+        save.csv(vol, f"{tag}volume_error.csv")
         errors = {}
         for rec in records:
             if "volume_rot" not in rec.measures or "x_um" not in rec.measures:
@@ -599,7 +607,7 @@ def _fig312_charts(records, out: pathlib.Path, tag: str, save) -> list:
         lut = None
         notes.append(f"E_a not looked up: {exc}")
     rows = closedloop.viscosity_rows(inflow, lut=lut)
-    rows.to_csv(out / f"{tag}viscosity_simulated.csv", index=False)
+    save.csv(rows, f"{tag}viscosity_simulated.csv")
     # Fig. 3.12a: the r = 5 µm, E = 1.5 kPa runs (else the most common cell)
     cells = rows.groupby(["radius_um", "emodulus_pa"]).size()
     ref = (5.0, 1500.0) if (5.0, 1500.0) in cells.index else cells.idxmax()
@@ -632,7 +640,7 @@ def _fig312_charts(records, out: pathlib.Path, tag: str, save) -> list:
             except ValueError as exc:
                 notes.append(f"regression{name}{suffix} not refitted: {exc}")
                 continue
-            table.to_csv(out / f"{tag}viscosity_correction{name}{suffix}.csv", index=False)
+            save.csv(table, f"{tag}viscosity_correction{name}{suffix}.csv")
             if not name and only:
                 i2 = rows[rows["measure"] == "inert_ratio_sq"]
                 corrected = corr(i2["eta_a_pa_s"], i2["radius_um"], i2["emodulus_pa"])
@@ -671,7 +679,47 @@ def _flow_charts(store, runs, out, tag, save) -> list:
     return []
 
 
-def make_charts(store_paths, out_dir, *, log=print) -> list:
+class _Writer:
+    """Writes the report's files into one folder, atomically, and lists them.
+
+    ``writer(fig, name, what)`` saves a figure (``what`` goes to the index);
+    ``writer.csv(table, name)`` and ``writer.text(name, text)`` the rest. An
+    existing file is replaced only with ``overwrite``.
+    """
+
+    def __init__(self, out: pathlib.Path, overwrite: bool, files: list, index: list | None = None,
+                 log=None, dpi: int = 120):
+        self.out, self.overwrite, self.files, self.index = out, overwrite, files, index
+        self.log, self.dpi = log, dpi
+
+    def __call__(self, fig, name, what=None):
+        import matplotlib.pyplot as plt
+
+        from rtdc_analysis.io import atomic
+
+        try:
+            self.files.append(atomic.save_figure(fig, self.out / name, overwrite=self.overwrite,
+                                                 dpi=self.dpi))
+        finally:
+            plt.close(fig)
+        if self.index is not None:
+            self.index.append((name, what))
+        if self.log:
+            self.log(f"  {name}")
+
+    def csv(self, table, name, **kwargs):
+        from rtdc_analysis.io import atomic
+
+        self.files.append(atomic.write_csv(self.out / name, table, overwrite=self.overwrite,
+                                           **kwargs))
+
+    def text(self, name, text):
+        from rtdc_analysis.io import atomic
+
+        self.files.append(atomic.write_text(self.out / name, text, overwrite=self.overwrite))
+
+
+def make_charts(store_paths, out_dir, *, log=print, overwrite: bool = False) -> list:
     """Every figure the stores support, into ``out_dir``; returns the written paths.
 
     Closed-loop stores (runner "closedloop") give error-against-cost charts
@@ -685,16 +733,11 @@ def make_charts(store_paths, out_dir, *, log=print) -> list:
     from rtdc_analysis.store import ReferenceStore
 
     out = pathlib.Path(out_dir)
+    _refuse_existing(out, ("index.md",), overwrite)
     out.mkdir(parents=True, exist_ok=True)
     index, files, notes = [], [], []
 
-    def save(fig, name, what):
-        path = out / name
-        fig.savefig(path, dpi=120)
-        files.append(path)
-        index.append((name, what))
-        if log:
-            log(f"  {name}")
+    save = _Writer(out, overwrite, files, index, log)
 
     for sp in store_paths:
         store = ReferenceStore(sp)
@@ -720,6 +763,5 @@ def make_charts(store_paths, out_dir, *, log=print) -> list:
     lines += [f"| `{n}` | {w} |" for n, w in index]
     if notes:
         lines += ["", "Notes:", ""] + [f"- {n}" for n in notes]
-    (out / "index.md").write_text("\n".join(lines) + "\n")
-    files.append(out / "index.md")
+    save.text("index.md", "\n".join(lines) + "\n")
     return files

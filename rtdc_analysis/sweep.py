@@ -6,7 +6,7 @@ TOML file (:func:`load_config`)::
 
     [sweep]
     name = "seed-grid"
-    runner = "simulate"          # a name from RUNNERS or "package.module:function"
+    runner = "simulate"          # a name from RUNNERS (the package's own runners)
 
     [defaults]                   # parameters of every run
     geometry = "axisymmetric"
@@ -46,6 +46,15 @@ map of the simulator); it never stops the sweep, and a restart does not retry
 it unless ``retry_failed``. A worker that dies (out of memory, segfault) is
 recorded the same way by the driver.
 
+Security: a config is data that people share, so it can name only the
+package's own runners (:data:`RUNNERS`). A runner given as
+``"package.module:function"`` imports and calls that function with the
+config's parameters — arbitrary code — and runs only when the person running
+the sweep allows exactly that function on the command line
+(``--allow-runner package.module:function``, ``allowed_runners=`` in Python);
+nothing in a config can allow it. The local cluster's scheduler, workers and
+dashboard listen on the loopback interface only (127.0.0.1).
+
 ``import rtdc_analysis.sweep`` does not import dask; :func:`run_sweep` does.
 """
 from __future__ import annotations
@@ -71,9 +80,12 @@ import numpy as np
 import pandas as pd
 
 from rtdc_analysis import store as _store
+from rtdc_analysis.errors import InputError
 
 __all__ = [
     "RUNNERS",
+    "RunnerNotAllowedError",
+    "check_runner_allowed",
     "RunSpec",
     "SweepConfig",
     "SweepReport",
@@ -89,7 +101,7 @@ __all__ = [
     "run_developed_flow",
 ]
 
-#: runner names accepted in a config besides "package.module:function"
+#: the runners a config may name; "package.module:function" needs allowed_runners
 RUNNERS = {
     "simulate": "rtdc_analysis.sweep:run_simulation",
     "developed_flow": "rtdc_analysis.sweep:run_developed_flow",
@@ -132,20 +144,44 @@ def run_developed_flow(**params):
     return {"measures": pd.DataFrame({"y_um": y, "u_m_s": u}), "summary": flow.summary()}
 
 
-def resolve_runner(name: str) -> Callable:
-    """The function behind a runner name (:data:`RUNNERS`) or ``"module:function"``."""
+class RunnerNotAllowedError(InputError):
+    """A config names a ``module:function`` runner that the user did not allow."""
+
+
+def _check_runner_name(name: str, source: str = "config") -> None:
+    module, sep, attr = name.partition(":")
+    if name not in RUNNERS and not (sep and module and attr):
+        raise InputError(f"{source}: runner {name!r} is not one of the package's runners "
+                         f"({', '.join(sorted(RUNNERS))})")
+
+
+def check_runner_allowed(name: str, allowed_runners=()) -> None:
+    """Refuse a ``"module:function"`` runner unless it is in ``allowed_runners``.
+
+    Registry names (:data:`RUNNERS`) are always allowed. The allowance comes
+    from the person running the sweep (``--allow-runner``), never the config.
+    """
+    _check_runner_name(name)
+    if name in RUNNERS or name in set(allowed_runners or ()):
+        return
+    raise RunnerNotAllowedError(
+        f"runner {name!r} is not one of the package's runners ({', '.join(sorted(RUNNERS))}): "
+        "it would import and call code named by the config. If you trust it, allow exactly "
+        f"this function on the command line: --allow-runner {name}")
+
+
+def resolve_runner(name: str, allowed_runners=()) -> Callable:
+    """The function behind a runner name (:data:`RUNNERS`), or an allowed ``"module:function"``."""
+    check_runner_allowed(name, allowed_runners)
     target = RUNNERS.get(name, name)
     module, sep, attr = target.partition(":")
-    if not sep or not module or not attr:
-        raise ValueError(f"runner {name!r} is neither one of {sorted(RUNNERS)} nor "
-                         "'package.module:function'")
     try:
         mod = importlib.import_module(module)
     except ImportError as exc:
-        raise ValueError(f"runner {name!r}: cannot import {module!r} ({exc})") from None
+        raise InputError(f"runner {name!r}: cannot import {module!r} ({exc})") from None
     fn = getattr(mod, attr, None)
     if not callable(fn):
-        raise ValueError(f"runner {name!r}: {module} has no function {attr!r}")
+        raise InputError(f"runner {name!r}: {module} has no function {attr!r}")
     return fn
 
 
@@ -211,13 +247,13 @@ def expand_grid(defaults: Mapping | None, blocks) -> list[dict]:
     out, seen = [], set()
     for i, block in enumerate(blocks):
         if not isinstance(block, Mapping):
-            raise ValueError(f"grid block {i + 1} is not a table of parameters")
+            raise InputError(f"grid block {i + 1} is not a table of parameters")
         merged = {**defaults, **block}
         axes, fixed = {}, {}
         for k, v in merged.items():
             if isinstance(v, list):
                 if not v:
-                    raise ValueError(f"grid block {i + 1}: parameter {k!r} has an empty list")
+                    raise InputError(f"grid block {i + 1}: parameter {k!r} has an empty list")
                 if len(v) == 1 and isinstance(v[0], list):
                     fixed[k] = v[0]
                 else:
@@ -246,12 +282,13 @@ def parse_config(data: Mapping, *, source: str = "", text: str = "") -> SweepCon
     """A :class:`SweepConfig` from the parsed TOML tables (see the module docstring)."""
     unknown = set(data) - {"sweep", "defaults", "grid"}
     if unknown:
-        raise ValueError(f"{source or 'config'}: unknown table(s) {sorted(unknown)}; expected "
+        raise InputError(f"{source or 'config'}: unknown table(s) {sorted(unknown)}; expected "
                          "[sweep], [defaults] and [[grid]]")
     head = dict(data.get("sweep", {}))
     runner = head.get("runner", "simulate")
     if not isinstance(runner, str):
-        raise ValueError(f"{source or 'config'}: [sweep] runner must be a string")
+        raise InputError(f"{source or 'config'}: [sweep] runner must be a string")
+    _check_runner_name(runner, source or "config")
     name = str(head.get("name", pathlib.Path(source).stem if source else "sweep"))
     grid = data.get("grid", [])
     if isinstance(grid, Mapping):
@@ -285,7 +322,7 @@ def load_config(path) -> SweepConfig:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML ({exc})") from None
+        raise InputError(f"{path}: not valid TOML ({exc})") from None
     return parse_config(data, source=str(path), text=text)
 
 
@@ -361,8 +398,11 @@ class _Tee(io.TextIOBase):
         return len(s)
 
 
-def execute_run(spec: RunSpec, out_dir, code_version: str = "") -> dict:
+def execute_run(spec: RunSpec, out_dir, code_version: str = "", allowed_runners=()) -> dict:
     """Run one :class:`RunSpec` and write its record atomically; never raises.
+
+    A ``module:function`` runner runs only if it is in ``allowed_runners``
+    (else the run is recorded as failed with the reason).
 
     The run's printing and logging go to ``OUT/logs/<run_id>.log``, which
     starts each attempt with an ``=== attempt N started`` line. Returns a
@@ -388,7 +428,7 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "") -> dict:
         tee = _Tee(fh)
         try:
             with contextlib.redirect_stdout(tee), contextlib.redirect_stderr(tee):
-                fn = resolve_runner(spec.runner)
+                fn = resolve_runner(spec.runner, allowed_runners)
                 result = fn(**spec.parameters)
                 measures, contours, tables, summary = _record_parts(result)
         except Exception as exc:  # a failed run is a result, never a crash of the sweep
@@ -556,6 +596,9 @@ def _write_manifest(config: SweepConfig, out_dir: pathlib.Path, version: str) ->
     atomic.write_text(out_dir / "sweep.json", json.dumps(manifest, indent=1), overwrite=True)
 
 
+#: the interface the services we start listen on
+LOOPBACK = "127.0.0.1"
+
 #: times a run is retried on another worker after its worker died, before it is
 #: recorded as failed (dask's default, 3, repeats a crashing simulation four times)
 ALLOWED_WORKER_DEATHS = 1
@@ -567,8 +610,10 @@ def _start_client(scheduler, workers):
 
     if scheduler is None:
         with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_WORKER_DEATHS}):
+            # scheduler, workers and dashboard on the loopback interface only
             cluster = LocalCluster(n_workers=max(1, int(workers)), threads_per_worker=1,
-                                   processes=True, dashboard_address=":0",
+                                   processes=True, host=LOOPBACK,
+                                   dashboard_address=f"{LOOPBACK}:0",
                                    silence_logs=logging.CRITICAL)
         return Client(cluster), cluster
     return Client(scheduler), None
@@ -576,7 +621,7 @@ def _start_client(scheduler, workers):
 
 def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: str | None = None,
               workers: int = 2, retry_failed: bool = False, progress: bool = True,
-              collect_store: bool = True) -> SweepReport:
+              collect_store: bool = True, allowed_runners=()) -> SweepReport:
     """Run every unfinished run of ``config`` and collect the store; safe to restart.
 
     ``scheduler``: None (a LocalCluster of ``workers`` processes, 1 thread
@@ -585,11 +630,18 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
     ``out_dir``). ``retry_failed`` redoes runs recorded as failed. Returns a
     :class:`SweepReport`; ``OUT/store.h5`` holds every finished run.
 
+    ``allowed_runners``: ``"module:function"`` runners the caller trusts (see
+    the module docstring); a config naming any other is refused before
+    anything runs.
+
     In a script, call it under ``if __name__ == "__main__":``: the local
     cluster starts its worker processes by re-importing the main module.
     """
     if not isinstance(config, SweepConfig):
         config = load_config(config)
+    allowed_runners = tuple(allowed_runners or ())
+    for name in sorted({r.runner for r in config.runs}):
+        check_runner_allowed(name, allowed_runners)  # before any file or process is made
     out_dir = pathlib.Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -602,7 +654,8 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
              f"before (skipped), {len(pending)} to do; scheduler "
              f"{scheduler or f'local cluster of {workers} workers'}")
         for spec in pending:
-            resolve_runner(spec.runner)  # fail early on a misspelt runner, before the cluster starts
+            # fail early on a misspelt runner, before the cluster starts
+            resolve_runner(spec.runner, allowed_runners)
         counts = {"done": 0, "failed": 0}
         bar = None
         if progress and pending:
@@ -621,9 +674,10 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
 
         if pending and scheduler == "sync":
             for spec in pending:
-                finished(execute_run(spec, out_dir, version))
+                finished(execute_run(spec, out_dir, version, allowed_runners))
         elif pending:
-            _run_distributed(pending, out_dir, version, scheduler, workers, finished)
+            _run_distributed(pending, out_dir, version, scheduler, workers, finished,
+                             allowed_runners)
         if bar is not None:
             bar.close()
         status = sweep_status(config, out_dir)
@@ -643,14 +697,16 @@ def run_sweep(config: SweepConfig | str | os.PathLike, out_dir, *, scheduler: st
             lock.unlink()
 
 
-def _run_distributed(pending, out_dir, version, scheduler, workers, finished) -> None:
+def _run_distributed(pending, out_dir, version, scheduler, workers, finished,
+                     allowed_runners=()) -> None:
     from dask.distributed import as_completed
 
     client, cluster = _start_client(scheduler, workers)
     try:
         specs, futures = {}, []
         for spec in pending:
-            fut = client.submit(execute_run, spec, str(out_dir), version, pure=False,
+            fut = client.submit(execute_run, spec, str(out_dir), version, allowed_runners,
+                                pure=False,
                                 key=f"run-{spec.run_id}-{time.time_ns()}")
             specs[fut.key] = spec
             futures.append(fut)

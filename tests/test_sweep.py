@@ -74,9 +74,8 @@ def test_config_errors_are_clear(tmp_path):
     with pytest.raises(FileNotFoundError):
         sweep.load_config(tmp_path / "missing.toml")
     bad.write_text("[sweep]\nrunner='no_such_runner'\n[[grid]]\na=[1,2]\n")
-    cfg = sweep.load_config(bad)
-    with pytest.raises(ValueError, match="neither one of"):
-        sweep.run_sweep(cfg, tmp_path / "out", scheduler="sync", progress=False)
+    with pytest.raises(ValueError, match="not one of the package's runners"):
+        sweep.load_config(bad)
 
 
 # ----------------------------------------------------------------------------
@@ -265,7 +264,8 @@ def test_a_crashing_worker_is_recorded_and_the_sweep_goes_on(tmp_path):
              sweep.RunSpec(sweep.run_id_for("developed_flow", {"cells": 8}), "developed_flow",
                            {"cells": 8}, "ok")]
     cfg = sweep.SweepConfig("crash", "mixed", specs)
-    rep = sweep.run_sweep(cfg, tmp_path / "out", workers=2, progress=False)
+    rep = sweep.run_sweep(cfg, tmp_path / "out", workers=2, progress=False,
+                          allowed_runners=["os:abort"])  # module:function needs the opt-in
     st = rep.status.set_index("label")
     assert st.loc["ok", "status"] == "done"
     assert st.loc["crash", "status"] == "failed"

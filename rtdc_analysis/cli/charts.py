@@ -28,6 +28,8 @@ def add_arguments(parser) -> None:
                         "folder itself")
     parser.add_argument("-o", "--output", required=True, metavar="FOLDER",
                         help="folder for the figures (created)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the charts of a previous run in FOLDER")
 
 
 def run(args) -> int:
@@ -44,6 +46,6 @@ def run(args) -> int:
         if not p.exists():
             raise CLIError(f"{p}: no such store (run 'rtdc-analysis sweep' first)")
         paths.append(p)
-    files = make_charts(paths, args.output)
+    files = make_charts(paths, args.output, overwrite=args.overwrite)
     print(f"{len(files)} files written to {args.output}/ (see index.md)")
     return 0

@@ -43,6 +43,8 @@ def add_arguments(parser) -> None:
                         help="where the cells' shapes come from: the bundled simulations "
                         "(default, when installed) or idealised Kelvin-Voigt cells")
     parser.add_argument("--quiet", action="store_true", help="print only the summary")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace a previous report in REPORT_DIR")
 
 
 def run(args) -> int:
@@ -64,7 +66,7 @@ def run(args) -> int:
             raise CLIError(f"the bundled simulations ({BUNDLED_PATH.name}) are missing from "
                            "this installation; use --cells analytic")
     rep = run_demo(out, seed=args.seed, frame_rate_hz=args.frame_rate_hz, source=source,
-                   log=None if args.quiet else print)
+                   log=None if args.quiet else print, overwrite=args.overwrite)
     print(rep.summary)
     print(f"report written to {out}/: " + ", ".join(p.name for p in rep.files))
     return 0

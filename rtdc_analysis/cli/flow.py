@@ -120,6 +120,10 @@ def _run_chip(args) -> int:
     from rtdc_analysis.sim.chip import plot_chip_flow, solve_chip_flow
     from rtdc_analysis.sim.geometry import ChipGeometry
 
+    import contextlib
+
+    from rtdc_analysis.io import atomic
+
     prefix = pathlib.Path(args.output)
     outputs = [prefix.with_suffix(".vtu"), prefix.with_suffix(".xdmf"), prefix.with_suffix(".h5"),
                prefix.parent / (prefix.name + "_roi.npz"), prefix.with_suffix(".png")]
@@ -133,13 +137,24 @@ def _run_chip(args) -> int:
                                 height_um=args.height, roi_x_um=(-100.0, args.channel_length + 100.0))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
-    flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow, sheath_flow_ul_s=args.sheath_flow,
-                           consistency_pa_sn=args.m, flow_index=args.n, channel_cells=args.cells, krylov=args.krylov, progress=True)
-    flow.save(outputs[0])
-    flow.save(outputs[1])
-    roi = flow.roi_boundary()
-    roi.save(outputs[3])
-    plot_chip_flow(flow, outputs[4])
+    with contextlib.ExitStack() as claims:
+        for p in outputs:  # a second run writing the same files stops now
+            claims.enter_context(atomic.claim(p, overwrite=True))
+        flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow,
+                               sheath_flow_ul_s=args.sheath_flow, consistency_pa_sn=args.m,
+                               flow_index=args.n,
+                               channel_cells=args.cells, krylov=args.krylov, progress=True)
+
+        def atomically(path, write):
+            # the writers choose the format by the suffix: the temporary name keeps it
+            with atomic.atomic_path(path, overwrite=True, keep_suffix=True) as tmp:
+                write(tmp)
+
+        atomically(outputs[0], flow.save)
+        flow.save(outputs[1])  # XDMF + its .h5 data file, which names it: not renamed
+        roi = flow.roi_boundary()
+        atomically(outputs[3], roi.save)
+        atomically(outputs[4], lambda tmp: plot_chip_flow(flow, tmp))
     L = geometry.channel_length_um
     print(f"chip flow ({args.model}): {flow.n_dofs} unknowns, {flow.solve_time_s:.1f} s, peak memory "
           f"{flow.peak_rss_mb:.0f} MB")

@@ -35,6 +35,7 @@ def add_arguments(p):
     p.add_argument("--identifier", default="RA-HE-2D-FEM", help="table identifier (default RA-HE-2D-FEM)")
     p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("-o", "--output", required=True, metavar="lut_ID.txt", help="look-up table file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing table (and its points CSV)")
 
 
 def run(args) -> int:
@@ -49,22 +50,27 @@ def run(args) -> int:
     moduli = args.emodulus if args.emodulus else list(np.geomspace(args.emodulus_range[0], args.emodulus_range[1],
                                                                    int(args.emodulus_range[2])))
     out = pathlib.Path(args.output)
-    if not out.parent.exists():
-        raise CLIError(f"output folder {out.parent} does not exist")
     if args.processes < 1:
         raise CLIError("--processes must be at least 1")
+    import contextlib
+
+    from rtdc_analysis.io import atomic
     from rtdc_analysis.io.lut import write_lut
     from rtdc_analysis.sim.lutgen import generate_lut, lut_from_points
 
-    kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
-    points = generate_lut(radii, moduli, processes=args.processes, **kw)
     csv = out.with_suffix(".points.csv")
-    points.to_csv(csv, index=False)
-    n_ok = int((points["status"] == "ok").sum())
-    if n_ok == 0:
-        raise CLIError(f"no point converged; see {csv}")
-    lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.viscosity, sim_kwargs=kw)
-    write_lut(out, lut, comment="Young's-modulus look-up table simulated with rtdc-analysis "
-                                "(stationary axisymmetric scene).")
+    with contextlib.ExitStack() as claims:  # before the simulations, not after them
+        for p in (out, csv):
+            claims.enter_context(atomic.claim(p, overwrite=args.overwrite))
+        kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
+        points = generate_lut(radii, moduli, processes=args.processes, **kw)
+        atomic.write_csv(csv, points, overwrite=args.overwrite)
+        n_ok = int((points["status"] == "ok").sum())
+        if n_ok == 0:
+            raise CLIError(f"no point converged; see {csv}")
+        lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.viscosity, sim_kwargs=kw)
+        write_lut(out, lut, overwrite=args.overwrite,
+                  comment="Young's-modulus look-up table simulated with rtdc-analysis "
+                          "(stationary axisymmetric scene).")
     print(f"{n_ok} of {len(points)} points converged -> {out} (all points: {csv})")
     return 0

@@ -70,6 +70,7 @@ def add_arguments(p):
                         "square3d: the real square channel in 3D (stationary scene only; minutes and GBs, "
                         "see benchmarks/README.md)")
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -78,9 +79,25 @@ def run(args) -> int:
 
     from rtdc_analysis.cli import CLIError
 
+    from rtdc_analysis.io import atomic
+
     out = pathlib.Path(args.output)
-    if not out.parent.exists():
-        raise CLIError(f"output folder {out.parent} does not exist")
+    # claimed before the simulation: an existing or busy output stops us now, not after it
+    with atomic.claim(out, overwrite=args.overwrite):
+        return _run(args, out)
+
+
+def _save(res, out, overwrite) -> None:
+    """Write a result atomically (a unique temporary file, renamed when complete)."""
+    from rtdc_analysis.io import atomic
+
+    with atomic.atomic_path(out, overwrite=overwrite) as tmp:
+        res.save(tmp)
+
+
+def _run(args, out) -> int:
+    from rtdc_analysis.cli import CLIError
+
     if args.scene != "stationary":
         if args.geometry != "axisymmetric":
             raise CLIError(f"the {args.scene} passage is available in the axisymmetric geometry only "
@@ -100,11 +117,11 @@ def run(args) -> int:
     except SimulationError as exc:
         if exc.partial is None:
             raise CLIError(f"the simulation stopped ({exc.reason}): {exc}") from None
-        exc.partial.save(out)
+        _save(exc.partial, out, args.overwrite)
         raise CLIError(f"the simulation stopped ({exc.reason}): {exc}\nthe shape at the last converged "
                        f"stiffness, E = {exc.partial_emodulus_pa:.4g} Pa, is saved in {out} "
                        "(parameters: complete = False)") from None
-    res.save(out)
+    _save(res, out, args.overwrite)
     m = res.measures.iloc[0]
     print(f"radius {args.radius:g} µm, E {args.emodulus:g} Pa: area_um {m['area_um']:.3f} µm², "
           f"deform {m['deform']:.5f}, velocity {m['velocity_m_s']:.4f} m/s, "
@@ -156,7 +173,7 @@ def _run_passage(args, out) -> int:
     finally:
         if bar is not None:
             bar.close()
-    res.save(out)
+    _save(res, out, args.overwrite)
     m = res.measures
     if not res.complete:
         raise CLIError(f"the {args.scene} passage stopped at x = {m['x_um'].iloc[-1]:.1f} µm "

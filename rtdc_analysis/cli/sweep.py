@@ -24,6 +24,11 @@ the parameters and the code version), for 'rtdc-analysis charts' or pandas:
     from rtdc_analysis.store import ReferenceStore
     ReferenceStore("OUT/store.h5").curves()
 
+A config names one of the package's runners (simulate, developed_flow,
+closedloop). It cannot run other code: a runner written as module:function
+runs only if you allow exactly that function with --allow-runner. The local
+cluster (scheduler, workers, dashboard) listens on 127.0.0.1 only.
+
 Ready grids: rtdc_analysis/configs/seed_grid.toml (the paper's 110 runs),
 closedloop_grid.toml (closed-loop accuracy). Config format: see
 'python -c "import rtdc_analysis.sweep as s; help(s)"'.
@@ -45,6 +50,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dry-run", action="store_true",
                         help="list the runs and what is already done; compute nothing")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--allow-runner", action="append", default=[], metavar="MODULE:FUNCTION",
+                        help="allow a config to run this function (imported and called with "
+                        "the config's parameters: arbitrary code, so only for code you trust); "
+                        "by default a config may name only the package's own runners "
+                        "(simulate, developed_flow, closedloop)")
 
 
 def _config_path(name: str) -> pathlib.Path:
@@ -68,6 +78,8 @@ def run(args) -> int:
     out = pathlib.Path(args.output)
     if args.workers < 1:
         raise CLIError("--workers must be at least 1")
+    for name in sorted({r.runner for r in config.runs}):
+        sweep.check_runner_allowed(name, args.allow_runner)  # also for --dry-run
     if args.dry_run:
         status = sweep.sweep_status(config, out)
         counts = status["status"].value_counts().to_dict()
@@ -90,7 +102,8 @@ def run(args) -> int:
                            "'rtdc-analysis[sweep]'), or use --scheduler sync") from None
     try:
         report = sweep.run_sweep(config, out, scheduler=args.scheduler, workers=args.workers,
-                                 retry_failed=args.retry_failed, progress=not args.no_progress)
+                                 retry_failed=args.retry_failed, progress=not args.no_progress,
+                                 allowed_runners=args.allow_runner)
     except RuntimeError as exc:
         raise CLIError(str(exc)) from None
     print(report.summary())
