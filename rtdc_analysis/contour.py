@@ -53,6 +53,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "PackedContours",
     "pack",
@@ -113,10 +115,10 @@ def _as_point_array(c, index: int) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[1] == 1 and arr.shape[2] == 2:
         arr = arr[:, 0, :]  # OpenCV's (N, 1, 2) layout
     if arr.ndim != 2 or arr.shape[1] != 2:
-        raise ValueError(
+        raise InputError(
             f"contour {index}: expected an (N, 2) array of (x, y) points, got shape {arr.shape}")
     if not np.issubdtype(arr.dtype, np.number) or np.issubdtype(arr.dtype, np.complexfloating):
-        raise ValueError(f"contour {index}: coordinates must be real numbers, got dtype {arr.dtype}")
+        raise InputError(f"contour {index}: coordinates must be real numbers, got dtype {arr.dtype}")
     return arr
 
 
@@ -146,7 +148,7 @@ def pack(contours, offsets: np.ndarray | None = None) -> PackedContours:
         offsets = np.asarray(offsets, dtype=np.int64)
         if offsets.ndim != 1 or offsets.size < 1 or offsets[0] != 0 \
                 or offsets[-1] != len(points) or np.any(np.diff(offsets) < 0):
-            raise ValueError(
+            raise InputError(
                 "offsets must be a non-decreasing 1-D array starting at 0 and ending at "
                 f"len(points)={len(points)}")
     else:
@@ -164,9 +166,9 @@ def pack(contours, offsets: np.ndarray | None = None) -> PackedContours:
 # --------------------------------------------------------------------------
 def _check_modes(n_modes, n_resample):
     if int(n_modes) != n_modes or n_modes < 2:
-        raise ValueError(f"n_modes must be an integer >= 2 (a_0 and one shape mode), got {n_modes!r}")
+        raise InputError(f"n_modes must be an integer >= 2 (a_0 and one shape mode), got {n_modes!r}")
     if int(n_resample) != n_resample or n_resample < 2 * n_modes:
-        raise ValueError(f"n_resample={n_resample!r} is too small for n_modes={n_modes} "
+        raise InputError(f"n_resample={n_resample!r} is too small for n_modes={n_modes} "
                          "(need an integer >= 2*n_modes)")
 
 
@@ -237,7 +239,7 @@ def fourier(contour, n_modes: int = 10, n_resample: int = 128) -> FourierShape:
     grid, gc, gs, _, _ = _trig_tables(n_modes, n_resample)
     err, a, b, rbar, cx, cy = K.fourier_single(c[:, 0], c[:, 1], int(n_resample), gc, gs)
     if err:
-        raise ValueError(f"cannot compute Fourier descriptors: "
+        raise InputError(f"cannot compute Fourier descriptors: "
                          f"{ERRORS[int(err)].format(turning=float('nan'))}")
     k = np.arange(n_modes)
     centre = np.array([cx, cy])
@@ -307,9 +309,9 @@ def measure(
     frustum revolution about the hull centroid, mean of both halves).
     """
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
-        raise ValueError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
+        raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
-        raise ValueError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
+        raise InputError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
     _check_modes(n_modes, n_resample)
     pc = pack(contours, offsets)
     return _table(pc, float(pixel_size_um), n_modes, n_resample, columns)
@@ -449,7 +451,7 @@ def contours_from_masks(masks, return_counts: bool = False):
     if masks.ndim == 2:
         masks = masks[None]
     if masks.ndim != 3:
-        raise ValueError(f"masks must be (n, H, W) or (H, W), got shape {masks.shape}")
+        raise InputError(f"masks must be (n, H, W) or (H, W), got shape {masks.shape}")
     if masks.dtype == bool:
         masks = masks.view(np.uint8)
     elif masks.dtype != np.uint8:
@@ -504,9 +506,9 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     the seed's polygon measures including D_even/D_odd.
     """
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
-        raise ValueError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
+        raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
-        raise ValueError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
+        raise InputError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
     _check_modes(n_modes, n_resample)
     points, offsets, counts = contours_from_masks(masks, return_counts=True)
     # OpenCV's border following never produces crossing edges: skip that test

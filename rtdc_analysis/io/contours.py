@@ -24,6 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
+from rtdc_analysis.errors import InputError
+
 __all__ = ["ContourSet", "read_contours", "write_contours"]
 
 
@@ -48,7 +50,7 @@ class ContourSet:
         if self.unit == "um":
             return 1.0
         if self.pixel_size_um is None:
-            raise ValueError("contours are in pixels but no pixel size is known; "
+            raise InputError("contours are in pixels but no pixel size is known; "
                              "pass pixel_size_um")
         return float(self.pixel_size_um)
 
@@ -63,7 +65,7 @@ class ContourSet:
 
 def _check_unit(unit):
     if unit not in ("um", "px"):
-        raise ValueError(f"unit must be 'um' or 'px', got {unit!r}")
+        raise InputError(f"unit must be 'um' or 'px', got {unit!r}")
     return unit
 
 
@@ -88,7 +90,7 @@ def _read_csv(path: pathlib.Path, unit, pixel_size_um) -> ContourSet:
     df = pd.read_csv(path)
     cols = set(df.columns)
     if "contour" not in cols:
-        raise ValueError(f"{path}: a contour CSV needs a 'contour' id column "
+        raise InputError(f"{path}: a contour CSV needs a 'contour' id column "
                          f"(found: {', '.join(df.columns)})")
     if {"x_um", "y_um"} <= cols:
         xc, yc, file_unit = "x_um", "y_um", "um"
@@ -96,13 +98,13 @@ def _read_csv(path: pathlib.Path, unit, pixel_size_um) -> ContourSet:
         xc, yc, file_unit = "x_px", "y_px", "px"
     elif {"x", "y"} <= cols:
         if unit is None:
-            raise ValueError(f"{path}: columns 'x', 'y' carry no unit; pass unit='um' or 'px' "
+            raise InputError(f"{path}: columns 'x', 'y' carry no unit; pass unit='um' or 'px' "
                              "(or name them x_um/y_um or x_px/y_px)")
         xc, yc, file_unit = "x", "y", unit
     else:
-        raise ValueError(f"{path}: no coordinate columns (x_um/y_um, x_px/y_px or x/y)")
+        raise InputError(f"{path}: no coordinate columns (x_um/y_um, x_px/y_px or x/y)")
     if unit is not None and unit != file_unit:
-        raise ValueError(f"{path}: columns are in {file_unit}, but unit={unit!r} was given")
+        raise InputError(f"{path}: columns are in {file_unit}, but unit={unit!r} was given")
     ids = df["contour"].to_numpy()
     if np.any(np.diff(ids) < 0):
         order = np.argsort(ids, kind="stable")
@@ -127,7 +129,7 @@ def _read_hdf5(path: pathlib.Path, unit, pixel_size_um) -> ContourSet:
     with h5py.File(path, "r") as h5:
         grp = h5["contours"] if "contours" in h5 else h5
         if "points" not in grp or "offsets" not in grp:
-            raise ValueError(f"{path}: needs datasets 'points' and 'offsets' "
+            raise InputError(f"{path}: needs datasets 'points' and 'offsets' "
                              "(in the root or a group 'contours')")
         points = grp["points"][:].astype(np.float64)
         offsets = grp["offsets"][:].astype(np.int64)
@@ -140,10 +142,10 @@ def _read_hdf5(path: pathlib.Path, unit, pixel_size_um) -> ContourSet:
             table = pd.DataFrame({k: v[:] for k, v in h5["table"].items()})
     if file_unit is None:
         if unit is None:
-            raise ValueError(f"{path}: no 'unit' attribute; pass unit='um' or 'px'")
+            raise InputError(f"{path}: no 'unit' attribute; pass unit='um' or 'px'")
         file_unit = unit
     elif unit is not None and unit != file_unit:
-        raise ValueError(f"{path}: contours are in {file_unit}, but unit={unit!r} was given")
+        raise InputError(f"{path}: contours are in {file_unit}, but unit={unit!r} was given")
     pixel_size_um = pixel_size_um if pixel_size_um is not None else \
         (float(px) if px is not None else None)
     cs = _from_arrays((points, offsets), file_unit, pixel_size_um)
@@ -159,17 +161,23 @@ def read_contours(source, unit: str | None = None, pixel_size_um: float | None =
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    if suffix == ".csv":
-        return _read_csv(path, unit, pixel_size_um)
-    if suffix in (".h5", ".hdf5", ".hdf"):
+    if suffix not in (".csv", ".h5", ".hdf5", ".hdf", ".npz"):
+        raise InputError(f"{path}: unknown contour file type '{suffix}' (use .csv, .h5 or .npz)")
+    try:
+        if suffix == ".csv":
+            return _read_csv(path, unit, pixel_size_um)
+        if suffix == ".npz":
+            with np.load(path) as z:
+                file_unit = str(z["unit"]) if "unit" in z else unit
+                if file_unit is None:
+                    raise InputError(f"{path}: no 'unit' array; pass unit='um' or 'px'")
+                return _from_arrays((z["points"], z["offsets"]), file_unit, pixel_size_um)
         return _read_hdf5(path, unit, pixel_size_um)
-    if suffix == ".npz":
-        with np.load(path) as z:
-            file_unit = str(z["unit"]) if "unit" in z else unit
-            if file_unit is None:
-                raise ValueError(f"{path}: no 'unit' array; pass unit='um' or 'px'")
-            return _from_arrays((z["points"], z["offsets"]), file_unit, pixel_size_um)
-    raise ValueError(f"{path}: unknown contour file type '{suffix}' (use .csv, .h5 or .npz)")
+    except InputError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign file (pandas, h5py, numpy)
+        raise InputError(f"{path}: cannot be read as a contour file "
+                         f"({type(exc).__name__}: {exc})") from exc
 
 
 def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None = None,
@@ -185,10 +193,10 @@ def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None 
     suffix = path.suffix.lower()
     n = len(cs)
     if table is not None and len(table) != n:
-        raise ValueError(f"table has {len(table)} rows for {n} contours")
+        raise InputError(f"table has {len(table)} rows for {n} contours")
     reserved = {"contour", "x", "y", "x_um", "y_um", "x_px", "y_px"}
     if table is not None and reserved & set(table.columns):
-        raise ValueError(f"table columns {sorted(reserved & set(table.columns))} would clash "
+        raise InputError(f"table columns {sorted(reserved & set(table.columns))} would clash "
                          "with the coordinate columns; rename them")
     if suffix == ".csv":
         ids = np.repeat(np.arange(n), np.diff(cs.offsets))
@@ -213,5 +221,5 @@ def write_contours(path, contours, unit: str = "um", table: pd.DataFrame | None 
                 for c in table.columns:
                     t.create_dataset(c, data=table[c].to_numpy())
     else:
-        raise ValueError(f"{path}: unknown contour file type '{suffix}' (use .csv or .h5)")
+        raise InputError(f"{path}: unknown contour file type '{suffix}' (use .csv or .h5)")
     return path

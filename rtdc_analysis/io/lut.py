@@ -33,6 +33,8 @@ from typing import Mapping
 
 import numpy as np
 
+from rtdc_analysis.errors import InputError
+
 __all__ = [
     "LookupTable",
     "read_lut",
@@ -75,24 +77,24 @@ class LookupTable:
     def __post_init__(self):
         data = np.array(self.data, dtype=float)
         if data.ndim != 2 or data.shape[1] != 3:
-            raise ValueError(f"LUT data must have shape (N, 3), got {data.shape}")
+            raise InputError(f"LUT data must have shape (N, 3), got {data.shape}")
         if data.shape[0] < 3:
-            raise ValueError(f"LUT needs at least 3 points, got {data.shape[0]}")
+            raise InputError(f"LUT needs at least 3 points, got {data.shape[0]}")
         if not np.all(np.isfinite(data)):
-            raise ValueError("LUT data contain NaN or inf")
+            raise InputError("LUT data contain NaN or inf")
         columns = tuple(self.columns)
         if len(columns) != 3 or columns[2] != "emodulus" or "deform" not in columns:
-            raise ValueError(
+            raise InputError(
                 f"LUT columns must be (area_um|volume, deform, emodulus), got {columns}")
         for col in columns:
             if col not in COLUMN_UNITS:
-                raise ValueError(f"unknown LUT column {col!r}; known: {sorted(COLUMN_UNITS)}")
+                raise InputError(f"unknown LUT column {col!r}; known: {sorted(COLUMN_UNITS)}")
         meta = dict(self.meta)
         for key, (unit_key, unit) in REQUIRED_META.items():
             if key not in meta:
-                raise ValueError(f"LUT metadata lack {key!r} (needed to scale the table)")
+                raise InputError(f"LUT metadata lack {key!r} (needed to scale the table)")
             if meta.setdefault(unit_key, unit) != unit:
-                raise ValueError(
+                raise InputError(
                     f"LUT metadata {unit_key!r} must be {unit!r}, got {meta[unit_key]!r}")
         data.setflags(write=False)
         object.__setattr__(self, "data", data)
@@ -111,7 +113,7 @@ class LookupTable:
         area_um, deform, emodulus_kpa = (np.asarray(v, dtype=float).ravel()
                                          for v in (area_um, deform, emodulus_kpa))
         if not area_um.size == deform.size == emodulus_kpa.size:
-            raise ValueError("area_um, deform and emodulus_kpa must have the same length, got "
+            raise InputError("area_um, deform and emodulus_kpa must have the same length, got "
                              f"{area_um.size}, {deform.size}, {emodulus_kpa.size}")
         full_meta = {
             "identifier": str(identifier),
@@ -238,25 +240,25 @@ def _parse_header(lines: list[str], path: pathlib.Path) -> tuple[dict, list[str]
         else:
             last_comment = line
     if first_data is None:
-        raise ValueError(f"LUT file {path} has no data rows")
+        raise InputError(f"LUT file {path} has no data rows")
     if not json_lines:
-        raise ValueError(f"LUT file {path} has no metadata between '{_BEGIN}' and '{_END}'")
+        raise InputError(f"LUT file {path} has no metadata between '{_BEGIN}' and '{_END}'")
     try:
         meta = json.loads("\n".join(json_lines))
     except json.JSONDecodeError as exc:
-        raise ValueError(f"LUT file {path}: metadata are not valid JSON ({exc})") from None
+        raise InputError(f"LUT file {path}: metadata are not valid JSON ({exc})") from None
     header = last_comment.strip().lstrip("#").strip()
     if not header:
-        raise ValueError(f"LUT file {path} has no column header line before the data")
+        raise InputError(f"LUT file {path} has no column header line before the data")
     columns, units = [], []
     for item in header.split("\t"):
         item = item.strip()
         name, _, unit = item.partition(" ")
         unit = unit.strip().strip("[]")
         if name not in COLUMN_UNITS:
-            raise ValueError(f"LUT file {path}: unknown column {name!r} in header {header!r}")
+            raise InputError(f"LUT file {path}: unknown column {name!r} in header {header!r}")
         if unit != COLUMN_UNITS[name]:
-            raise ValueError(f"LUT file {path}: column {name!r} must have unit "
+            raise InputError(f"LUT file {path}: column {name!r} must have unit "
                              f"{COLUMN_UNITS[name]!r}, got {unit!r}")
         columns.append(name)
         units.append(unit)
@@ -273,12 +275,15 @@ def _read_lut_cached(path: str, mtime_ns: int, size: int) -> LookupTable:
     try:
         data = np.loadtxt(rows, dtype=float, ndmin=2)
     except ValueError as exc:
-        raise ValueError(f"LUT file {file}: a data row is not numeric ({exc})") from None
+        raise InputError(f"LUT file {file}: a data row is not numeric ({exc})") from None
     if data.ndim != 2 or data.shape[1] != len(columns):
-        raise ValueError(f"LUT file {file}: rows must have {len(columns)} columns")
+        raise InputError(f"LUT file {file}: rows must have {len(columns)} columns")
     meta["column features"] = columns
     meta["column units"] = units
-    return LookupTable(data, meta, tuple(columns), source=str(file))
+    try:
+        return LookupTable(data, meta, tuple(columns), source=str(file))
+    except InputError as exc:
+        raise InputError(f"LUT file {file}: {exc}") from None
 
 
 def read_lut(path_or_id: str | os.PathLike) -> LookupTable:
@@ -330,7 +335,7 @@ def write_lut(path: str | os.PathLike, lut: LookupTable, *, comment: str = "",
     try:
         dump = json.dumps(meta, indent=2, sort_keys=True, allow_nan=False)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"LUT metadata must be JSON-serialisable ({exc})") from None
+        raise InputError(f"LUT metadata must be JSON-serialisable ({exc})") from None
     out = []
     for line in comment.splitlines():
         out.append(f"# {line}".rstrip())
