@@ -34,3 +34,18 @@ def real_file(name: str) -> pathlib.Path:
     if not path.exists():
         pytest.fail(f"real recording {path} is missing")
     return path
+
+
+def checkout_env(**extra) -> dict:
+    """Environment for a subprocess that imports the checkout under test (its root first)."""
+    import os
+
+    import rtdc_analysis
+
+    root = str(pathlib.Path(rtdc_analysis.__file__).resolve().parents[1])
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1",
+               NUMBA_NUM_THREADS="1")
+    env["PYTHONPATH"] = os.pathsep.join([root] + [p for p in env.get("PYTHONPATH", "").split(
+        os.pathsep) if p])
+    env.update(extra)
+    return env

@@ -435,7 +435,7 @@ def _write_image_stack(group: h5py.Group, name: str, data, compression):
     if arr.ndim != 3:
         raise InputError(f"'{name}' must be an (N, H, W) stack, got shape {arr.shape}")
     ds = group.create_dataset(name, data=arr, chunks=(min(len(arr), 100) or 1,) + arr.shape[1:],
-                              **compression)
+                              maxshape=(None,) + arr.shape[1:], **compression)
     ds.attrs.create("CLASS", np.bytes_("IMAGE"))
     ds.attrs.create("IMAGE_VERSION", np.bytes_("1.2"))
     ds.attrs.create("IMAGE_SUBCLASS", np.bytes_("IMAGE_GRAYSCALE"))
