@@ -88,7 +88,12 @@ def _measure(args, src, out) -> int:
     kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
     if src.suffix.lower() == ".rtdc":
         with io.read_rtdc(src) as f:
-            px = args.pixel_size or f.pixel_size_um
+            px = args.pixel_size
+            if px is None:
+                if not f._meta_number("imaging:pixel size", "pixel size", required=False):
+                    raise CLIError(f"{src}: metadata 'imaging:pixel size' is missing: give "
+                                   "--pixel-size (µm per pixel)")
+                px = f.pixel_size_um
             parts = []
             n = len(f)
             has_masks = f.has_stack("mask")

@@ -44,6 +44,7 @@ __all__ = [
     "DCLAB_SCALAR_FEATURES",
     "REQUIRED_META",
     "EXTRA_GROUP",
+    "read_attrs",
 ]
 
 #: dclab's scalar feature names that this package writes or reads; other
@@ -89,6 +90,52 @@ def _decode(v):
     return v
 
 
+#: HDF5 type classes of metadata attributes (integer, float, string, bitfield,
+#: enum: dclab's bools); anything else in an .rtdc file's metadata is damage, and
+#: reading it can crash the HDF5 library (a string turned into a variable-length
+#: sequence by one flipped bit segfaults in H5Aread)
+_ATTR_CLASSES = (h5py.h5t.INTEGER, h5py.h5t.FLOAT, h5py.h5t.STRING, h5py.h5t.BITFIELD,
+                 h5py.h5t.ENUM)
+_ATTR_MAX_ELEMENTS = 1_000_000
+
+
+def read_attrs(obj, where) -> dict:
+    """The attributes of an HDF5 object, raw, after checking each one's type and size.
+
+    Raises :class:`RTDCFormatError` naming ``where`` (the file) and the
+    attribute for a type no .rtdc writer uses (a damaged file) instead of
+    handing it to HDF5's conversion.
+    """
+    out = {}
+    names = []
+    try:
+        h5py.h5a.iterate(obj.id, lambda name, *_: names.append(name))
+    except Exception as exc:  # noqa: BLE001 - a damaged attribute table
+        raise RTDCFormatError(f"{where}: damaged metadata ({type(exc).__name__}: {exc})") from exc
+    for raw_name in names:
+        name = raw_name.decode("utf-8", "replace")
+        try:
+            aid = h5py.h5a.open(obj.id, raw_name)
+            tid, space = aid.get_type(), aid.get_space()
+            cls = tid.get_class()
+            count = space.get_simple_extent_npoints() if space.get_simple_extent_type() \
+                == h5py.h5s.SIMPLE else 1
+        except Exception as exc:  # noqa: BLE001
+            raise RTDCFormatError(f"{where}: damaged metadata '{name}' "
+                                  f"({type(exc).__name__}: {exc})") from exc
+        if cls not in _ATTR_CLASSES or not 0 <= count <= _ATTR_MAX_ELEMENTS or \
+                tid.get_size() > 1 << 20:
+            raise RTDCFormatError(f"{where}: metadata '{name}' has an HDF5 type (class {cls}, "
+                                  f"{count} values of {tid.get_size()} bytes) that no .rtdc "
+                                  "writer uses — damaged file")
+        try:
+            out[name] = obj.attrs[raw_name]
+        except Exception as exc:  # noqa: BLE001
+            raise RTDCFormatError(f"{where}: cannot read metadata '{name}' "
+                                  f"({type(exc).__name__}: {exc})") from exc
+    return out
+
+
 def _unavailable_filters(ds: h5py.Dataset) -> list[int]:
     try:
         plist = ds.id.get_create_plist()
@@ -123,7 +170,7 @@ class RTDCFile:
         try:
             if "events" not in self._h5 or not isinstance(self._h5["events"], h5py.Group):
                 raise RTDCFormatError(f"{self.path}: has no 'events' group; not an .rtdc file")
-            self.meta = {k: _decode(v) for k, v in self._h5.attrs.items()}
+            self.meta = {k: _decode(v) for k, v in read_attrs(self._h5, self.path).items()}
             self._events = self._h5["events"]
             self._extra = self._h5[EXTRA_GROUP] if EXTRA_GROUP in self._h5 else None
             if self._extra is not None and not isinstance(self._extra, h5py.Group):
@@ -320,9 +367,21 @@ class RTDCFile:
         return arr
 
     def contours(self, start: int = 0, stop: int | None = None):
-        """Stored contours of events [start, stop) packed as (points, offsets)."""
+        """Stored contours of events [start, stop) packed as (points, offsets).
+
+        Points must lie inside the ROI (``imaging:roi size x/y``) when the
+        metadata give it: a contour outside the image belongs to another file.
+        """
         stop = len(self) if stop is None else min(stop, len(self))
         arrs = [self.contour(i) for i in range(start, stop)]
+        roi = (self.meta.get("imaging:roi size x"), self.meta.get("imaging:roi size y"))
+        if all(isinstance(v, (int, float, np.integer, np.floating)) and v > 0 for v in roi):
+            for i, a in enumerate(arrs, start):
+                if len(a) and (a.min() < 0 or a[:, 0].max() >= roi[0] or a[:, 1].max() >= roi[1]):
+                    raise RTDCFormatError(
+                        f"{self.path}: the contour of event {i} reaches ({a[:, 0].max()}, "
+                        f"{a[:, 1].max()}) px, outside the {int(roi[0])}×{int(roi[1])} px ROI "
+                        "('imaging:roi size x/y')")
         lengths = np.array([len(a) for a in arrs], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
         points = np.concatenate(arrs) if arrs else np.zeros((0, 2), dtype=np.int64)
@@ -460,7 +519,7 @@ def _carry(h5: h5py.File, src: h5py.File, n: int, carry_events: bool, src_name) 
     Events only when ``carry_events`` (the output's events are the source's,
     one to one). Returns the names of the copied per-event data.
     """
-    for key, value in src.attrs.items():
+    for key, value in read_attrs(src, src_name).items():
         if key not in h5.attrs:
             h5.attrs[key] = value
     for group in ("logs", "tables"):

@@ -342,7 +342,9 @@ class RTDCImageStack(ImageStack):
             raise InputError(f"{self.path}: events/image must be (n, H, W), got shape {ds.shape}")
         self.n_frames = int(ds.shape[0])
         self.frame_shape = (int(ds.shape[1]), int(ds.shape[2]))
-        self.meta = {k: _attr(v) for k, v in h5.attrs.items()}
+        from rtdc_analysis.io.rtdc import read_attrs
+
+        self.meta = {k: _attr(v) for k, v in read_attrs(h5, self.path).items()}
         px = pixel_size_um or self.meta.get("imaging:pixel size")
         fr = frame_rate_hz or self.meta.get("imaging:frame rate")
         self.pixel_size_um = float(px) if px else None
