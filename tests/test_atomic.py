@@ -10,11 +10,7 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
-import textwrap
 import threading
-import time
 
 import numpy as np
 import pandas as pd
@@ -24,55 +20,7 @@ from rtdc_analysis import io
 from rtdc_analysis.errors import InputError
 from rtdc_analysis.io import atomic
 
-from conftest import checkout_env
-
-WRITER = textwrap.dedent("""
-    import pathlib, sys, time
-    import numpy as np
-    import pandas as pd
-    from rtdc_analysis import io
-
-    target, ready, wait_s, n = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
-
-    class SlowStack:
-        '''An image stack that takes wait_s to turn into an array (inside the write).'''
-        def __init__(self, arr):
-            self.arr = arr
-        def __array__(self, dtype=None, copy=None):
-            pathlib.Path(ready).write_text("writing")
-            time.sleep(wait_s)
-            return self.arr
-
-    images = np.full((n, 8, 10), 100, np.uint8)
-    images[:, 2:5, 3:7] = 40
-    meta = io.make_meta(pixel_size_um=0.34, frame_rate_hz=2000, channel_width_um=20,
-                        flow_rate_ul_s=0.04, medium="CellCarrier", roi_shape=(8, 10))
-    io.write_rtdc(target, pd.DataFrame({"deform": np.linspace(0, 0.1, n)}), meta,
-                  images=SlowStack(images) if wait_s else images, overwrite=True)
-    print("wrote", n)
-""")
-
-
-def _start_writer(tmp_path, target, wait_s, n):
-    script = tmp_path / "writer.py"
-    script.write_text(WRITER)
-    ready = tmp_path / f"ready-{n}"
-    proc = subprocess.Popen([sys.executable, str(script), str(target), str(ready), str(wait_s),
-                             str(n)], env=checkout_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    return proc, ready
-
-
-def _wait_for(path, proc, timeout=120):
-    deadline = time.time() + timeout
-    while not path.exists():
-        if proc.poll() is not None:
-            pytest.fail(f"the writer ended before writing: {proc.communicate()}")
-        if time.time() > deadline:
-            proc.kill()
-            pytest.fail("the writer never started writing")
-        time.sleep(0.02)
-
+from conftest import slow_writer
 
 def _leftovers(folder, name):
     return sorted(p.name for p in folder.iterdir() if p.name.startswith(f".{name}."))
@@ -88,8 +36,7 @@ def test_a_writer_killed_mid_write_leaves_no_partial_file(tmp_path, existing):
     target = tmp_path / "killed.rtdc"
     if existing:
         io.write_rtdc(target, pd.DataFrame({"deform": [0.1, 0.2, 0.3]}), _meta())
-    proc, ready = _start_writer(tmp_path, target, wait_s=60.0, n=5)
-    _wait_for(ready, proc)
+    proc = slow_writer(tmp_path, target, wait_s=60.0, n=5)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     if existing:  # the old file, intact

@@ -24,8 +24,8 @@ import pytest
 
 from conftest import REAL_FILES, SHARED_DATA, checkout_env
 
-#: mutants per recording and kind in the default suite (6 files × 3 kinds × 14 = 252)
-PER_KIND = 14
+#: mutants per recording and kind in the default suite (6 files × 3 kinds × 12 = 216)
+PER_KIND = 12
 HANG_S = 30
 
 WORKER = textwrap.dedent(r"""

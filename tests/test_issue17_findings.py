@@ -9,8 +9,6 @@ redesign and is tested there.)
 from __future__ import annotations
 
 import shutil
-import subprocess
-import sys
 import textwrap
 import time
 import warnings
@@ -24,7 +22,7 @@ import pytest
 from rtdc_analysis import io
 from rtdc_analysis.cli import main
 
-from conftest import checkout_env, real_file
+from conftest import real_file, slow_writer
 
 BLOOD = "blood_rbc_leukocytes.rtdc"
 
@@ -99,52 +97,16 @@ def test_1_the_local_cluster_listens_on_loopback_only():
 # ----------------------------------------------------------------------------
 # 2. two writers, no file
 # ----------------------------------------------------------------------------
-SLOW_WRITER = textwrap.dedent("""
-    import pathlib, sys, time
-    import numpy as np
-    import pandas as pd
-    from rtdc_analysis import io
-
-    target, ready, wait_s, n = sys.argv[1], sys.argv[2], float(sys.argv[3]), int(sys.argv[4])
-
-    class SlowStack:
-        def __init__(self, arr):
-            self.arr = arr
-        def __array__(self, dtype=None, copy=None):
-            pathlib.Path(ready).write_text("writing")  # inside the write now
-            time.sleep(wait_s)
-            return self.arr
-
-    images = np.full((n, 8, 10), 100, np.uint8)
-    meta = io.make_meta(pixel_size_um=0.34, frame_rate_hz=2000, channel_width_um=20,
-                        flow_rate_ul_s=0.04, medium="CellCarrier", roi_shape=(8, 10))
-    io.write_rtdc(target, pd.DataFrame({"deform": np.linspace(0, 0.1, n)}), meta,
-                  images=SlowStack(images) if wait_s else images, overwrite=True)
-""")
-
-
 def test_2_two_processes_writing_one_file_one_wins_and_the_file_is_valid(tmp_path):
     """Two ``write_rtdc(..., overwrite=True)`` of one target at once (as two
     ``measure -o same.rtdc --overwrite``): before, both failed and left nothing."""
-    script = tmp_path / "writer.py"
-    script.write_text(SLOW_WRITER)
     target = tmp_path / "same.rtdc"
-    ready = tmp_path / "ready"
-    slow = subprocess.Popen([sys.executable, str(script), str(target), str(ready), "3", "7"],
-                            env=checkout_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    deadline = time.time() + 120
-    while not ready.exists():
-        assert slow.poll() is None, slow.communicate()
-        assert time.time() < deadline, "the first writer never started writing"
-        time.sleep(0.02)
-    fast = subprocess.run([sys.executable, str(script), str(target), str(tmp_path / "r2"), "0",
-                           "4"], env=checkout_env(), capture_output=True, text=True,
-                          timeout=120)
+    slow = slow_writer(tmp_path, target, wait_s=3.0, n=7)  # returns once it is writing
+    fast = slow_writer(tmp_path, target, wait_s=0.0, n=4, wait=False)
+    _, fast_err = fast.communicate(timeout=120)
     _, slow_err = slow.communicate(timeout=120)
-    codes = sorted([slow.returncode, fast.returncode])
-    assert codes[0] == 0 and codes[1] != 0, (slow_err, fast.stderr)
-    assert "is writing this file right now" in fast.stderr + slow_err  # the loser is told why
+    assert (slow.returncode, fast.returncode != 0) == (0, True), (slow_err, fast_err)
+    assert "is writing this file right now" in fast_err and str(target) in fast_err
     with io.read_rtdc(target) as f:
         assert len(f) == 7  # the first writer's complete file
     from dclab.rtdc_dataset.check import check_dataset

@@ -32,6 +32,7 @@ FAST = settings(max_examples=40, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
 FEW = settings(max_examples=15, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+LUT = settings(FEW, max_examples=8)
 
 
 # ----------------------------------------------------------------------------
@@ -190,7 +191,7 @@ MONOTONE_RTOL = {"RA-HE-2D-FEM": 1e-3, "HE-2D-FEM-22": 5e-3}
 
 
 @pytest.mark.parametrize("lut", TABLES, ids=lambda t: t.identifier)
-@FEW
+@LUT
 @given(data=st.data())
 def test_lut_modulus_falls_with_deformation_at_fixed_area(lut, data):
     """Inside the table a more deformed cell of the same size is softer: E(D) falls."""

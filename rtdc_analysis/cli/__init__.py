@@ -44,6 +44,12 @@ _PATH_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, IsADirector
                 NotADirectoryError)
 
 
+def warn_nothing_written(command: str, reason: str) -> int:
+    """Say on stderr why a command that was asked for events wrote nothing; returns exit code 1."""
+    print(f"rtdc-analysis {command}: warning: {reason}; nothing written", file=sys.stderr)
+    return 1
+
+
 def _one_line(exc: BaseException) -> str:
     text = str(exc).strip()
     if isinstance(exc, OSError) and not isinstance(exc, InputError) and exc.filename:

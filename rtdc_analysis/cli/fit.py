@@ -92,7 +92,7 @@ def add_arguments(parser) -> None:
                       "disables it (simulated data)")
 
 
-from rtdc_analysis.cli import CLIError  # noqa: E402  (light: argparse only)
+from rtdc_analysis.cli import CLIError, warn_nothing_written  # noqa: E402  (argparse only)
 
 
 def _metadata(path: pathlib.Path) -> dict:
@@ -105,8 +105,6 @@ def _metadata(path: pathlib.Path) -> dict:
 
 
 def run(args) -> int:
-    import contextlib
-
     from rtdc_analysis.cli import CLIError
     from rtdc_analysis.io import atomic
 
@@ -120,10 +118,7 @@ def run(args) -> int:
     if not args.no_figure:
         figure = pathlib.Path(args.figure) if args.figure else out.with_name(
             out.stem + "_fits.png")
-    with contextlib.ExitStack() as claims:
-        for p in (out, figure):
-            if p is not None:
-                claims.enter_context(atomic.claim(p, overwrite=args.overwrite, inputs=[path]))
+    with atomic.claim_all([out, figure], overwrite=args.overwrite, inputs=[path]):
         return _fit(args, path, out, figure)
 
 
@@ -140,7 +135,6 @@ def _number(meta: dict, key: str, path, flag: str) -> float | None:
 
 
 def _fit(args, path, out, figure) -> int:
-    import sys
     import warnings
 
     import numpy as np
@@ -151,9 +145,7 @@ def _fit(args, path, out, figure) -> int:
     events = read_table(path)
     meta = _metadata(path)
     if len(events) == 0:
-        print(f"rtdc-analysis fit: warning: {path} holds no events; nothing written",
-              file=sys.stderr)
-        return 1
+        return warn_nothing_written("fit", f"{path} holds no events")
     events = require_numeric(events, ("track_id", "time", "frame", "pos_x", "area_um", "deform",
                                       "volume", "temp", "inert_ratio_raw", "deform_even",
                                       "deform_odd"), path)
@@ -234,9 +226,8 @@ def _fit(args, path, out, figure) -> int:
 
     table = results.reset_index()
     if len(table) == 0:
-        print(f"rtdc-analysis fit: warning: {path}: no track could be fitted (no linked "
-              "sightings inside the fit window); nothing written", file=sys.stderr)
-        return 1
+        return warn_nothing_written("fit", f"{path}: no track could be fitted (no linked "
+                                    "sightings inside the fit window)")
     write_table(out, table, overwrite=args.overwrite)
     ok = table["identified"].to_numpy(dtype=bool)
     median_tau_ms = np.nanmedian(table["tau_s"][ok]) * 1e3 if ok.any() else float("nan")

@@ -120,8 +120,6 @@ def _run_chip(args) -> int:
     from rtdc_analysis.sim.chip import plot_chip_flow, solve_chip_flow
     from rtdc_analysis.sim.geometry import ChipGeometry
 
-    import contextlib
-
     from rtdc_analysis.io import atomic
 
     prefix = pathlib.Path(args.output)
@@ -137,9 +135,7 @@ def _run_chip(args) -> int:
                                 height_um=args.height, roi_x_um=(-100.0, args.channel_length + 100.0))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
-    with contextlib.ExitStack() as claims:
-        for p in outputs:  # a second run writing the same files stops now
-            claims.enter_context(atomic.claim(p, overwrite=True))
+    with atomic.claim_all(outputs, overwrite=True):  # a second run writing them stops now
         flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow,
                                sheath_flow_ul_s=args.sheath_flow, consistency_pa_sn=args.m,
                                flow_index=args.n,

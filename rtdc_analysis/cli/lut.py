@@ -52,16 +52,12 @@ def run(args) -> int:
     out = pathlib.Path(args.output)
     if args.processes < 1:
         raise CLIError("--processes must be at least 1")
-    import contextlib
-
     from rtdc_analysis.io import atomic
     from rtdc_analysis.io.lut import write_lut
     from rtdc_analysis.sim.lutgen import generate_lut, lut_from_points
 
     csv = out.with_suffix(".points.csv")
-    with contextlib.ExitStack() as claims:  # before the simulations, not after them
-        for p in (out, csv):
-            claims.enter_context(atomic.claim(p, overwrite=args.overwrite))
+    with atomic.claim_all([out, csv], overwrite=args.overwrite):  # before the simulations
         kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
         points = generate_lut(radii, moduli, processes=args.processes, **kw)
         atomic.write_csv(csv, points, overwrite=args.overwrite)

@@ -75,14 +75,12 @@ def run(args) -> int:
 
 
 def _measure(args, src, out) -> int:
-    import sys
-
     import numpy as np
     import pandas as pd
     from tqdm import tqdm
 
     from rtdc_analysis import contour, io
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, warn_nothing_written
     from rtdc_analysis.io import atomic
 
     kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
@@ -107,9 +105,7 @@ def _measure(args, src, out) -> int:
                                    ".rtdc output needs; measure into a table instead "
                                    "(-o NAME.csv)")
             if n == 0:
-                print(f"rtdc-analysis measure: warning: {src} holds no events; nothing written",
-                      file=sys.stderr)
-                return 1
+                return warn_nothing_written("measure", f"{src} holds no events")
             with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000) as bar:
                 if has_masks:
                     for start, chunk in f.iter_chunks("mask", args.chunk_size):
@@ -135,9 +131,7 @@ def _measure(args, src, out) -> int:
     else:
         cs = io.read_contours(src, pixel_size_um=args.pixel_size)
         if len(cs) == 0:
-            print(f"rtdc-analysis measure: warning: {src} holds no contours; nothing written",
-                  file=sys.stderr)
-            return 1
+            return warn_nothing_written("measure", f"{src} holds no contours")
         table = cs.measure(**kw)
         atomic.write_csv(out, table, overwrite=args.overwrite)
 

@@ -137,8 +137,6 @@ def _outputs(args) -> list[pathlib.Path]:
 
 
 def run(args) -> int:
-    import contextlib
-
     from rtdc_analysis.cli import CLIError
     from rtdc_analysis.io import atomic
 
@@ -150,9 +148,8 @@ def run(args) -> int:
     for src in args.inputs:
         if not pathlib.Path(src).exists():
             raise CLIError(f"{src}: no such file")
-    with contextlib.ExitStack() as claims:
-        for dst in outputs:  # before any work: a busy or existing output stops us now
-            claims.enter_context(atomic.claim(dst, overwrite=args.overwrite, inputs=args.inputs))
+    # before any work: a busy or existing output stops us now
+    with atomic.claim_all(outputs, overwrite=args.overwrite, inputs=args.inputs):
         rc = 0
         for src, dst in zip(args.inputs, outputs):
             rc = max(rc, _segment_one(args, params, pathlib.Path(src), dst))
@@ -160,9 +157,7 @@ def run(args) -> int:
 
 
 def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
-    import sys
-
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, warn_nothing_written
     from rtdc_analysis.io import write_table
     from rtdc_analysis.io.stacks import open_stack
     from rtdc_analysis.segment import segment_stack
@@ -200,11 +195,10 @@ def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
                            progress=not args.quiet)
     print(f"{src.name}: " + result.summary().replace("\n", f"\n{src.name}: "))
     if len(result.events) == 0:
-        print(f"rtdc-analysis segment: warning: {src}: no cells found in "
-              f"{result.report['frames']} frames; nothing written to {dst}. Check the "
-              "threshold (--threshold), the background (--background) and the frames "
-              "themselves (are the cells darker than the channel?)", file=sys.stderr)
-        return 1
+        return warn_nothing_written(
+            "segment", f"{src}: no cells found in {result.report['frames']} frames (check the "
+            "threshold --threshold, the background --background and the frames themselves: "
+            "are the cells darker than the channel?)")
     if suffix == ".rtdc":
         result.to_rtdc(dst, with_masks=args.save_masks, overwrite=args.overwrite,
                        channel_width_um=args.channel_width_um,

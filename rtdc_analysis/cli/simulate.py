@@ -77,8 +77,6 @@ def add_arguments(p):
 def run(args) -> int:
     import pathlib
 
-    from rtdc_analysis.cli import CLIError
-
     from rtdc_analysis.io import atomic
 
     out = pathlib.Path(args.output)

@@ -51,8 +51,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    import contextlib
-
     from rtdc_analysis.cli import CLIError
     from rtdc_analysis.io import atomic
 
@@ -68,16 +66,12 @@ def run(args) -> int:
     if atomic._key(out) == atomic._key(tracks_path):
         raise CLIError(f"{out}: given both as the tracked events (-o) and the track table "
                        "(--tracks)")
-    with contextlib.ExitStack() as claims:
-        for p in (out, tracks_path):
-            claims.enter_context(atomic.claim(p, overwrite=args.overwrite, inputs=[src]))
+    with atomic.claim_all([out, tracks_path], overwrite=args.overwrite, inputs=[src]):
         return _track(args, src, out, tracks_path)
 
 
 def _track(args, src, out, tracks_path) -> int:
-    import sys
-
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, warn_nothing_written
     from rtdc_analysis.errors import InputError
     from rtdc_analysis.io import read_table, write_table
     from rtdc_analysis.track import TrackParams, link, tracks_table
@@ -91,9 +85,7 @@ def _track(args, src, out, tracks_path) -> int:
         with read_rtdc(src) as f:
             meta = dict(f.meta)
     if len(events) == 0:
-        print(f"rtdc-analysis track: warning: {src} holds no events; nothing written",
-              file=sys.stderr)
-        return 1
+        return warn_nothing_written("track", f"{src} holds no events")
     frame_rate = args.frame_rate_hz or meta.get("imaging:frame rate")
     params = TrackParams(max_gap_frames=args.max_gap_frames, sigma_y_um=args.sigma_y_um,
                          sigma_x_um=args.sigma_x_um)

@@ -44,6 +44,7 @@ __all__ = [
     "OutputExistsError",
     "check_output",
     "claim",
+    "claim_all",
     "atomic_path",
     "write_text",
     "write_csv",
@@ -222,6 +223,15 @@ def claim(path, *, overwrite: bool = False, inputs: Iterable = ()) -> Iterator[p
             if lock.count == 0:
                 del _HELD[key]
                 lock.release()
+
+
+@contextlib.contextmanager
+def claim_all(paths, *, overwrite: bool = False, inputs: Iterable = ()) -> Iterator[list]:
+    """:func:`claim` every path of ``paths`` (None entries skipped) for the block."""
+    inputs = list(inputs)
+    with contextlib.ExitStack() as claims:
+        yield [claims.enter_context(claim(p, overwrite=overwrite, inputs=inputs))
+               for p in paths if p is not None]
 
 
 def _fsync_folder(folder: pathlib.Path) -> None:
