@@ -44,6 +44,30 @@ _PATH_ERRORS = (FileNotFoundError, FileExistsError, PermissionError, IsADirector
                 NotADirectoryError)
 
 
+def require_numbers(args, *, positive=(), non_negative=()) -> None:
+    """Refuse a numeric flag that is not a finite number > 0 (or ≥ 0) before any work.
+
+    Names are argparse destinations (``flow_rate`` for ``--flow-rate``), or
+    ``(dest, name)`` pairs to also name the library parameter; None values
+    (options not given) pass. Lists (``nargs``) are checked element-wise.
+    """
+    import math
+
+    for bound, names in ((0.0, positive), (None, non_negative)):
+        for item in names:
+            dest, label = item if isinstance(item, tuple) else (item, None)
+            values = getattr(args, dest, None)
+            for value in values if isinstance(values, (list, tuple)) else [values]:
+                if value is None:
+                    continue
+                ok = math.isfinite(value) and (value > 0 if bound is not None else value >= 0)
+                if not ok:
+                    flag = "--" + dest.replace("_", "-")
+                    what = "positive" if bound is not None else "non-negative"
+                    raise CLIError(f"{flag}{f' ({label})' if label else ''} must be a {what}, "
+                                   f"finite number, got {value!r}")
+
+
 def warn_nothing_written(command: str, reason: str) -> int:
     """Say on stderr why a command that was asked for events wrote nothing; returns exit code 1."""
     print(f"rtdc-analysis {command}: warning: {reason}; nothing written", file=sys.stderr)

@@ -71,7 +71,13 @@ def _fluid_arguments(p):
 
 
 def run(args) -> int:
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, require_numbers
+
+    require_numbers(args, positive=[("width", "width_um"), ("height", "height_um"),
+                                    ("radius", "radius_um"), ("flow_rate", "flow_rate_ul_s"),
+                                    ("m", "m_pa_sn"), ("n", "n"), "cells", "sample_flow",
+                                    "channel_width", "channel_length"],
+                    non_negative=["sheath_flow"])
 
     if args.flow_command == "developed":
         return _run_developed(args)

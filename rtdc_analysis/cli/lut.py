@@ -43,7 +43,11 @@ def run(args) -> int:
 
     import numpy as np
 
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, require_numbers
+
+    require_numbers(args, positive=["radius", "radius_range", "emodulus", "emodulus_range",
+                                    "channel_width", "flow_rate", "viscosity"],
+                    non_negative=["mesh_level"])
 
     radii = args.radius if args.radius else list(np.linspace(args.radius_range[0], args.radius_range[1],
                                                              int(args.radius_range[2])))

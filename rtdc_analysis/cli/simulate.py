@@ -77,7 +77,12 @@ def add_arguments(p):
 def run(args) -> int:
     import pathlib
 
+    from rtdc_analysis.cli import require_numbers
     from rtdc_analysis.io import atomic
+
+    require_numbers(args, positive=["radius", "emodulus", "channel_width", "flow_rate", "m", "n",
+                                    "bulk_modulus", "time_tol"],
+                    non_negative=["viscosity", "mesh_level"])
 
     out = pathlib.Path(args.output)
     # claimed before the simulation: an existing or busy output stops us now, not after it
