@@ -175,6 +175,11 @@ class RTDCFile:
             self._extra = self._h5[EXTRA_GROUP] if EXTRA_GROUP in self._h5 else None
             if self._extra is not None and not isinstance(self._extra, h5py.Group):
                 self._extra = None
+            # one pass over the groups: h5py object look-ups dominate opening small files
+            self._objects = {}
+            for group in (self._extra, self._events):  # events/ wins over the extra group
+                if group is not None:
+                    self._objects.update(group.items())
             self.features = self._scalar_features()
             self._check_filters()
             self._n = self._count_events()
@@ -189,25 +194,16 @@ class RTDCFile:
 
     # -- structure -----------------------------------------------------
     def _scalar_features(self) -> list[str]:
-        names = []
-        for group in (self._events, self._extra):
-            if group is None:
-                continue
-            for key, obj in group.items():
-                if isinstance(obj, h5py.Dataset) and obj.ndim == 1 and key not in names:
-                    names.append(key)
-        return sorted(names)
+        return sorted(key for key, obj in self._objects.items()
+                      if isinstance(obj, h5py.Dataset) and obj.ndim == 1)
 
     def _check_filters(self):
         missing = {}
-        for group in (self._events, self._extra):
-            if group is None:
-                continue
-            for key, obj in group.items():
-                if isinstance(obj, h5py.Dataset):
-                    bad = _unavailable_filters(obj)
-                    if bad:
-                        missing[key] = bad
+        for key, obj in self._objects.items():
+            if isinstance(obj, h5py.Dataset):
+                bad = _unavailable_filters(obj)
+                if bad:
+                    missing[key] = bad
         if missing:
             desc = ", ".join(f"{k} (filter id {', '.join(map(str, v))})" for k, v in missing.items())
             raise RTDCFormatError(
@@ -217,14 +213,15 @@ class RTDCFile:
     def _count_events(self) -> int:
         lengths = {}
         for name in self.features:
-            lengths[name] = len(self._dataset(name))
+            lengths[name] = self._objects[name].shape[0]
         for name in IMAGE_FEATURES:
-            if name in self._events and name != "image_bg":
-                lengths[name] = self._events[name].shape[0] if self._events[name].ndim else 0
-        if "contour" in self._events:
-            lengths["contour"] = len(self._events["contour"])
-        if "trace" in self._events and isinstance(self._events["trace"], h5py.Group):
-            for key, obj in self._events["trace"].items():
+            obj = self._objects.get(name)
+            if isinstance(obj, h5py.Dataset) and name != "image_bg":
+                lengths[name] = obj.shape[0] if obj.ndim else 0
+        if isinstance(self._objects.get("contour"), h5py.Group):
+            lengths["contour"] = len(self._objects["contour"])
+        if isinstance(self._objects.get("trace"), h5py.Group):
+            for key, obj in self._objects["trace"].items():
                 if isinstance(obj, h5py.Dataset) and obj.ndim:
                     lengths[f"trace/{key}"] = obj.shape[0]
         declared = self.meta.get("experiment:event count")
@@ -245,8 +242,8 @@ class RTDCFile:
 
     def _check_stacks(self) -> str:
         """Why the image stacks cannot be used ("" if they can): shapes vs each other and the ROI."""
-        shapes = {name: self._events[name].shape for name in IMAGE_FEATURES
-                  if name in self._events and isinstance(self._events[name], h5py.Dataset)}
+        shapes = {name: self._objects[name].shape for name in IMAGE_FEATURES
+                  if self.has_stack(name)}
         for name, shape in shapes.items():
             if len(shape) != 3:
                 return (f"events/{name} has shape {shape}; an image stack must be "
@@ -267,7 +264,7 @@ class RTDCFile:
 
     def has_stack(self, name: str) -> bool:
         """Whether the file has the image stack ``name`` (image, image_bg, mask)."""
-        return name in self._events and isinstance(self._events[name], h5py.Dataset)
+        return name in self._events and isinstance(self._objects.get(name), h5py.Dataset)
 
     def stack(self, name: str) -> h5py.Dataset:
         """The image stack ``name`` as a lazy h5py dataset, after its shape checks."""
@@ -275,13 +272,12 @@ class RTDCFile:
             raise RTDCFormatError(f"{self.path}: no '{name}' stack in this file")
         if self._stack_problem:
             raise RTDCFormatError(f"{self.path}: {self._stack_problem}")
-        return self._events[name]
+        return self._objects[name]
 
     def _dataset(self, name: str) -> h5py.Dataset:
-        if name in self._events and isinstance(self._events[name], h5py.Dataset):
-            return self._events[name]
-        if self._extra is not None and name in self._extra:
-            return self._extra[name]
+        obj = self._objects.get(name)
+        if isinstance(obj, h5py.Dataset):
+            return obj
         raise MissingFeatureError(f"{self.path}: no feature '{name}' (available: "
                                   f"{', '.join(self.features)})")
 
