@@ -75,7 +75,7 @@ def run(args) -> int:
 
     require_numbers(args, positive=[("width", "width_um"), ("height", "height_um"),
                                     ("radius", "radius_um"), ("flow_rate", "flow_rate_ul_s"),
-                                    ("m", "m_pa_sn"), ("n", "n"), "cells", "sample_flow",
+                                    ("m", "consistency_pa_sn"), ("n", "flow_index"), "cells", "sample_flow",
                                     "channel_width", "channel_length"],
                     non_negative=["sheath_flow"])
 
