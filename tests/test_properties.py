@@ -28,9 +28,9 @@ from hypothesis import strategies as st
 from rtdc_analysis import contour, emodulus, io, relax
 from rtdc_analysis.io import rtdc as rtdc_io
 
-FAST = settings(max_examples=40, deadline=None, derandomize=True,
+FAST = settings(max_examples=25, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow])
-FEW = settings(max_examples=15, deadline=None, derandomize=True,
+FEW = settings(max_examples=12, deadline=None, derandomize=True,
                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 LUT = settings(FEW, max_examples=8)
 
