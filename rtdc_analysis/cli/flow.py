@@ -71,7 +71,13 @@ def _fluid_arguments(p):
 
 
 def run(args) -> int:
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, require_numbers
+
+    require_numbers(args, positive=[("width", "width_um"), ("height", "height_um"),
+                                    ("radius", "radius_um"), ("flow_rate", "flow_rate_ul_s"),
+                                    ("m", "consistency_pa_sn"), ("n", "flow_index"), "cells", "sample_flow",
+                                    "channel_width", "channel_length"],
+                    non_negative=["sheath_flow"])
 
     if args.flow_command == "developed":
         return _run_developed(args)
@@ -121,6 +127,8 @@ def _run_chip(args) -> int:
     from rtdc_analysis.sim.chip import solve_chip_flow
     from rtdc_analysis.sim.geometry import ChipGeometry
 
+    from rtdc_analysis.io import atomic
+
     prefix = pathlib.Path(args.output)
     outputs = [prefix.with_suffix(".vtu"), prefix.with_suffix(".xdmf"), prefix.with_suffix(".h5"),
                prefix.parent / (prefix.name + "_roi.npz"), prefix.with_suffix(".png")]
@@ -134,13 +142,22 @@ def _run_chip(args) -> int:
                                 height_um=args.height, roi_x_um=(-100.0, args.channel_length + 100.0))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
-    flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow, sheath_flow_ul_s=args.sheath_flow,
-                           consistency_pa_sn=args.m, flow_index=args.n, channel_cells=args.cells, krylov=args.krylov, progress=True)
-    flow.save(outputs[0])
-    flow.save(outputs[1])
-    roi = flow.roi_boundary()
-    roi.save(outputs[3])
-    plot_chip_flow(flow, outputs[4])
+    with atomic.claim_all(outputs, overwrite=True):  # a second run writing them stops now
+        flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow,
+                               sheath_flow_ul_s=args.sheath_flow, consistency_pa_sn=args.m,
+                               flow_index=args.n,
+                               channel_cells=args.cells, krylov=args.krylov, progress=True)
+
+        def atomically(path, write):
+            # the writers choose the format by the suffix: the temporary name keeps it
+            with atomic.atomic_path(path, overwrite=True, keep_suffix=True) as tmp:
+                write(tmp)
+
+        atomically(outputs[0], flow.save)
+        flow.save(outputs[1])  # XDMF + its .h5 data file, which names it: not renamed
+        roi = flow.roi_boundary()
+        atomically(outputs[3], roi.save)
+        atomically(outputs[4], lambda tmp: plot_chip_flow(flow, tmp))
     L = geometry.channel_length_um
     print(f"chip flow ({args.model}): {flow.n_dofs} unknowns, {flow.solve_time_s:.1f} s, peak memory "
           f"{flow.peak_rss_mb:.0f} MB")

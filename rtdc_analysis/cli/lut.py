@@ -35,6 +35,7 @@ def add_arguments(p):
     p.add_argument("--identifier", default="RA-HE-2D-FEM", help="table identifier (default RA-HE-2D-FEM)")
     p.add_argument("--processes", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("-o", "--output", required=True, metavar="lut_ID.txt", help="look-up table file to write")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing table (and its points CSV)")
 
 
 def run(args) -> int:
@@ -42,29 +43,34 @@ def run(args) -> int:
 
     import numpy as np
 
-    from rtdc_analysis.cli import CLIError
+    from rtdc_analysis.cli import CLIError, require_numbers
+
+    require_numbers(args, positive=["radius", "radius_range", "emodulus", "emodulus_range",
+                                    "channel_width", "flow_rate", "viscosity"],
+                    non_negative=["mesh_level"])
 
     radii = args.radius if args.radius else list(np.linspace(args.radius_range[0], args.radius_range[1],
                                                              int(args.radius_range[2])))
     moduli = args.emodulus if args.emodulus else list(np.geomspace(args.emodulus_range[0], args.emodulus_range[1],
                                                                    int(args.emodulus_range[2])))
     out = pathlib.Path(args.output)
-    if not out.parent.exists():
-        raise CLIError(f"output folder {out.parent} does not exist")
     if args.processes < 1:
         raise CLIError("--processes must be at least 1")
+    from rtdc_analysis.io import atomic
     from rtdc_analysis.io.lut import write_lut
     from rtdc_analysis.sim.lutgen import generate_lut, lut_from_points
 
-    kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
-    points = generate_lut(radii, moduli, processes=args.processes, **kw)
     csv = out.with_suffix(".points.csv")
-    points.to_csv(csv, index=False)
-    n_ok = int((points["status"] == "ok").sum())
-    if n_ok == 0:
-        raise CLIError(f"no point converged; see {csv}")
-    lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.viscosity, sim_kwargs=kw)
-    write_lut(out, lut, comment="Young's-modulus look-up table simulated with rtdc-analysis "
-                                "(stationary axisymmetric scene).")
+    with atomic.claim_all([out, csv], overwrite=args.overwrite):  # before the simulations
+        kw = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate, mesh_level=args.mesh_level)
+        points = generate_lut(radii, moduli, processes=args.processes, **kw)
+        atomic.write_csv(csv, points, overwrite=args.overwrite)
+        n_ok = int((points["status"] == "ok").sum())
+        if n_ok == 0:
+            raise CLIError(f"no point converged; see {csv}")
+        lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.viscosity, sim_kwargs=kw)
+        write_lut(out, lut, overwrite=args.overwrite,
+                  comment="Young's-modulus look-up table simulated with rtdc-analysis "
+                          "(stationary axisymmetric scene).")
     print(f"{n_ok} of {len(points)} points converged -> {out} (all points: {csv})")
     return 0
