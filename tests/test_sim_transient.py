@@ -171,15 +171,19 @@ def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell
     assert np.allclose(tr.pressure(pts), 1e7 * pts[0] - 3e6 * pts[1], rtol=1e-9, atol=1e-9)
 
 
-def test_lab_frame_jacobian_matches_finite_differences():
+@pytest.mark.parametrize("exact", [True, False])
+def test_lab_frame_jacobian_matches_finite_differences(exact):
     """The passage step's Jacobian (fluid, cell and mesh displacement, with the shape derivative and the
     interface velocity a₀w of (3.14)) against central differences, block by block, at a state after a
-    few steps of a coarse passage."""
+    few steps of a coarse passage. ``exact``: the mesh displacement among the unknowns, every block exact;
+    by default the mesh follows the cell and the Jacobian leaves out the interior mesh motion: its fluid
+    block is exact, its cell columns are off by that part only (measured: the Newton contraction is the same)."""
     from rtdc_analysis.sim.coupled import StepData
     from rtdc_analysis.sim.inputs import scene_from_keywords
     from rtdc_analysis.sim.passage import Passage
 
-    run = Passage(scene_from_keywords("inflow", 5.0, 1500.0, 0.125, mesh_level=0, x_end_um=-90.0, newton_tol=1e-6))
+    run = Passage(scene_from_keywords("inflow", 5.0, 1500.0, 0.125, mesh_level=0, x_end_um=-90.0, newton_tol=1e-6,
+                                      exact_mesh_jacobian=exact))
     for _ in range(4):
         run.step()
     system = run.mesh.system
@@ -197,14 +201,16 @@ def test_lab_frame_jacobian_matches_finite_differences():
     for b in system.blocks():
         scale[b] = max(np.abs(Y[b]).max(), 1e-7)
     rng = np.random.default_rng(0)
-    for col in groups.values():
+    groups = {k: v for k, v in groups.items() if v.size}
+    for cname, col in groups.items():
         v = np.zeros_like(Y)
         v[col] = rng.standard_normal(col.size) * scale[col] * 1e-7
         fd = 0.5 * (system.evaluate(Y + v, jacobian=False)[0] - system.evaluate(Y - v, jacobian=False)[0])
         jv = A @ v
-        for row in groups.values():
+        for rname, row in groups.items():
             if np.linalg.norm(fd[row]) > 0:
-                assert np.linalg.norm(fd[row] - jv[row]) <= 3e-3 * np.linalg.norm(fd[row])
+                tol = 3e-3 if exact or cname == "fluid" else 0.5
+                assert np.linalg.norm(fd[row] - jv[row]) <= tol * np.linalg.norm(fd[row]), (cname, rname)
     run.free()
 
 
@@ -384,3 +390,16 @@ def test_outflow_shows_the_second_deformation_peak_behind_the_outlet():
     behind = (x > 295.0) & (x < 340.0)
     assert d[behind].max() > 1.2 * d[0]
     assert np.max(np.abs(m["volume_change"])) < 1e-3
+
+
+def test_the_mesh_following_the_cell_converges_to_the_exact_jacobians_solution():
+    """Newton with the mesh displacement among the unknowns (exact Jacobian) and with the mesh
+    following the cell (the default) solve the same residual: same D(x) to the Newton tolerance."""
+    from rtdc_analysis.sim import simulate
+
+    kw = dict(mesh_level=0, x_end_um=-93.0, newton_tol=1e-8)
+    exact = simulate("inflow", 5.0, 1500.0, 0.125, exact_mesh_jacobian=True, **kw).measures
+    follow = simulate("inflow", 5.0, 1500.0, 0.125, **kw).measures
+    assert len(exact) == len(follow)
+    np.testing.assert_allclose(follow["deform"], exact["deform"], rtol=1e-6, atol=1e-10)
+    np.testing.assert_allclose(follow["x_um"], exact["x_um"], rtol=0, atol=1e-6)

@@ -135,7 +135,11 @@ class Numerics:
     relative to the cell radius; translation 10× looser), ``dt_*_s`` (first,
     largest, smallest step), ``max_travel_radii`` (travel per step),
     ``ramp_steps`` (the inflow ramp in first steps), ``max_steps``,
-    ``remesh_below`` (fluid mesh quality that triggers a fresh mesh).
+    ``remesh_below`` (fluid mesh quality that triggers a fresh mesh),
+    ``exact_mesh_jacobian`` (the mesh displacement among the unknowns with the
+    exact shape derivative, as in the stationary scene; by default the mesh
+    follows the cell and the Jacobian keeps the shape derivative on Γ_c:
+    the same Newton contraction on a system half the size).
     """
 
     mesh_level: Optional[int] = None
@@ -157,6 +161,7 @@ class Numerics:
     max_steps: int = 5000
     newton_max_iter: int = 25
     remesh_below: float = 0.25
+    exact_mesh_jacobian: bool = False
 
     def __post_init__(self):
         if self.mesh_level is not None:

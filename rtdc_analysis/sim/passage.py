@@ -320,7 +320,8 @@ class Passage:
         fluid = FluidSpace(fm.mesh, self.forms, cell, interface_nodes=fm.interface_nodes, frame="lab",
                            inflow=self.inflow)
         motion = MeshMotion(fm.mesh, fm.interface_nodes, sliding_walls=True)
-        system = CoupledSystem(fluid, cell, motion, solid_reference=solid_state[cell.free].copy(), mesh_unknowns=False)
+        system = CoupledSystem(fluid, cell, motion, solid_reference=solid_state[cell.free].copy(),
+                               mesh_unknowns=self.numerics.exact_mesh_jacobian)
         if self.chord is not None:
             self.chord.free()
             self.chord = None
