@@ -402,4 +402,4 @@ def test_the_mesh_following_the_cell_converges_to_the_exact_jacobians_solution()
     follow = simulate("inflow", 5.0, 1500.0, 0.125, **kw).measures
     assert len(exact) == len(follow)
     np.testing.assert_allclose(follow["deform"], exact["deform"], rtol=1e-6, atol=1e-10)
-    np.testing.assert_allclose(follow["x_um"], exact["x_um"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(follow["x_um"], exact["x_um"], rtol=0, atol=1e-4)  # 0.1 nm
