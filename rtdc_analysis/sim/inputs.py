@@ -126,9 +126,9 @@ class Numerics:
 
     ``mesh_level``: 12·2^level (axisymmetric) or 8·2^level (3D) element edges on
     the cell's half circumference; ``None`` picks 1 (axisymmetric) or 0 (3D).
-    ``newton_tol``: the relative Newton step of every block at convergence;
-    ``None`` picks 1e-8 (stationary) or 1e-6 (passages: 10× tighter than the
-    per-step error needs; 1e-8 changes D(x) by 1e-6 and costs 7 % more).
+    ``newton_tol``: the relative Newton step of every block at convergence
+    (1e-8; a passage at 1e-6 has the same D(x) to 1e-6 for 7 % less work, but
+    its volume drifts by 1e-9 per step instead of 1e-12).
     ``linear_solver``: a backend of :mod:`.solvers` ("auto", "superlu",
     "pardiso", …). ``inertia``: Navier–Stokes (3.1) instead of power-law
     Stokes. Passages: ``time_tol`` (local error per step of the surface shape
@@ -143,7 +143,7 @@ class Numerics:
     """
 
     mesh_level: Optional[int] = None
-    newton_tol: Optional[float] = None
+    newton_tol: float = 1e-8
     linear_solver: str = "auto"
     inertia: bool = False
     memory_limit_gb: Optional[float] = None
@@ -168,10 +168,8 @@ class Numerics:
             if int(self.mesh_level) != self.mesh_level or not 0 <= self.mesh_level <= 4:
                 raise InputError(f"mesh_level must be an integer from 0 to 4, got {self.mesh_level!r}")
             object.__setattr__(self, "mesh_level", int(self.mesh_level))
-        for name in ("time_tol", "dt_initial_s", "dt_max_s", "dt_min_s", "max_travel_radii"):
+        for name in ("newton_tol", "time_tol", "dt_initial_s", "dt_max_s", "dt_min_s", "max_travel_radii"):
             _number(name, getattr(self, name), 0.0, low_open=True)
-        if self.newton_tol is not None:
-            _number("newton_tol", self.newton_tol, 0.0, low_open=True)
         if self.memory_limit_gb is not None:
             _number("memory_limit_gb", self.memory_limit_gb, 0.0, low_open=True)
         if not 0.0 < self.remesh_below <= 1.0:
@@ -182,8 +180,6 @@ class Numerics:
         out = self
         if out.mesh_level is None:
             out = replace(out, mesh_level=1 if geometry == "axisymmetric" else 0)
-        if out.newton_tol is None:
-            out = replace(out, newton_tol=1e-8 if kind == "stationary" else 1e-6)
         return out
 
 

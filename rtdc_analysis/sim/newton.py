@@ -39,10 +39,23 @@ __all__ = ["Chord", "NewtonOutcome", "newton", "equilibrated", "check_memory", "
 def equilibrated(A):
     """Row and column scalings r, c with max |r_i A_ij c_j| = 1 per row and column (one Ruiz pass)."""
     A = sp.csr_matrix(A)
-    row_max = np.maximum(abs(A).max(axis=1).toarray().ravel(), 1e-300)
-    r = 1.0 / row_max
-    col_max = np.maximum(abs(sp.diags(r) @ A).max(axis=0).toarray().ravel(), 1e-300)
-    return r, 1.0 / col_max
+    a = np.abs(A.data)
+    row_max = np.zeros(A.shape[0])
+    filled = np.diff(A.indptr) > 0
+    row_max[filled] = np.maximum.reduceat(a, A.indptr[:-1][filled])
+    r = 1.0 / np.maximum(row_max, 1e-300)
+    col_max = np.zeros(A.shape[1])
+    np.maximum.at(col_max, A.indices, a * np.repeat(r, np.diff(A.indptr)))
+    return r, 1.0 / np.maximum(col_max, 1e-300)
+
+
+def _scaled(A, r, c) -> sp.csr_matrix:
+    """diag(r)·A·diag(c) on A's own pattern."""
+    A = sp.csr_matrix(A)
+    data = A.data * np.repeat(r, np.diff(A.indptr)) * c[A.indices]
+    out = sp.csr_matrix((data, A.indices, A.indptr), shape=A.shape)
+    out.has_sorted_indices = A.has_sorted_indices
+    return out
 
 
 def available_memory_bytes() -> Optional[int]:
@@ -222,8 +235,9 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
                 n_jacobians += 1
                 if A is None:
                     R, A, state = system.evaluate(Y)
+                A = in_fixed_pattern(A, system)
                 rr, cc = equilibrated(A)
-                As = in_fixed_pattern(sp.diags(rr) @ A @ sp.diags(cc), system)
+                As = _scaled(A, rr, cc)
                 A = None  # only the scaled copy is factorised: do not hold both while the solver works
                 if memory_need is None and memory_check:
                     memory_need = check_memory(As, solver, memory_limit_bytes, system.dim, history)
