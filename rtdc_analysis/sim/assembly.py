@@ -205,10 +205,24 @@ def moved_geometry(space: MixedSpace, doflocs: np.ndarray) -> dict:
     set-up. ``det`` (E, Q) keeps the sign (the element orientation).
     """
     ref = space.reference
+    d = space.d
     Xe = doflocs[:, space.nodes]  # (d, ns, E)
-    Jm = np.einsum("iae,ajq->ijeq", Xe, ref["dphi"])
+    dphi = ref["dphi"]  # (ns, d, Q)
+    # Jm[i, j] = Σ_a X_ia ∂φ_a/∂ξ_j, as (E, ns) @ (ns, Q) products (BLAS; einsum is 10× slower here)
+    XT = [np.ascontiguousarray(Xe[i].T) for i in range(d)]
+    Jm = np.empty((d, d, Xe.shape[2], dphi.shape[2]))
+    for i in range(d):
+        for j in range(d):
+            Jm[i, j] = XT[i] @ dphi[:, j, :]
     inv, det = tn.inverse_and_det(Jm)
-    grad = np.einsum("ajq,jieq->aieq", ref["dphi"], inv)
+    grad = np.empty((dphi.shape[0], d) + det.shape)
+    for a in range(dphi.shape[0]):
+        for i in range(d):
+            g = dphi[a, 0, :] * inv[0, i]
+            for j in range(1, d):
+                g = g + dphi[a, j, :] * inv[j, i]
+            grad[a, i] = g
+    x = np.stack([XT[i] @ ref["phi"] for i in range(d)])
     E = Xe.shape[2]
     data = dict(
         d=space.d, ns=space.ns, npr=space.npr,
@@ -216,7 +230,7 @@ def moved_geometry(space: MixedSpace, doflocs: np.ndarray) -> dict:
         grad=grad,
         psi=np.broadcast_to(ref["psi"][:, None, :], (space.npr, E, ref["psi"].shape[1])),
         udofs=space.udofs, pdofs=space.pdofs, dx=np.abs(det) * ref["W"][None, :], det=det,
-        x=np.einsum("iae,aq->ieq", Xe, ref["phi"]), N=space.N, iu=space.iu,
+        x=x, N=space.N, iu=space.iu,
         step=space.step, pattern=space.pattern, space=space,
         nodes=space.nodes, n_nodes=space.n_nodes, doflocs=doflocs, reference=ref,
     )
@@ -423,7 +437,7 @@ def navier_stokes(ns_forms, A, w, jacobian=True):
             Kuu[:, :, k, :, k] += diag
         Bpu = -_pairs(psi, Dv.reshape(nsc * d, Ec, Q), dxw, Ec, Q)  # (e, c, a*d + k)
         vals = np.concatenate([Kuu.reshape(-1), Bpu.reshape(-1), np.transpose(Bpu, (0, 2, 1)).reshape(-1)])
-        np.add.at(data, pattern["inverse"][chunk], vals)
+        data += np.bincount(pattern["inverse"][chunk], weights=vals, minlength=data.size)
     J = None
     if jacobian:
         J = sp.csr_matrix((data, pattern["indices"], pattern["indptr"]), shape=(N, N))
@@ -661,7 +675,7 @@ def neo_hookean(material, A, w, jacobian=True):
         BD = np.einsum("eqic,ceq->eqi", Dc, np.asarray(B)[:, sl]) * wq[:, :, None]  # (Ec, Q, nlu)
         Kpu = np.matmul(psi.transpose(1, 0, 2), BD)  # (Ec, npr, nlu)
         vals = np.concatenate([Kuu.reshape(-1), Kpu.reshape(-1), np.transpose(Kpu, (0, 2, 1)).reshape(-1)])
-        np.add.at(data, pattern["inverse"][chunk], vals)
+        data += np.bincount(pattern["inverse"][chunk], weights=vals, minlength=data.size)
         if inv_kappa:
             pt = psi.transpose(1, 0, 2)
             Mpp = -inv_kappa * np.matmul(pt * wq[:, None, :], pt.transpose(0, 2, 1))  # (Ec, npr, npr)

@@ -172,7 +172,7 @@ class MeshMotion:
         if self._parts is None:
             self._parts = []
             for free, fixed in zip(self.free, self.fixed):
-                self._parts.append((free, fixed, factorize(self.K[free][:, free], self.linear_method),
+                self._parts.append((free, fixed, factorize(self.K[free][:, free], self.linear_method, symmetric_structure=True),
                                     self.K[free][:, fixed]))
         return self._parts
 
