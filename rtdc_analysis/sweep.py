@@ -70,7 +70,6 @@ import logging
 import os
 import pathlib
 import socket
-import sys
 import time
 import traceback as _traceback
 from dataclasses import dataclass, field
