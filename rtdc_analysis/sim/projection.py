@@ -143,11 +143,11 @@ def silhouette_um(mesh, node_displacement_m: np.ndarray, *, centre_x_m: float, n
                   subdivisions=None) -> np.ndarray:
     """Closed camera outline (n, 2) [µm] of the full cell: the projected quarter mirrored at y = 0.
 
-    The polygon form of :func:`rtdc_analysis.sim.result.camera_contour_um`
+    The polygon form of :func:`rtdc_analysis.sim.observe.camera_contour_um`
     (upper half rear → front, then the mirror image), ready for
     :func:`rtdc_analysis.contour.measure` with ``pixel_size_um=1``.
     """
-    from rtdc_analysis.sim.result import camera_contour_um
+    from rtdc_analysis.sim.observe import camera_contour_um
 
     half = silhouette_half_um(mesh, node_displacement_m, centre_x_m=centre_x_m, n_angles=n_angles,
                               subdivisions=subdivisions)

@@ -33,23 +33,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-__all__ = ["SimulationResult", "camera_contour_um", "completion_flags"]
+__all__ = ["SimulationResult", "completion_flags"]
 
 FORMAT_VERSION = 1
-
-
-def camera_contour_um(meridian_um: np.ndarray) -> np.ndarray:
-    """Closed camera-view polygon (n, 2) [µm] from a meridian (x, r ≥ 0) running rear → front.
-
-    The lower half is the mirror image (x, −r); the two axis points are not
-    repeated.
-    """
-    m = np.asarray(meridian_um, dtype=float)
-    if m.ndim != 2 or m.shape[1] != 2 or m.shape[0] < 3:
-        raise ValueError(f"meridian must be an (n ≥ 3, 2) array of (x, r), got shape {m.shape}")
-    lower = m[-2:0:-1].copy()
-    lower[:, 1] *= -1.0
-    return np.vstack([m, lower])
 
 
 @dataclass

@@ -156,17 +156,22 @@ class StationaryState:
     mesh: object  #: the CellChannelMesh it was solved on (after remeshing: the new fluid)
 
 
-def _fluid_start(fluid: FluidSpace, flow: ChannelFlow, forms, tol=1e-9):
-    """The power-law flow around the undeformed cell, from the Newtonian Stokes flow (one linear solve)."""
+def _fluid_start(fluid: FluidSpace, flow: ChannelFlow, forms, tol=1e-9, *, where="around the undeformed cell",
+                 history=None):
+    """The power-law flow around the cell, from the Newtonian Stokes flow (one linear solve)."""
     from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
 
     newtonian = NavierStokesForms(PowerLawFluid.newtonian(flow.apparent_viscosity_pa_s, forms.fluid.density_kg_m3),
                                   forms.geometry, inertia=False)
     y0 = fluid.initial_guess(flow.u_mean_m_s, flow.profile)
-    y0 = newton(FluidOnly(fluid, newtonian), y0, tol=tol, max_iter=3, reuse_below=0.0, label="Newtonian start").Y
-    # start from the power-law flow in equilibrium: from the Newtonian field the first coupled
-    # step carries node-to-node oscillations of the surface (r = 7 µm, E = 1.5 kPa, level 2)
-    return newton(FluidOnly(fluid, forms), y0, tol=tol, max_iter=30, label="power-law start").Y
+    try:
+        y0 = newton(FluidOnly(fluid, newtonian), y0, tol=tol, max_iter=3, reuse_below=0.0, label="Newtonian start").Y
+        # start from the power-law flow in equilibrium: from the Newtonian field the first coupled
+        # step carries node-to-node oscillations of the surface (r = 7 µm, E = 1.5 kPa, level 2)
+        return newton(FluidOnly(fluid, forms), y0, tol=tol, max_iter=30, label="power-law start").Y
+    except SimulationError as exc:
+        raise SimulationError(f"the flow {where} did not converge: {exc}", "fluid Newton diverged",
+                              history) from exc
 
 
 def _wall_gap_m(mesh, surface_positions: np.ndarray) -> float:
@@ -212,11 +217,7 @@ def solve_stationary(mesh, forms, material, flow: ChannelFlow, model: ChannelMod
         return fluid, CoupledSystem(fluid, cell, motion, solid_reference=xs_reference)
 
     fluid, system = assemble_system(mesh)
-    try:
-        y0 = _fluid_start(fluid, flow, forms)
-    except SimulationError as exc:
-        raise SimulationError(f"the flow around the undeformed cell did not converge: {exc}", "fluid Newton diverged",
-                              history) from exc
+    y0 = _fluid_start(fluid, flow, forms, history=history)
     Y = np.zeros(system.size)
     Y[: system.n_y] = y0
     min_gap = min_wall_gap_fraction * mesh.channel_radius_m
@@ -232,11 +233,7 @@ def solve_stationary(mesh, forms, material, flow: ChannelFlow, model: ChannelMod
             history.append({"remeshed": False, "reason": "the new fluid mesh has an inverted element"})
             log("  remeshing gave an inverted element; going on with the moved mesh")
             return None
-        try:
-            y_new = _fluid_start(new_fluid, flow, forms)
-        except SimulationError as exc:
-            raise SimulationError(f"the flow on the remeshed fluid did not converge: {exc}", "fluid Newton diverged",
-                                  history) from exc
+        y_new = _fluid_start(new_fluid, flow, forms, where="on the remeshed fluid", history=history)
         Y_new = np.zeros(new_system.size)
         Y_new[: new_system.n_y] = y_new
         o = new_system.offsets
