@@ -5,6 +5,9 @@ solution) or the other solvers of the layer run on the same matrix.
 """
 from __future__ import annotations
 
+import pathlib
+import sys
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -224,3 +227,246 @@ def test_newton_line_search_rescues_overshooting_start():
         newton(residual, jacobian, np.array([3.0]), line_search=False, max_iter=8)
     out = newton(residual, jacobian, np.array([3.0]), rtol=0.0, atol=1e-12)
     assert abs(out.x[0]) < 1e-10
+
+
+# -- backends and the registry ------------------------------------------------------------
+
+
+def test_registry_lists_every_backend_and_resolves_auto():
+    assert {"superlu", "pardiso", "amg-krylov", "block-krylov"} <= set(solvers.available_backends())
+    assert solvers.available_methods() == solvers.available_backends()
+    assert solvers.backend("superlu").name == "superlu"
+    assert solvers.backend("auto", laplace_1d(50)).name == "superlu"
+    assert solvers.backend("auto", n_dofs=10 * solvers.AUTO_PARDISO_MIN_DOFS).name == "pardiso"
+    chosen = solvers.BlockKrylov(rtol=1e-6)
+    assert solvers.backend(chosen) is chosen  # an instance passes through
+
+
+def test_unknown_or_unavailable_backend_is_a_clear_error(monkeypatch):
+    with pytest.raises(ValueError, match="unknown linear-solver method 'cholmod'.*block-krylov"):
+        factorize(laplace_1d(5), "cholmod")
+    monkeypatch.setattr(solvers, "_BACKENDS", dict(solvers._BACKENDS))
+
+    @solvers.register_backend
+    class Missing(solvers.Backend):
+        name, requires = "missing", ("no_such_solver_module",)
+
+    assert "missing" not in solvers.available_backends()
+    with pytest.raises(ImportError, match="no_such_solver_module"):
+        factorize(laplace_1d(5), "missing")
+    with pytest.raises(ValueError, match="other than 'auto'"):
+        solvers.register_backend(type("Auto", (solvers.Backend,), {"name": "auto"}))
+
+
+def test_a_registered_backend_is_used_by_factorize_and_solve_linear(monkeypatch):
+    monkeypatch.setattr(solvers, "_BACKENDS", dict(solvers._BACKENDS))
+    seen = []
+
+    class DenseLU(solvers.Factorization):
+        method = "dense"
+
+        def __init__(self, A):
+            self.shape = A.shape
+            self.refactor(A)
+
+        def refactor(self, A):
+            import scipy.linalg
+
+            self._lu = scipy.linalg.lu_factor(A.toarray())
+            return self
+
+        def solve(self, b):
+            import scipy.linalg
+
+            return scipy.linalg.lu_solve(self._lu, b)
+
+    @solvers.register_backend
+    class Dense(solvers.Backend):
+        name = "dense"
+
+        def factorize(self, A, *, fields=None):
+            seen.append(fields)
+            return DenseLU(A)
+
+    A = laplace_1d(30)
+    x_true = np.linspace(0, 1, 30) ** 3
+    info = {}
+    assert np.allclose(solve_linear(A, A @ x_true, "dense", info=info, fields={"all": np.arange(30)}), x_true)
+    assert info["method"] == "dense" and list(seen[-1]) == ["all"]
+    assert np.allclose(factorize(A, "dense").solve(A @ x_true), x_true)
+
+
+def equilibrated(A):
+    """The row/column scaling the monolithic Newton applies before factorising (fsi._equilibrated)."""
+    from rtdc_analysis.sim.fsi import _equilibrated
+
+    r, c = _equilibrated(A)
+    return (sp.diags(r) @ A @ sp.diags(c)).tocsr(), r
+
+
+def relative_error(x, ref):
+    return float(np.linalg.norm(x - ref) / np.linalg.norm(ref))
+
+
+def spd_poisson_2d(n=30):
+    """5-point Laplacian with a coefficient jump of 100 (SPD, scalar)."""
+    T = laplace_1d(n)
+    A = (sp.kron(sp.eye(n), T) + sp.kron(T, sp.eye(n))).tocsr()
+    k = np.where(np.arange(n * n) % n < n // 2, 1.0, 100.0)
+    return (sp.diags(np.sqrt(k)) @ A @ sp.diags(np.sqrt(k))).tocsr()
+
+
+@pytest.mark.parametrize("method", ["superlu", "pardiso", "amg-krylov", "block-krylov"])
+def test_scalar_elliptic_system_against_spsolve(method):
+    import scipy.sparse.linalg as spla
+
+    A = spd_poisson_2d()
+    b = np.random.default_rng(1).standard_normal(A.shape[0])
+    ref = spla.spsolve(A.tocsc(), b)
+    # block-krylov: the whole system as one field (AMG, one V-cycle per GMRES iteration)
+    fields = {"mesh_displacement": np.arange(A.shape[0])} if method == "block-krylov" else None
+    fac = factorize(A, method, fields=fields)
+    assert relative_error(fac.solve(b), ref) < 1e-8
+    assert fac.method == method
+
+
+@pytest.mark.parametrize("method", ["superlu", "pardiso", "amg-krylov", "block-krylov"])
+def test_stokes_saddle_point_against_spsolve(method):
+    import scipy.sparse.linalg as spla
+
+    A, b, saddle = stokes_channel_system(False)
+    iu, ip = saddle.velocity_dofs, saddle.pressure_dofs
+    if method == "amg-krylov":
+        # its own symmetric scaling and the pressure mass matrix: the SI-unit system as assembled
+        x = solve_linear(A, b, method, saddle_point=saddle, rtol=1e-12)
+        ref = spla.spsolve(A.tocsc(), b)
+    else:
+        # block-krylov gets what the monolithic Newton factorises: the equilibrated system
+        A, r = equilibrated(A)
+        b = r * b
+        ref = spla.spsolve(A.tocsc(), b)
+        # the velocity's components: even / odd DOFs of skfem's interleaved vector P2
+        comp = np.zeros(A.shape[0], dtype=int)
+        comp[iu] = np.arange(len(iu)) % 2  # only used for AMG's near-nullspace
+        fields = {"fluid_velocity": (iu[comp[iu] == 0], iu[comp[iu] == 1]), "fluid_pressure": ip}
+        x = factorize(A, method, fields=fields).solve(b)
+    assert relative_error(x, ref) < 1e-8
+
+
+@pytest.fixture(scope="module")
+def fsi_axisymmetric_level0():
+    """The coupled fluid–cell–mesh Newton system (axisymmetric, level 0, r = 5 µm, E = 1.5 kPa)
+    at the start state and after one Newton step, equilibrated as the monolithic Newton does."""
+    import scipy.sparse.linalg as spla
+
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_solvers import build_fsi_system, monolithic_fields, scaled_newton_system
+
+    system, Y = build_fsi_system("axisymmetric", 0)
+    A0, b0, _, c0 = scaled_newton_system(system, Y)
+    x0 = spla.spsolve(A0.tocsc(), b0)
+    A1, b1, _, _ = scaled_newton_system(system, Y + c0 * x0)
+    return {"systems": [(A0, b0, x0), (A1, b1, spla.spsolve(A1.tocsc(), b1))],
+            "fields": monolithic_fields(system), "system": system}
+
+
+def test_fsi_fields_name_every_unknown_once(fsi_axisymmetric_level0):
+    fields = fsi_axisymmetric_level0["fields"]
+    n = fsi_axisymmetric_level0["system"].size
+    assert set(fields) == {"fluid_velocity", "fluid_pressure", "cell_displacement", "cell_pressure",
+                           "mesh_displacement", "constraints"}
+    idx = np.concatenate([np.concatenate(v) if isinstance(v, tuple) else v for v in fields.values()])
+    assert np.array_equal(np.sort(idx), np.arange(n))
+    assert len(fields["constraints"]) == 2  # U and the translation multiplier
+    assert len(fields["fluid_velocity"]) == len(fields["mesh_displacement"]) == 2  # (x, r) components
+
+
+@pytest.mark.parametrize("method", ["superlu", "pardiso", "block-krylov"])
+def test_coupled_fsi_system_against_spsolve(method, fsi_axisymmetric_level0):
+    fields = fsi_axisymmetric_level0["fields"]
+    for A, b, ref in fsi_axisymmetric_level0["systems"]:
+        fac = factorize(A, method, fields=fields)
+        assert relative_error(fac.solve(b), ref) < 1e-8
+        # a later right-hand side with the same factorisation (the simplified Newton step)
+        b2 = np.random.default_rng(2).standard_normal(len(b))
+        assert np.linalg.norm(A @ fac.solve(b2) - b2) < 1e-9 * np.linalg.norm(b2)
+        fac.free()
+
+
+def test_block_krylov_refactor_solves_the_new_matrix(fsi_axisymmetric_level0):
+    (A0, b0, x0), (A1, b1, x1) = fsi_axisymmetric_level0["systems"]
+    fac = factorize(A0, "block-krylov", fields=fsi_axisymmetric_level0["fields"])
+    cell = fac._cell_factorization
+    assert relative_error(fac.solve(b0), x0) < 1e-8
+    assert fac.refactor(A1) is fac
+    assert fac._cell_factorization is cell  # the cell block's factorisation object is refactorised
+    assert relative_error(fac.solve(b1), x1) < 1e-8
+    assert relative_error(x1, x0) > 1e-3  # so a solve with the old matrix would have failed the check
+
+
+def test_block_krylov_reports_memory_and_misses_with_a_clear_error(fsi_axisymmetric_level0):
+    A, b, _ = fsi_axisymmetric_level0["systems"][0]
+    fields = fsi_axisymmetric_level0["fields"]
+    estimate = solvers.BlockKrylov().memory_estimate_bytes(A, fields=fields)
+    fac = factorize(A, "block-krylov", fields=fields)
+    # the estimate (before building) and what the preconditioner holds agree within 2x
+    assert 0.5 < estimate / fac.memory_bytes < 2.0
+    # the AMG hierarchies, the cell factorisation and the Krylov basis are far smaller than PARDISO's LU
+    assert fac.memory_bytes < factorize(A, "pardiso").memory_bytes
+    short = solvers.BlockKrylov(maxiter=3).factorize(A, fields=fields)
+    with pytest.raises(solvers.LinearSolveError, match="did not reach") as info:
+        short.solve(b)
+    assert isinstance(info.value, np.linalg.LinAlgError) and isinstance(info.value, ConvergenceError)
+    assert len(info.value.residual_history) == 4  # initial + 3 iterations
+
+
+def test_block_krylov_field_errors_and_fallback(fsi_axisymmetric_level0):
+    A, b, ref = fsi_axisymmetric_level0["systems"][0]
+    fields = dict(fsi_axisymmetric_level0["fields"])
+    with pytest.raises(ValueError, match="does not know the fields"):
+        factorize(A, "block-krylov", fields={**fields, "temperature": np.arange(3)})
+    del fields["mesh_displacement"]
+    with pytest.raises(ValueError, match="exactly once"):
+        factorize(A, "block-krylov", fields=fields)
+    # no fields: the fallback (a direct factorisation)
+    fac = factorize(A, "block-krylov")
+    assert fac.method == "superlu" and relative_error(fac.solve(b), ref) < 1e-8
+
+
+def test_memory_check_asks_the_backend(fsi_axisymmetric_level0):
+    from rtdc_analysis.sim.fsi import FSIError, _check_memory
+
+    A, _, _ = fsi_axisymmetric_level0["systems"][0]
+    fields = fsi_axisymmetric_level0["fields"]
+    need = _check_memory(A, "block-krylov", None, [], 2, fields)
+    assert need == solvers.BlockKrylov().memory_estimate_bytes(A, fields=fields)
+    assert _check_memory(A, "pardiso", None, [], 2) == solvers.Pardiso().memory_estimate_bytes(A)
+    with pytest.raises(FSIError, match="block-krylov") as info:
+        _check_memory(A, "block-krylov", 1e3, [], 2, fields)
+    assert info.value.reason == "not enough memory"
+
+
+def test_stationary_newton_with_block_krylov_reaches_the_direct_shape(monkeypatch):
+    """The whole monolithic Newton (axisymmetric, level 0) with the iterative backend gives the
+    shape of the direct one; the fields reach the backend through the system's fields()."""
+    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_solvers import monolithic_fields
+
+    from rtdc_analysis.sim import fsi
+    from rtdc_analysis.sim.scenes import simulate_stationary
+
+    direct = simulate_stationary(5.0, 1500.0, mesh_level=0, linear_method="superlu")
+    monkeypatch.setattr(fsi._MonolithicSystem, "fields", monolithic_fields, raising=False)
+    used = []
+    real_factorize = fsi.factorize
+
+    def recording_factorize(A, method, **kw):
+        fac = real_factorize(A, method, **kw)
+        used.append(fac.method)
+        return fac
+
+    monkeypatch.setattr(fsi, "factorize", recording_factorize)
+    iterative = simulate_stationary(5.0, 1500.0, mesh_level=0, linear_method="block-krylov")
+    assert used and set(used) == {"block-krylov"}
+    d_direct, d_iter = direct.measures["deform"].iloc[0], iterative.measures["deform"].iloc[0]
+    assert abs(d_iter - d_direct) < 1e-6 * d_direct
