@@ -70,13 +70,22 @@ def build_fsi_system(geometry: str, level: int, radius_um: float = 5.0, emodulus
     (``"square3d"``) and :func:`rtdc_analysis.sim.fsi.solve_stationary_monolithic` do (20 µm channel,
     0.04 µl/s, the seed buffer)."""
     from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
-    from rtdc_analysis.sim.fsi import CoMovingFluid, MeshMotion, StationaryCell, _MonolithicSystem
+    from rtdc_analysis.sim.fsi import (
+        CoMovingFluid,
+        MeshMotion,
+        StationaryCell,
+        _MonolithicSystem,
+    )
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
     fluid = PowerLawFluid(0.4057, 0.6039, 1000.0)
     if geometry == "axisymmetric":
         from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
-        from rtdc_analysis.sim.scenes import _apparent_viscosity, equivalent_radius_um, pipe_profile
+        from rtdc_analysis.sim.scenes import (
+            _apparent_viscosity,
+            equivalent_radius_um,
+            pipe_profile,
+        )
 
         channel_radius_um = equivalent_radius_um(20.0)
         profile, u_mean, _ = pipe_profile(0.04e-9, channel_radius_um * 1e-6, fluid.n)
@@ -221,11 +230,17 @@ def solve_one(level: int, step: int, method: str) -> dict:
 
 
 def _isolated(args: list) -> dict:
-    out = subprocess.run([sys.executable, __file__, *args, "--single"], capture_output=True, text=True)
-    for line in out.stdout.splitlines():
+    """Run this script with ``args`` in a fresh process (its own peak RSS); its log passes through."""
+    proc = subprocess.Popen([sys.executable, __file__, *args, "--single"], stdout=subprocess.PIPE, text=True)
+    row = None
+    for line in proc.stdout:
         if line.startswith("ROW "):
-            return json.loads(line[4:])
-    raise RuntimeError(f"{args}: {out.stderr[-2000:]}")
+            row = json.loads(line[4:])
+        else:
+            print(line, end="", flush=True)
+    if proc.wait() != 0 or row is None:
+        raise RuntimeError(f"{args}: the run failed (exit code {proc.returncode})")
+    return row
 
 
 def _load_rows(path):

@@ -150,7 +150,7 @@ def test_auto_uses_superlu_for_small_and_pardiso_for_large(monkeypatch):
     info = {}
     solve_linear(laplace_1d(50), np.ones(50), "auto", info=info)
     assert info["method"] == "superlu"
-    monkeypatch.setattr(solvers, "AUTO_PARDISO_MIN_DOFS", 10)
+    monkeypatch.setattr(solvers.core, "AUTO_PARDISO_MIN_DOFS", 10)
     solve_linear(laplace_1d(50), np.ones(50), "auto", info=info)
     assert info["method"] == "pardiso"
 
@@ -245,7 +245,7 @@ def test_registry_lists_every_backend_and_resolves_auto():
 def test_unknown_or_unavailable_backend_is_a_clear_error(monkeypatch):
     with pytest.raises(ValueError, match="unknown linear-solver method 'cholmod'.*block-krylov"):
         factorize(laplace_1d(5), "cholmod")
-    monkeypatch.setattr(solvers, "_BACKENDS", dict(solvers._BACKENDS))
+    monkeypatch.setattr(solvers.core, "_BACKENDS", dict(solvers.core._BACKENDS))
 
     @solvers.register_backend
     class Missing(solvers.Backend):
@@ -259,7 +259,7 @@ def test_unknown_or_unavailable_backend_is_a_clear_error(monkeypatch):
 
 
 def test_a_registered_backend_is_used_by_factorize_and_solve_linear(monkeypatch):
-    monkeypatch.setattr(solvers, "_BACKENDS", dict(solvers._BACKENDS))
+    monkeypatch.setattr(solvers.core, "_BACKENDS", dict(solvers.core._BACKENDS))
     seen = []
 
     class DenseLU(solvers.Factorization):
@@ -446,6 +446,7 @@ def test_memory_check_asks_the_backend(fsi_axisymmetric_level0):
     assert info.value.reason == "not enough memory"
 
 
+@pytest.mark.slow
 def test_stationary_newton_with_block_krylov_reaches_the_direct_shape(monkeypatch):
     """The whole monolithic Newton (axisymmetric, level 0) with the iterative backend gives the
     shape of the direct one; the fields reach the backend through the system's fields()."""
@@ -462,7 +463,8 @@ def test_stationary_newton_with_block_krylov_reaches_the_direct_shape(monkeypatc
 
     def recording_factorize(A, method, **kw):
         fac = real_factorize(A, method, **kw)
-        used.append(fac.method)
+        if kw.get("fields") is not None:  # the coupled system (the fluid start and mesh motion have none)
+            used.append(fac.method)
         return fac
 
     monkeypatch.setattr(fsi, "factorize", recording_factorize)
