@@ -33,31 +33,43 @@ reusing what it can (``refactor``) and releases its memory (``free``):
         name, requires = "petsc", ("petsc4py",)
 
         def factorize(self, A, *, fields=None):
-            return PetscKSP(A, fields)
+            return PetscKSP(sp.csr_matrix(A), fields)
 
     class PetscKSP(Factorization):
         method = "petsc"
 
         def __init__(self, A, fields):
             from petsc4py import PETSc
+
+            self._PETSc, self.shape = PETSc, A.shape
             self._ksp = PETSc.KSP().create()
-            self._ksp.setFromOptions()          # -ksp_type fgmres -pc_type fieldsplit ...
+            self._ksp.setType("fgmres")
+            if fields:  # one PCFIELDSPLIT split per field
+                pc = self._ksp.getPC()
+                pc.setType("fieldsplit")
+                for name, idx in fields.items():
+                    idx = np.sort(np.concatenate(idx) if isinstance(idx, tuple) else idx)
+                    pc.setFieldSplitIS((name, PETSc.IS().createGeneral(idx.astype(PETSc.IntType))))
+            self._ksp.setFromOptions()  # e.g. -fieldsplit_fluid_velocity_pc_type gamg
             self.refactor(A)
 
         def refactor(self, A):
             A = sp.csr_matrix(A)
-            self._A = PETSc.Mat().createAIJ(A.shape, csr=(A.indptr, A.indices, A.data))
-            self._ksp.setOperators(self._A)     # fields -> PCFieldSplitSetIS
+            self._A = self._PETSc.Mat().createAIJ(size=A.shape, csr=(A.indptr, A.indices, A.data))
+            self._ksp.setOperators(self._A)
             return self
 
         def solve(self, b):
             x, rhs = self._A.createVecs()
-            rhs.array[:] = b
+            rhs.setArray(b)
             self._ksp.solve(rhs, x)
-            return x.array.copy()
+            if self._ksp.getConvergedReason() < 0:
+                raise LinearSolveError("PETSc KSP diverged", self._ksp.getConvergenceHistory())
+            return x.getArray().copy()
 
         def free(self):
             self._ksp.destroy()
+            self._A.destroy()
 
 ``fields``: an optional dict ``{name: index array}`` naming the unknowns of a
 coupled system; a vector field may give one index array per component (a
