@@ -6,9 +6,11 @@ with ``fsi._equilibrated`` (what the backend receives inside the Newton) and
 solves it with each backend, each repetition in a fresh process (its peak
 RSS is its own).
 
-    python benchmarks/bench_solvers.py build --level 1            # system -> /tmp/bench_solvers/
+    python benchmarks/bench_solvers.py build --level 1 --steps 1  # systems -> /tmp/bench_solvers/
     python benchmarks/bench_solvers.py solve --level 1 --backend block-krylov --repeat 3
+    python benchmarks/bench_solvers.py estimate --level 2                # memory estimates, no factorisation
     python benchmarks/bench_solvers.py point --level 2 --backend block-krylov
+    python benchmarks/bench_solvers.py report
 """
 from __future__ import annotations
 
@@ -229,6 +231,26 @@ def solve_one(level: int, step: int, method: str) -> dict:
     return row
 
 
+def estimate(level: int, step: int) -> None:
+    """Each backend's memory estimate for a saved system (PARDISO: its analysis phase only)."""
+    import pickle
+
+    from rtdc_analysis.sim import solvers
+
+    A = sp.load_npz(CACHE / f"A_l{level}_s{step}.npz").tocsr()
+    fields = pickle.loads((CACHE / f"fields_l{level}.pkl").read_bytes())
+    for method in ("pardiso", "block-krylov"):
+        meter = _PeakRSS()
+        t0 = time.perf_counter()
+        need = solvers.backend(method, A).memory_estimate_bytes(A, fields=fields)
+        row = {"part": "estimate", "level": level, "step": step, "backend": method, "unknowns": int(A.shape[0]),
+               "estimate_bytes": need, "time_s": time.perf_counter() - t0, "rss_delta_bytes": meter.stop(),
+               "load": os.getloadavg()[0]}
+        _save_row(JSON, row)
+        print(f"L{level} s{step} {method}: estimate {need / 2**30:.2f} GiB in {row['time_s']:.0f} s "
+              f"(RSS +{row['rss_delta_bytes'] / 2**20:.0f} MiB)", flush=True)
+
+
 def _isolated(args: list) -> dict:
     """Run this script with ``args`` in a fresh process (its own peak RSS); its log passes through."""
     proc = subprocess.Popen([sys.executable, __file__, *args, "--single"], stdout=subprocess.PIPE, text=True)
@@ -291,7 +313,7 @@ def run_point(level: int, method: str, radius_um: float = 5.0, emodulus_pa: floa
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("part", choices=["build", "solve", "point", "report"])
+    ap.add_argument("part", choices=["build", "solve", "estimate", "point", "report"])
     ap.add_argument("--level", type=int, default=1)
     ap.add_argument("--steps", type=int, default=2, help="build: Newton steps after the start state")
     ap.add_argument("--step", type=int, default=1, help="solve: which saved system")
@@ -315,6 +337,8 @@ def main():
                   f"RSS +{row['rss_delta_bytes'] / 2**20:.0f} MiB, held {(row['held_bytes'] or 0) / 2**20:.0f} MiB, "
                   f"its {row['iterations']}, error {row.get('error_vs_pardiso', float('nan')):.1e}, "
                   f"load {row['load_before']:.1f}", flush=True)
+    elif a.part == "estimate":
+        estimate(a.level, a.step)
     elif a.part == "point":
         if a.single:
             print("ROW " + json.dumps(run_point(a.level, a.backend)))
@@ -329,7 +353,7 @@ def main():
 
 
 def report():
-    rows = [r for r in _load_rows(JSON) if r.get("part") != "point"]
+    rows = [r for r in _load_rows(JSON) if r.get("part") not in ("point", "estimate")]
     groups = {}
     for r in rows:
         groups.setdefault((r["level"], r["step"], r["backend"]), []).append(r)

@@ -6,6 +6,8 @@ from typing import Optional, Sequence
 import numpy as np
 import scipy.sparse as sp
 
+from rtdc_analysis.errors import InputError
+
 
 class ConvergenceError(RuntimeError):
     """A non-linear or iterative solve that did not converge.
@@ -187,7 +189,8 @@ def backend(name, A=None, *, n_dofs: Optional[int] = None) -> Backend:
     """The backend called ``name`` with its default options (a :class:`Backend` instance passes through).
 
     ``"auto"`` is resolved for the matrix ``A`` (or ``n_dofs`` unknowns). An
-    unknown name raises ValueError, a backend whose modules are missing ImportError.
+    unknown name raises :class:`~rtdc_analysis.errors.InputError` (a ValueError), a backend whose
+    modules are missing ImportError.
     """
     if isinstance(name, Backend):
         return name
@@ -199,7 +202,7 @@ def backend(name, A=None, *, n_dofs: Optional[int] = None) -> Backend:
         name = _auto_name(n_dofs, nnz)
     cls = _BACKENDS.get(name)
     if cls is None:
-        raise ValueError(f"unknown linear-solver method {name!r}; choose one of {('auto', *_BACKENDS)}")
+        raise InputError(f"unknown linear-solver method {name!r}; choose one of {('auto', *_BACKENDS)}")
     if not cls.available():
         raise ImportError(f"method={name!r} needs {', '.join(cls.requires)}: pip install 'rtdc-analysis[fast]'")
     return cls()
