@@ -193,7 +193,7 @@ class _PeakRSS:
 def hierarchy_sizes(fac) -> list:
     """(block, unknowns per AMG level, bytes) of a block-krylov factorisation's hierarchies."""
     out = []
-    for idx, solve, _, _ in getattr(fac, "_blocks", []):
+    for _, solve, _, _ in getattr(fac, "_blocks", []):
         amg = getattr(solve, "velocity", solve)
         h = getattr(amg, "hierarchy", None)
         if h is not None:
@@ -353,27 +353,24 @@ def main():
 
 
 def report():
-    rows = [r for r in _load_rows(JSON) if r.get("part") not in ("point", "estimate")]
+    """The table of benchmarks/README.md: medians over the repetitions of each (level, step, backend)."""
     groups = {}
-    for r in rows:
-        groups.setdefault((r["level"], r["step"], r["backend"]), []).append(r)
-    print("| level | step | unknowns | backend | repetitions | time (median) | setup | solve | RSS delta (median) "
-          "| held by the backend | estimate | iterations | error vs PARDISO | load |")
+    for r in _load_rows(JSON):
+        if r.get("part") not in ("point", "estimate"):
+            groups.setdefault((r["level"], r["step"], r["backend"]), []).append(r)
+    print("| level | step | unknowns | backend | repetitions | time (median) | set-up | solve | peak RSS − RSS before "
+          "| held by the backend | estimate before | GMRES iterations | error vs PARDISO | load |")
     print("| ---: | ---: | ---: | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | --- |")
     for (level, step, method), rs in sorted(groups.items()):
-        med = lambda k: float(np.median([r[k] for r in rs]))  # noqa: E731
-        err = [r.get("error_vs_pardiso") for r in rs if r.get("error_vs_pardiso") is not None]
+        med = {k: float(np.median([r[k] for r in rs])) for k in ("time_s", "setup_s", "solve_s", "rss_delta_bytes")}
+        errors = [r["error_vs_pardiso"] for r in rs if r.get("error_vs_pardiso") is not None]
         loads = [r["load_before"] for r in rs]
-        print(f"| {level} | {step} | {rs[0]['unknowns']:,} | {method} | {len(rs)} | {med('time_s'):.1f} s "
-              f"| {med('setup_s'):.1f} s | {med('solve_s'):.1f} s | {med('rss_delta_bytes') / 2**20:,.0f} MiB "
-              f"| {(rs[0]['held_bytes'] or 0) / 2**20:,.0f} MiB | {(rs[0]['estimate_bytes'] or 0) / 2**20:,.0f} MiB "
-              f"| {rs[0]['iterations'] if rs[0]['iterations'] is not None else '—'} "
-              f"| {max(err):.1e} | {min(loads):.1f}–{max(loads):.1f} |" if err else
-              f"| {level} | {step} | {rs[0]['unknowns']:,} | {method} | {len(rs)} | {med('time_s'):.1f} s "
-              f"| {med('setup_s'):.1f} s | {med('solve_s'):.1f} s | {med('rss_delta_bytes') / 2**20:,.0f} MiB "
-              f"| {(rs[0]['held_bytes'] or 0) / 2**20:,.0f} MiB | {(rs[0]['estimate_bytes'] or 0) / 2**20:,.0f} MiB "
-              f"| {rs[0]['iterations'] if rs[0]['iterations'] is not None else '—'} | — "
-              f"| {min(loads):.1f}–{max(loads):.1f} |")
+        first = rs[0]
+        print(f"| {level} | {step} | {first['unknowns']:,} | {method} | {len(rs)} | {med['time_s']:.1f} s "
+              f"| {med['setup_s']:.1f} s | {med['solve_s']:.1f} s | {med['rss_delta_bytes'] / 2**20:,.0f} MiB "
+              f"| {(first['held_bytes'] or 0) / 2**20:,.0f} MiB | {(first['estimate_bytes'] or 0) / 2**20:,.0f} MiB "
+              f"| {first['iterations'] if first['iterations'] is not None else '—'} "
+              f"| {f'{max(errors):.1e}' if errors else '—'} | {min(loads):.1f}–{max(loads):.1f} |")
 
 
 if __name__ == "__main__":

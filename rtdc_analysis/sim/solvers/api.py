@@ -40,7 +40,7 @@ def solve_linear(
 
     ``rtol`` and ``maxiter`` apply to the Krylov backends (relative residual;
     for ``amg-krylov`` saddle points of the diagonally scaled system), and
-    ``saddle_point`` to ``amg-krylov``. A Krylov solve that misses ``rtol``
+    ``saddle_point`` and ``x0`` (initial guess) to ``amg-krylov``. A Krylov solve that misses ``rtol``
     raises :class:`ConvergenceError` with its residual history. ``info``, if
     given, is filled with ``method``, ``time_s`` and (Krylov) ``iterations``.
     """
@@ -53,14 +53,15 @@ def solve_linear(
         chosen = BlockKrylov(rtol, maxiter, chosen.restart, chosen.fallback)
     t0 = time.perf_counter()
     fac = chosen.factorize(A, fields=fields)
+    iterative = hasattr(fac, "iterations")  # the Krylov factorisations count their iterations
     try:
-        x = fac.solve(b) if x0 is None or not hasattr(fac, "iterations") else fac.solve(b, x0=x0)
+        x = fac.solve(b, x0=x0) if iterative and x0 is not None else fac.solve(b)
     finally:
         fac.free()
     if info is not None:
         info["method"] = fac.method
         info["time_s"] = time.perf_counter() - t0
-        if hasattr(fac, "iterations"):
+        if iterative:
             info["iterations"] = fac.iterations
     return x
 

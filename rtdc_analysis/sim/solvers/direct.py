@@ -87,7 +87,7 @@ class _SuperLUFactorization(_DirectFactorization):
                     pass  # a zero pivot: fall back to partial pivoting
             return spla.splu(A)
         except RuntimeError as exc:
-            raise np.linalg.LinAlgError(f"SuperLU: {exc} (is the matrix singular, e.g. a floating pressure?)")
+            raise np.linalg.LinAlgError(f"SuperLU: {exc} (is the matrix singular, e.g. a floating pressure?)") from exc
 
     def _raw_solve(self, b):
         return self._lu.solve(b)
