@@ -1,9 +1,9 @@
 """Linear-solver backends on the coupled fluid–cell–mesh Newton system (rtdc_analysis.sim.solvers).
 
 Builds one stationary 3D Newton system (quarter square duct, r = 5 µm,
-E = 1.5 kPa) exactly as :mod:`rtdc_analysis.sim.stationary3d` does, scales it
-with ``fsi._equilibrated`` (what the backend receives inside the Newton) and
-solves it with each backend, each repetition in a fresh process (its peak
+E = 1.5 kPa) exactly as :mod:`rtdc_analysis.sim.stationary` does, scales it
+as :func:`rtdc_analysis.sim.newton.newton` does (what the backend receives)
+and solves it with each backend, each repetition in a fresh process (its peak
 RSS is its own).
 
     python benchmarks/bench_solvers.py build --level 1 --steps 1  # systems -> /tmp/bench_solvers/
@@ -35,96 +35,39 @@ HERE = pathlib.Path(__file__).resolve().parent
 CACHE = pathlib.Path(os.environ.get("BENCH_SOLVERS_CACHE", "/tmp/bench_solvers"))
 
 
-def monolithic_fields(system) -> dict:
-    """``fields`` of an ``fsi._MonolithicSystem``: the unknowns of each field, in the system's numbering.
-
-    Vector fields list one index array per component (the block preconditioner's
-    AMG uses them for its near-nullspace).
-    """
-    o = system.offsets
-    fluid, cell = system.fluid, system.cell
-    # component of each free fluid / cell DOF (-1 for pressures)
-    f_comp = -np.ones(fluid.N, dtype=np.int64)
-    for k in range(system.dim):
-        f_comp[fluid.node_dofs[k]] = k
-    f_comp = f_comp[fluid.free]
-    c_comp = -np.ones(cell.basis.N, dtype=np.int64)
-    for k in range(system.dim):
-        c_comp[cell.node_dofs[k]] = k
-    c_comp = c_comp[cell.free]
-    fu, fp, fU = fluid.blocks
-    cu, cp = cell.blocks
-    constraints = [fU] + ([np.arange(o[2], o[3])] if system.n_lam else [])
-    return {
-        "fluid_velocity": tuple(fu[f_comp[fu] == k] for k in range(system.dim)),
-        "fluid_pressure": fp,
-        "cell_displacement": tuple(o[1] + cu[c_comp[cu] == k] for k in range(system.dim)),
-        "cell_pressure": o[1] + cp,
-        "mesh_displacement": tuple(np.arange(o[3 + k], o[4 + k]) for k in range(system.dim)),
-        "constraints": np.concatenate(constraints),
-    }
-
-
 def build_fsi_system(geometry: str, level: int, radius_um: float = 5.0, emodulus_pa: float = 1500.0):
-    """The monolithic system of the stationary scene and its start state Y (the power-law flow around
-    the undeformed cell), set up as :func:`rtdc_analysis.sim.scenes.simulate_stationary`
-    (``"axisymmetric"``) or :func:`rtdc_analysis.sim.stationary3d.simulate_stationary_square3d`
-    (``"square3d"``) and :func:`rtdc_analysis.sim.fsi.solve_stationary_monolithic` do (20 µm channel,
-    0.04 µl/s, the seed buffer)."""
-    from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
-    from rtdc_analysis.sim.fsi import (
-        CoMovingFluid,
-        MeshMotion,
-        StationaryCell,
-        _MonolithicSystem,
-    )
+    """The coupled system of the stationary scene and its start state Y (the power-law flow around the
+    undeformed cell), set up as :func:`rtdc_analysis.sim.stationary.solve_stationary` does (20 µm channel,
+    0.04 µl/s, the seed buffer); ``system.fields()`` names its unknowns."""
+    from rtdc_analysis.sim.coupled import CellSpace, CoupledSystem, FluidSpace
+    from rtdc_analysis.sim.fluid import NavierStokesForms
+    from rtdc_analysis.sim.inputs import scene_from_keywords
+    from rtdc_analysis.sim.meshtools import MeshMotion
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
+    from rtdc_analysis.sim.stationary import CHANNEL_MODELS, _fluid_start
 
-    fluid = PowerLawFluid(0.4057, 0.6039, 1000.0)
-    if geometry == "axisymmetric":
-        from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
-        from rtdc_analysis.sim.scenes import (
-            _apparent_viscosity,
-            equivalent_radius_um,
-            pipe_profile,
-        )
-
-        channel_radius_um = equivalent_radius_um(20.0)
-        profile, u_mean, _ = pipe_profile(0.04e-9, channel_radius_um * 1e-6, fluid.n)
-        eta_start = _apparent_viscosity(fluid, u_mean, channel_radius_um * 1e-6)
-        mesh = build_cell_channel_mesh(radius_um, channel_radius_um, level=level)
-    else:
-        from rtdc_analysis.sim.cellmesh3d import build_cell_duct_mesh
-        from rtdc_analysis.sim.flow import developed_flow
-
-        duct = developed_flow(width_um=20.0, height_um=20.0, flow_rate_ul_s=0.04, m_pa_sn=fluid.m_pa_sn, n=fluid.n)
-        u_mean, eta_start = duct.u_mean_m_s, duct.apparent_viscosity_pa_s
-
-        def profile(y_m, z_m):
-            return duct.velocity_at_m(y_m, z_m)
-
-        mesh = build_cell_duct_mesh(radius_um, 20.0, level=level)
-    forms_geometry = "axisymmetric" if geometry == "axisymmetric" else "cartesian"
-    co_fluid = CoMovingFluid(mesh.fluid, NavierStokesForms(fluid, forms_geometry, inertia=False), profile,
-                             interface_nodes=mesh.fluid_interface_nodes)
-    cell = StationaryCell(mesh.cell, NeoHookeanKelvinVoigt(emodulus_pa, None, 0.0, forms_geometry),
-                          interface_nodes=mesh.cell_interface_nodes, centre_node=mesh.cell_centre_node)
-    motion = MeshMotion(mesh.fluid, mesh.fluid_interface_nodes)
-    system = _MonolithicSystem(mesh, co_fluid, cell, motion)
-    y0 = co_fluid.newtonian_start(u_mean, eta_start)
-    y0, *_ = co_fluid.solve(mesh.fluid, y0, record=False)
+    scene = scene_from_keywords("stationary", radius_um, emodulus_pa, geometry=geometry, mesh_level=level)
+    model = CHANNEL_MODELS[geometry]
+    flow, mesh = model.flow(scene), model.build_mesh(scene)
+    forms = NavierStokesForms(scene.buffer, model.forms_geometry, inertia=scene.numerics.inertia)
+    material = NeoHookeanKelvinVoigt(emodulus_pa, scene.cell.bulk_modulus_pa, scene.cell.viscosity_pa_s,
+                                     "axisymmetric" if mesh.dim == 2 else "cartesian")
+    cell = CellSpace(mesh.cell, material, interface_nodes=mesh.cell_interface_nodes, translation=True)
+    fluid = FluidSpace(mesh.fluid, forms, cell, interface_nodes=mesh.fluid_interface_nodes, frame="co-moving",
+                       profile=flow.profile)
+    system = CoupledSystem(fluid, cell, MeshMotion(mesh.fluid, mesh.fluid_interface_nodes))
     Y = np.zeros(system.size)
-    Y[: system.n_y] = y0
+    Y[: system.n_y] = _fluid_start(fluid, flow, forms)
     return system, Y
 
 
 def scaled_newton_system(system, Y):
     """(As, b, rr, cc): the equilibrated Jacobian and right-hand side −rr·R that the Newton factorises at Y."""
-    from rtdc_analysis.sim.fsi import _equilibrated
+    from rtdc_analysis.sim.newton import equilibrated, in_fixed_pattern
 
     R, A, _ = system.evaluate(Y)
-    rr, cc = _equilibrated(A)
-    As = (sp.diags(rr) @ A @ sp.diags(cc)).tocsr()
+    rr, cc = equilibrated(A)
+    As = in_fixed_pattern(sp.diags(rr) @ A @ sp.diags(cc), system)
     return As, -rr * R, rr, cc
 
 
@@ -141,7 +84,7 @@ def build(level: int, steps: int) -> None:
     CACHE.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     system, Y = build_fsi_system("square3d", level)
-    fields = monolithic_fields(system)
+    fields = system.fields()
     (CACHE / f"fields_l{level}.pkl").write_bytes(pickle.dumps(fields))
     print(f"level {level}: {system.size:,} unknowns, built in {time.perf_counter() - t0:.0f} s", flush=True)
     for step in range(steps + 1):
@@ -281,28 +224,25 @@ JSON = HERE / "bench_solvers.json"
 # point: a full stationary 3D point with a backend (the fields reach it through fields())
 # -------------------------------------------------------------------------------------
 def run_point(level: int, method: str, radius_um: float = 5.0, emodulus_pa: float = 1500.0) -> dict:
-    from rtdc_analysis.sim import fsi, simulate
+    from rtdc_analysis.sim import newton, simulate
 
-    # the lead's redesign gives the system a fields() method; until then this one
-    fsi._MonolithicSystem.fields = monolithic_fields
-    linear = []
-    real_factorize = fsi.factorize
+    coupled = []  # the factorisations of the coupled system (the fluid start's have no fields)
+    real_factorize = newton.factorize
 
     def recording_factorize(A, method_, **kw):
         t0 = time.perf_counter()
         fac = real_factorize(A, method_, **kw)
         if kw.get("fields") is not None:
-            linear.append({"setup_s": time.perf_counter() - t0, "held_bytes": fac.memory_bytes, "solves": fac})
+            coupled.append((fac, time.perf_counter() - t0))
         return fac
 
-    fsi.factorize = recording_factorize
+    newton.factorize = recording_factorize
     t0 = time.perf_counter()
     res = simulate("stationary", radius_um, emodulus_pa, geometry="square3d", mesh_level=level,
                    linear_method=method, progress=True)
     m, p = res.measures.iloc[0], res.parameters
-    for entry in linear:
-        fac = entry.pop("solves")
-        entry.update(solves=getattr(fac, "solves", None), iterations=getattr(fac, "total_iterations", None))
+    linear = [{"setup_s": t, "held_bytes": fac.memory_bytes, "solves": getattr(fac, "solves", None),
+               "iterations": getattr(fac, "total_iterations", None)} for fac, t in coupled]
     return {"level": level, "backend": method, "radius_um": radius_um, "emodulus_pa": emodulus_pa,
             "deform": float(m["deform"]), "area_um": float(m["area_um"]), "wall_time_s": time.perf_counter() - t0,
             "peak_rss_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024.0,

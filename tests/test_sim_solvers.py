@@ -297,10 +297,10 @@ def test_a_registered_backend_is_used_by_factorize_and_solve_linear(monkeypatch)
 
 
 def equilibrated(A):
-    """The row/column scaling the monolithic Newton applies before factorising (fsi._equilibrated)."""
-    from rtdc_analysis.sim.fsi import _equilibrated
+    """The row/column scaling the coupled Newton applies before factorising (newton.equilibrated)."""
+    from rtdc_analysis.sim.newton import equilibrated as ruiz
 
-    r, c = _equilibrated(A)
+    r, c = ruiz(A)
     return (sp.diags(r) @ A @ sp.diags(c)).tocsr(), r
 
 
@@ -360,14 +360,14 @@ def fsi_axisymmetric_level0():
     import scipy.sparse.linalg as spla
 
     sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_solvers import build_fsi_system, monolithic_fields, scaled_newton_system
+    from bench_solvers import build_fsi_system, scaled_newton_system
 
     system, Y = build_fsi_system("axisymmetric", 0)
     A0, b0, _, c0 = scaled_newton_system(system, Y)
     x0 = spla.spsolve(A0.tocsc(), b0)
     A1, b1, _, _ = scaled_newton_system(system, Y + c0 * x0)
     return {"systems": [(A0, b0, x0), (A1, b1, spla.spsolve(A1.tocsc(), b1))],
-            "fields": monolithic_fields(system), "system": system}
+            "fields": system.fields(), "system": system}
 
 
 def test_fsi_fields_name_every_unknown_once(fsi_axisymmetric_level0):
@@ -434,32 +434,29 @@ def test_block_krylov_field_errors_and_fallback(fsi_axisymmetric_level0):
 
 
 def test_memory_check_asks_the_backend(fsi_axisymmetric_level0):
-    from rtdc_analysis.sim.fsi import FSIError, _check_memory
+    from rtdc_analysis.sim.errors import SimulationError
+    from rtdc_analysis.sim.newton import check_memory
 
     A, _, _ = fsi_axisymmetric_level0["systems"][0]
     fields = fsi_axisymmetric_level0["fields"]
-    need = _check_memory(A, "block-krylov", None, [], 2, fields)
+    need = check_memory(A, "block-krylov", None, 2, [], fields)
     assert need == solvers.BlockKrylov().memory_estimate_bytes(A, fields=fields)
-    assert _check_memory(A, "pardiso", None, [], 2) == solvers.Pardiso().memory_estimate_bytes(A)
-    with pytest.raises(FSIError, match="block-krylov") as info:
-        _check_memory(A, "block-krylov", 1e3, [], 2, fields)
+    assert check_memory(A, "pardiso", None, 2) == solvers.Pardiso().memory_estimate_bytes(A)
+    with pytest.raises(SimulationError, match="block-krylov") as info:
+        check_memory(A, "block-krylov", 1e3, 2, [], fields)
     assert info.value.reason == "not enough memory"
 
 
 @pytest.mark.slow
 def test_stationary_newton_with_block_krylov_reaches_the_direct_shape(monkeypatch):
-    """The whole monolithic Newton (axisymmetric, level 0) with the iterative backend gives the
-    shape of the direct one; the fields reach the backend through the system's fields()."""
-    sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "benchmarks"))
-    from bench_solvers import monolithic_fields
+    """The whole stationary Newton (axisymmetric, level 0) with the iterative backend gives the shape
+    of the direct one; the fields reach the backend through the system's fields()."""
+    from rtdc_analysis.sim import newton as coupled_newton
+    from rtdc_analysis.sim import simulate
 
-    from rtdc_analysis.sim import fsi
-    from rtdc_analysis.sim.scenes import simulate_stationary
-
-    direct = simulate_stationary(5.0, 1500.0, mesh_level=0, linear_method="superlu")
-    monkeypatch.setattr(fsi._MonolithicSystem, "fields", monolithic_fields, raising=False)
+    direct = simulate("stationary", 5.0, 1500.0, mesh_level=0, linear_method="superlu")
     used = []
-    real_factorize = fsi.factorize
+    real_factorize = coupled_newton.factorize
 
     def recording_factorize(A, method, **kw):
         fac = real_factorize(A, method, **kw)
@@ -467,8 +464,8 @@ def test_stationary_newton_with_block_krylov_reaches_the_direct_shape(monkeypatc
             used.append(fac.method)
         return fac
 
-    monkeypatch.setattr(fsi, "factorize", recording_factorize)
-    iterative = simulate_stationary(5.0, 1500.0, mesh_level=0, linear_method="block-krylov")
+    monkeypatch.setattr(coupled_newton, "factorize", recording_factorize)
+    iterative = simulate("stationary", 5.0, 1500.0, mesh_level=0, linear_method="block-krylov")
     assert used and set(used) == {"block-krylov"}
     d_direct, d_iter = direct.measures["deform"].iloc[0], iterative.measures["deform"].iloc[0]
     assert abs(d_iter - d_direct) < 1e-6 * d_direct

@@ -264,6 +264,15 @@ class StepData:
     frame_rate_s: float = 0.0  #: ∂(mesh velocity)/∂(node position) with inertia
 
 
+def _by_component(space, block: np.ndarray) -> tuple:
+    """The positions ``block`` (into ``space.free``) of a vector field, split by component."""
+    component = np.full(space.basis.N, -1)
+    for k in range(space.dim):
+        component[space.node_dofs[k]] = k
+    of_block = component[space.free[block]]
+    return tuple(block[of_block == k] for k in range(space.dim))
+
+
 class CoupledSystem:
     """Residual and Jacobian of the coupled fluid, cell and mesh-motion equations.
 
@@ -360,14 +369,17 @@ class CoupledSystem:
         return [f for _, f in self._blocks_and_floors()]
 
     def fields(self) -> dict:
-        """Named unknowns for block-preconditioned linear solvers."""
+        """Named unknowns for block-preconditioned linear solvers; a vector field as one index array
+        per component (block-krylov's AMG takes one constant per component as near-nullspace)."""
         o = self.offsets
         fl, cb = self.fluid.blocks, self.cell.blocks
         scalars = [o[2] + np.arange(self.n_lam)]
         if self.co_moving:
             scalars.append(fl[2])
-        return {"fluid_velocity": fl[0], "fluid_pressure": fl[1], "cell_displacement": o[1] + cb[0],
-                "cell_pressure": o[1] + cb[1], "mesh_displacement": np.arange(o[3], o[-1]),
+        mesh = tuple(o[3 + k] + np.arange(n) for k, n in enumerate(self.n_D))
+        return {"fluid_velocity": _by_component(self.fluid, fl[0]), "fluid_pressure": fl[1],
+                "cell_displacement": tuple(o[1] + c for c in _by_component(self.cell, cb[0])),
+                "cell_pressure": o[1] + cb[1], "mesh_displacement": mesh if mesh else np.zeros(0, dtype=np.int64),
                 "constraints": np.concatenate(scalars).astype(np.int64)}
 
     # -- evaluation ----------------------------------------------------------------

@@ -69,17 +69,19 @@ def available_memory_bytes() -> Optional[int]:
     return None
 
 
-def check_memory(A, method: str, memory_limit_bytes: Optional[float], dim: int, history=None) -> float:
-    """Estimated bytes of a factorisation of ``A``; SimulationError("not enough memory") if it would not fit.
+def check_memory(A, method: str, memory_limit_bytes: Optional[float], dim: int, history=None,
+                 fields: Optional[dict] = None) -> float:
+    """Estimated bytes the linear solver needs for ``A``; SimulationError("not enough memory") if it would not fit.
 
-    The estimate is the solver backend's own (PARDISO: its analysis phase);
+    The estimate is the solver backend's own (PARDISO: its analysis phase;
+    block-krylov, which gets ``fields``: its blocks, AMG hierarchies and Krylov basis);
     otherwise the fill measured on our systems (≈ 12 entries of L+U per matrix
     entry in 2D, ≈ 25·(n/10⁵)^⅓ in 3D), 16 bytes per entry. The limit is
     ``memory_limit_bytes`` or 90 % of the memory available now.
     """
     from rtdc_analysis.sim import solvers
 
-    need = solvers.memory_estimate_bytes(A, method)
+    need = solvers.memory_estimate_bytes(A, method, fields=fields)
     resolved = solvers.resolve_method(method, A.shape[0], A.nnz)
     if need is None:
         fill = 12.0 if dim == 2 else 25.0 * max(1.0, (A.shape[0] / 1e5) ** (1.0 / 3.0))
@@ -91,7 +93,7 @@ def check_memory(A, method: str, memory_limit_bytes: Optional[float], dim: int, 
     if avail is not None and need > avail:
         raise SimulationError(
             f"the coupled system ({A.shape[0]:,} unknowns, {A.nnz:,} entries) needs about {need / 2**30:.1f} GiB "
-            f"for a factorisation ({resolved}), more than the {avail / 2**30:.1f} GiB available; use a "
+            f"for the linear solver ({resolved}), more than the {avail / 2**30:.1f} GiB available; use a "
             "coarser mesh_level or a machine with more memory", "not enough memory", history)
     return float(need)
 
@@ -240,7 +242,7 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
                 As = _scaled(A, rr, cc)
                 A = None  # only the scaled copy is factorised: do not hold both while the solver works
                 if memory_need is None and memory_check:
-                    memory_need = check_memory(As, solver, memory_limit_bytes, system.dim, history)
+                    memory_need = check_memory(As, solver, memory_limit_bytes, system.dim, history, fields)
                 t_lin = time.perf_counter()
                 try:
                     if spare is not None and spare.shape == As.shape:

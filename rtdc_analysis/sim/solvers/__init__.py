@@ -83,13 +83,15 @@ Module API
 ----------
 :func:`factorize` ``(A, method="auto", *, symmetric_structure=False, fields=None)``,
 :func:`solve_linear` ``(A, b, method="auto", *, saddle_point=None, rtol, maxiter,
-x0, info, fields)``, :func:`newton` (damped Newton with a residual history),
+x0, info, fields)``, :func:`memory_estimate_bytes` ``(A, method="auto", *, fields=None)``,
+:func:`resolve_method` ``(method, n_dofs=None, nnz=None)`` (the name "auto" stands
+for), :func:`newton` (damped Newton with a residual history),
 :class:`ConvergenceError` (a Newton or Krylov solve that did not converge, with
 ``residual_history``), :func:`available_methods` (= :func:`available_backends`).
 """
 from __future__ import annotations
 
-from rtdc_analysis.sim.solvers.api import factorize, solve_linear
+from rtdc_analysis.sim.solvers.api import factorize, memory_estimate_bytes, resolve_method, solve_linear
 from rtdc_analysis.sim.solvers.block import BlockKrylov
 from rtdc_analysis.sim.solvers.core import (
     AUTO_PARDISO_MIN_DOFS,
@@ -126,5 +128,7 @@ __all__ = [
     "available_methods",
     "solve_linear",
     "factorize",
+    "memory_estimate_bytes",
+    "resolve_method",
     "newton",
 ]

@@ -1,4 +1,5 @@
-"""The module-level calls: :func:`factorize` and :func:`solve_linear` with a backend by name."""
+"""The module-level calls with a backend by name: :func:`factorize`, :func:`solve_linear`,
+:func:`memory_estimate_bytes`, :func:`resolve_method`."""
 from __future__ import annotations
 
 import time
@@ -65,3 +66,19 @@ def solve_linear(
             info["iterations"] = fac.iterations
     return x
 
+
+
+def resolve_method(method, n_dofs: Optional[int] = None, nnz: Optional[int] = None) -> str:
+    """The name of the backend ``method`` stands for ("auto" resolved for a system of that size)."""
+    return backend(method, n_dofs=n_dofs, nnz=nnz).name
+
+
+def memory_estimate_bytes(A, method="auto", *, fields: Optional[dict] = None) -> Optional[float]:
+    """The backend's estimate of the memory it needs for ``A`` [bytes], or None (SuperLU: unknown).
+
+    PARDISO: its own analysis phase (reordering and symbolic factorisation, a
+    fraction of the factorisation's cost); block-krylov: its blocks, AMG
+    hierarchies, the cell's factorisation and the Krylov basis.
+    """
+    A = _as_csr(A)
+    return backend(method, A).memory_estimate_bytes(A, fields=fields)

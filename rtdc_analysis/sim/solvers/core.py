@@ -185,11 +185,12 @@ def _auto_name(n_dofs: Optional[int], nnz: Optional[int]) -> str:
     return "pardiso" if _BACKENDS["pardiso"].available() else "superlu"
 
 
-def backend(name, A=None, *, n_dofs: Optional[int] = None) -> Backend:
+def backend(name, A=None, *, n_dofs: Optional[int] = None, nnz: Optional[int] = None) -> Backend:
     """The backend called ``name`` with its default options (a :class:`Backend` instance passes through).
 
-    ``"auto"`` is resolved for the matrix ``A`` (or ``n_dofs`` unknowns). An
-    unknown name raises :class:`~rtdc_analysis.errors.InputError` (a ValueError), a backend whose
+    ``"auto"`` is resolved for the matrix ``A`` (or a system of ``n_dofs``
+    unknowns and ``nnz`` entries). An unknown name raises
+    :class:`~rtdc_analysis.errors.InputError` (a ValueError), a backend whose
     modules are missing ImportError.
     """
     if isinstance(name, Backend):
@@ -197,8 +198,6 @@ def backend(name, A=None, *, n_dofs: Optional[int] = None) -> Backend:
     if name == "auto":
         if A is not None:
             n_dofs, nnz = A.shape[0], (A.nnz if sp.issparse(A) else None)
-        else:
-            nnz = None
         name = _auto_name(n_dofs, nnz)
     cls = _BACKENDS.get(name)
     if cls is None:

@@ -142,6 +142,9 @@ class _PardisoFactorization(_DirectFactorization):
         # pypardiso keeps a copy of A to recognise it in solve(); for big systems a hash of it
         # does (a copy of a 3D Jacobian is ~1 GB)
         self._solver = PyPardisoSolver(size_limit_storage=_PARDISO_COPY_LIMIT_NNZ)
+        # no iterative refinement inside PARDISO (two extra solves each time): solve() refines
+        # itself, only when the residual asks for it
+        self._solver.set_iparm(8, 0)
         self._A = _sorted_csr(A)
         self._solver.factorize(self._A)
         self.memory_bytes = _pardiso_bytes(self._solver.iparm)
