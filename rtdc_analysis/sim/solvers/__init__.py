@@ -74,7 +74,7 @@ reusing what it can (``refactor``) and releases its memory (``free``):
 ``fields``: an optional dict ``{name: index array}`` naming the unknowns of a
 coupled system; a vector field may give one index array per component (a
 tuple), which AMG uses for its near-nullspace. Direct backends ignore it. The
-names of the coupled fluid–cell system (:mod:`..coupled`): ``fluid_velocity``,
+names of the coupled fluid–cell system (:mod:`rtdc_analysis.sim.coupled`): ``fluid_velocity``,
 ``fluid_pressure``, ``cell_displacement``, ``cell_pressure``,
 ``mesh_displacement``, ``constraints`` (the scalar unknowns: the cell velocity
 U and the translation multiplier).
