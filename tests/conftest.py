@@ -2,9 +2,18 @@
 
 Real recordings live in ``../shared/data`` (read-only); tests never write there.
 A missing data folder is a test failure, not a skip: CI must not pass silently.
+
+The same holds for the test-time references (dclab's look-up tables
+HE-2D-FEM-22, HE-3D-FEM-22, LE-2D-FEM-19 and its viscosity model, dcnum,
+dask.distributed, all in the ``test`` extra that CI installs): the tests reach
+them through ``pytest.importorskip``, which skips on a developer's machine
+without them, but when the environment variable ``CI`` is set (any value but
+"", "0", "false", "no") such a skip is reported as a failure instead
+(:func:`pytest_runtest_makereport`, :func:`pytest_make_collect_report`).
 """
 from __future__ import annotations
 
+import os
 import pathlib
 
 import pytest
@@ -34,3 +43,38 @@ def real_file(name: str) -> pathlib.Path:
     if not path.exists():
         pytest.fail(f"real recording {path} is missing")
     return path
+
+
+# -- in CI, a missing reference package fails instead of skipping -----------------------
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _is_import_skip(excinfo) -> bool:
+    """A skip raised by ``pytest.importorskip`` ("could not import 'dclab…'")."""
+    return (excinfo is not None and excinfo.errisinstance(pytest.skip.Exception)
+            and "could not import" in str(excinfo.value))
+
+
+_CI_MESSAGE = "CI is set: a missing test-time reference package is a failure, not a skip "
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and _in_ci() and _is_import_skip(call.excinfo):
+        report.outcome = "failed"
+        report.longrepr = _CI_MESSAGE + f"({call.excinfo.value})"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and _in_ci():
+        # a module-level importorskip: longrepr is (path, line, "Skipped: could not import …")
+        message = str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        if "could not import" in message:
+            report.outcome = "failed"
+            report.longrepr = _CI_MESSAGE + f"({message})"

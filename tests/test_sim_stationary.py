@@ -247,7 +247,7 @@ def test_generated_lut_is_read_by_dclab(tmp_path):
 _SOFT_LARGE = pytest.mark.xfail(reason="known limit: at mesh level 2 the stationary continuation stops near "
                                        "E ≈ 1.2 kPa for r = 7 µm, with remeshing (level 1 converges, +0.38 % "
                                        "against HE-2D-FEM-22; benchmarks/README.md)",
-                                strict=False)
+                                strict=True)
 
 
 @pytest.mark.slow
