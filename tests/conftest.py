@@ -78,3 +78,48 @@ def pytest_make_collect_report(collector):
         if "could not import" in message:
             report.outcome = "failed"
             report.longrepr = _CI_MESSAGE + f"({message})"
+
+
+# -- pinned simulator cases (tests/pins/*.json, made by tests/pins/make_pins.py) ------------------
+PINS_DIR = ROOT / "tests" / "pins"
+
+
+def load_pin(name: str) -> dict:
+    """The stored case ``name`` of tests/pins/stationary_pins.json or transient_pins.json."""
+    import json
+
+    for fname in ("stationary_pins.json", "transient_pins.json"):
+        path = PINS_DIR / fname
+        if path.exists():
+            cases = json.loads(path.read_text())["cases"]
+            if name in cases:
+                return cases[name]
+    pytest.fail(f"no pinned case {name!r} in {PINS_DIR} (run tests/pins/make_pins.py --case {name})")
+
+
+@pytest.fixture(scope="session")
+def pinned_run():
+    """``pinned_run(name)``: the SimulationResult of a pinned case re-run with exactly its stored arguments.
+
+    Once per test session: the short passages and the coarse 3D point serve the pin comparisons
+    (tests/test_sim_pins.py), the physics checks (tests/test_sim_transient_physics.py) and
+    tests/test_sim_3d.py alike.
+    """
+    cache: dict = {}
+
+    def get(name: str):
+        if name not in cache:
+            from rtdc_analysis.sim import simulate
+
+            case = load_pin(name)
+            cache[name] = simulate(case["scene"], case["radius_um"], case["emodulus_pa"], case["viscosity_pa_s"],
+                                   geometry=case["geometry"], **case["keywords"])
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def pinned():
+    """``pinned(name)``: the stored dict of a pinned case (arguments, commit, results)."""
+    return load_pin

@@ -156,12 +156,14 @@ def test_silhouette_is_the_shadow_not_the_mid_plane(duct_mesh):
 
 # -- the coupled 3D solve on a very coarse quarter duct ------------------------------------------
 @pytest.fixture(scope="module")
-def coarse_3d_cell():
-    from rtdc_analysis.sim import simulate
-
-    # ~8k coupled unknowns: ~25 s on a quiet 2-core machine (the coarsest mesh that still resolves the gap)
-    return simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0, upstream_um=25.0,
-                    downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0})
+def coarse_3d_cell(pinned_run):
+    # ~8k coupled unknowns: ~25 s on a quiet 2-core machine (the coarsest mesh that still resolves the gap):
+    # simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0, upstream_um=25.0,
+    #          downstream_um=25.0, sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0}),
+    # run once per session and shared with its pin (tests/test_sim_pins.py, case stationary_square3d_coarse)
+    res = pinned_run("stationary_square3d_coarse")
+    assert res.parameters["mesh_level"] == 0 and res.parameters["geometry"] == "square3d"
+    return res
 
 
 def test_3d_stationary_cell_against_he_3d_fem_22(coarse_3d_cell):

@@ -192,3 +192,126 @@ def test_bdf2_kelvin_voigt_history_converges_at_second_order_at_finite_strain():
     orders = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     assert np.all(orders > 1.8) and np.all(orders < 2.3), (errors, orders)
     assert errors[-1] < 1e-3, errors
+
+
+# -------------------------------------------------------------------------------------
+# Part 2: short passages (mesh level 0, the runs shared with tests/test_sim_pins.py)
+# -------------------------------------------------------------------------------------
+# Cases (tests/pins/make_pins.py, re-run here with the stored arguments through ``pinned_run``):
+#   inflow_l0_short     r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s (the seed's reference cell), x = −25 → 30 µm
+#   outflow_l0_short    the same cell, from the stationary shape at x = 288 µm to 324 µm
+#   inflow_stiff_l0     r = 5 µm, E = 3 kPa, η_c = 0.03125 Pa s, x = −15 → 45 µm (stationary by ~35 µm)
+#   inflow_viscous_l0   r = 5 µm, E = 6 kPa, η_c = 0.5 Pa s, x = −15 → 120 µm, time_tol 1e-3, 2 radii per step
+#   inflow_viscous2_l0  the same with η_c = 1 Pa s
+# (each cell starts at rest, as the inflow scene does, a short way before the inlet to keep the runs cheap).
+# τ_a is the project's Kelvin–Voigt fit (rtdc_analysis.relax.fit_relaxation_curve) of I² = inert_ratio_raw²
+# over x = 20 … 120 µm with the simulation time as the clock (seed §3.5 fits from 50 µm; the viscous
+# cells here relax over ~15–35 µm, so the window starts earlier; stiff enough that τ_a is below half the
+# window, where the fit calls τ identified).
+_VISCOUS = ("inflow_viscous_l0", "inflow_viscous2_l0")
+
+
+def _tau_a(result, window=(20.0, 120.0)):
+    from rtdc_analysis.relax import fit_relaxation_curve
+
+    m = result.measures
+    fit = fit_relaxation_curve(m["x_um"].to_numpy(), m["inert_ratio_raw"].to_numpy() ** 2,
+                               t_s=m["time_s"].to_numpy(), window_x_um=window)
+    # the samples are noiseless, so the fit's identifiability rule for tracks (2Δt ≲ τ ≲ T/2; here the stored
+    # states are ~57 µs apart) does not apply; the curve must still be an exponential to within a few %
+    assert np.isfinite(fit.tau_s) and fit.n_points >= 8 and fit.tau_stderr_s < 0.03 * fit.tau_s, fit
+    return fit.tau_s
+
+
+@pytest.mark.parametrize("case", ["inflow_l0_short", "inflow_stiff_l0"])
+def test_inflow_deformation_peaks_at_the_channel_inlet(pinned_run, case):
+    """Seed §3.4, Fig. 3.6: D peaks at the channel inlet (x = 0), well above the stationary D, then relaxes."""
+    res = pinned_run(case)
+    stat = pinned_run("stationary_l0" if case == "inflow_l0_short" else "stationary_stiff_l0")
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    k = int(np.argmax(d))
+    assert abs(x[k]) < 5.0, x[k]
+    assert d[k] > 1.6 * stat.deform  # 1.75× (reference cell from −25 µm; 2.1× from −100 µm), 3.3× (stiff cell)
+    assert np.interp(20.0, x, d) < 0.6 * d[k]  # a peak, not a plateau: 4 radii later D has fallen by > 40 %
+    assert np.max(np.abs(m["volume_change"])) < 1e-8
+
+
+def test_the_passage_relaxes_to_the_stationary_scene_after_the_inlet(pinned_run):
+    """A stiff, low-viscosity cell (τ = η_c/E = 10 µs) is stationary ~40 µm after the inlet: its D, inertia
+    ratio and velocity there equal those of the stationary scene (the co-moving steady solver, an independent
+    solver) on the same mesh level, within level 0's mesh error (stationary D: 1.1 % from the mesh limit;
+    measured here: +0.3 % in D; the two solvers use different fluid meshes); and the passage has stopped
+    changing (D within 1e-3 over the last 10 µm). (The inertia ratio relaxes more slowly: not yet here.)"""
+    res = pinned_run("inflow_stiff_l0")
+    stat = pinned_run("stationary_stiff_l0").measures.iloc[0]
+    m = res.measures
+    tail = m[m["x_um"] >= m["x_um"].iloc[-1] - 10.0]
+    assert len(tail) >= 2
+    assert np.ptp(tail["deform"]) < 1e-3 * stat["deform"]
+    assert tail["deform"].iloc[-1] == pytest.approx(stat["deform"], rel=1e-2)
+    assert tail["velocity_m_s"].iloc[-1] == pytest.approx(stat["velocity_m_s"], rel=2e-3)
+    assert tail["area_um"].iloc[-1] == pytest.approx(stat["area_um"], rel=1e-3)
+
+
+def test_relaxation_time_after_the_inlet_matches_the_level_1_pin(pinned_run, pinned):
+    """τ_a of I² on mesh level 0 within 1 % of the same passage on level 1.
+
+    The level-1 value is a *pin* (tests/pins/transient_pins.json, cases ``inflow_viscous_l1`` and
+    ``inflow_viscous2_l1``: the current code at the commit stored there, mesh level 1), not an independent
+    reference; the tolerance is the level 0 → 1 mesh change of τ_a (benchmarks/README.md: ~1 % for the
+    reference cell; measured for these cells at pinning time: 0.05 % and 0.04 %); 1 % leaves room for the
+    redesign's own Newton and stays far below the error of a broken Kelvin–Voigt term or time scheme.
+    """
+    for case in _VISCOUS:
+        ref = pinned(case.replace("_l0", "_l1"))
+        assert ref["keywords"]["mesh_level"] == 1
+        assert _tau_a(pinned_run(case)) == pytest.approx(ref["tau_s"], rel=1e-2), case
+
+
+def test_relaxation_time_scales_with_the_cell_viscosity(pinned_run):
+    """Doubling η_c (0.5 → 1 Pa s at E = 6 kPa, where the Kelvin–Voigt branch dominates) nearly doubles τ_a.
+
+    Physics: the cell's stress is S + τṠ_iso with τ = η_c/E, the fluid adds a share of its own that does not
+    depend much on η_c, so τ_a ≈ (η_c + η_f*)/E: the increment E·Δτ_a/Δη_c is ≈ 1 and the ratio
+    τ_a(2η_c)/τ_a(η_c) = 2 − η_f*/(η_c + η_f*) slightly below 2. Measured (commit 362b94d): ratio 1.96,
+    increment 1.05 (the single exponential is a model: at E = 3 kPa over other windows 0.98 … 1.09). A
+    doubled Kelvin–Voigt term gives an increment of ≈ 2; a Kelvin–Voigt term that does not reach the
+    passage gives a ratio near 1.
+    """
+    (eta1, eta2), E = (0.5, 1.0), 6000.0
+    tau1, tau2 = (_tau_a(pinned_run(case)) for case in _VISCOUS)
+    assert pinned_run(_VISCOUS[0]).parameters["viscosity_pa_s"] == eta1
+    assert pinned_run(_VISCOUS[1]).parameters["viscosity_pa_s"] == eta2
+    assert 1.85 < tau2 / tau1 < 2.02
+    assert 0.9 < E * (tau2 - tau1) / (eta2 - eta1) < 1.2
+
+
+def test_apparent_viscosity_of_a_viscous_cell_is_its_viscosity(pinned_run):
+    """η_a = E·τ_a (seed §3.5) of the viscous cells is η_c within 0 … +20 % (seed Fig. 3.12b: η_a ≈ η_c at
+    high η_c, ≈ 2η_c at 0.06 Pa s; measured here +9 % at 0.5 Pa s, +7 % at 1 Pa s: the fluid's share). A
+    doubled Kelvin–Voigt term gives ≈ +100 %."""
+    for case, eta in zip(_VISCOUS, (0.5, 1.0)):
+        res = pinned_run(case)
+        assert res.parameters["relaxation_time_s"] == pytest.approx(eta / 6000.0)
+        assert 1.0 < 6000.0 * _tau_a(res) / eta < 1.2, case
+
+
+def test_outflow_shows_the_second_deformation_peak_behind_the_outlet(pinned_run):
+    """Seed §3.4: leaving the channel (x = 300 µm) the cell first relaxes (a minimum near the outlet), then the
+    slowing fluid compresses it and D rises to a second peak behind the outlet (here 1.8× the stationary D at
+    x ≈ 317 µm), after which it falls again (outflow_l0_short: 288 → 324 µm)."""
+    res = pinned_run("outflow_l0_short")
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    d_stat = d[0]  # the outflow starts from the stationary shape
+    assert d[0] == pytest.approx(pinned_run("stationary_l0").deform, rel=1e-6)
+    behind = x > 300.0
+    k = int(np.flatnonzero(behind)[np.argmax(d[behind])])
+    assert 305.0 < x[k] < 322.0 and 0 < k < len(d) - 1  # an interior local maximum
+    assert d[k] > 1.5 * d_stat and d[-1] < 0.95 * d[k]
+    before = (x > 290.0) & (x < 305.0)
+    assert d[before].min() < 0.9 * d_stat  # the relaxation before the compression
+    assert np.max(np.abs(m["volume_change"])) < 1e-8

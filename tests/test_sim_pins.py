@@ -1,0 +1,97 @@
+"""Pins of the simulator's results for the redesign (issue #13, "Same physics").
+
+These are **pins, not independent references**: tests/pins/stationary_pins.json and
+tests/pins/transient_pins.json hold what the code at the commit stored with each case
+(``code_commit``; 362b94d for the first set) computed, on this machine, with the command stored
+there (``tests/pins/make_pins.py``). A test here fails when today's code computes something
+else. The independent physics checks are in tests/test_sim_transient_physics.py,
+tests/test_sim_stationary.py and tests/test_sim_3d.py.
+
+Tolerances
+----------
+Stationary scenes: 1e-6 relative in D, area, inertia ratio and velocity. The old Newton
+is converged to round-off: re-converging with ``coupling_tol=1e-9`` (3D: ``newton_tol=1e-11``)
+changes nothing (``newton_error`` in the pin file), so 1e-6 leaves only room for round-off
+and a different linear solver.
+
+Passages: the per-step Newton stops when the cell-displacement update is below
+``coupling_tol·time_tol·a`` (1e-2 · 2e-4 · a by default, 1e-2 · 1e-3 · a for the loose
+cases). D is a dimensionless shape measure, dD ≈ |δw|/a, so each stored state carries
+an error of at most ~``coupling_tol·time_tol`` in D (2e-6; 1e-5 loose; less, since D is
+quadratic in the deformation of a near-sphere). The step-size control moves the
+stored states along x with it (Δt ∝ err^(−1/3)); the comparison is therefore made
+on a common x grid (cubic splines through each curve's states) and allows twice
+the per-state bound, for the errors carried from step to step (damped by the
+cell's relaxation, not summed) and the spline: |ΔD| ≤ 2·coupling_tol·time_tol;
+area/area₀ 2× that, I 4× (I − 1 ~ the strain, D ~ its square), and the clock
+t(x) 20·coupling_tol·time_tol relative (translation errors do add up). Measured at
+pinning time: tightening the Newton 10× moves the curves by ``newton_sensitivity``
+in the pin file (~2 % of the bound for D), which the test checks is within the bound. A redesign that changes *which* steps are
+accepted (a rejected step accepted, other step sizes) changes the curve by the time
+error instead (~0.4 % of the peak D at time_tol 2e-4, benchmarks/README.md): then compare
+at time_tol/8 against the old code in a worktree, do not loosen these tolerances.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("skfem")
+pytest.importorskip("gmsh")
+
+STATIONARY_DEFAULT = ["stationary_l0", "stationary_l1", "stationary_square3d_coarse", "stationary_stiff_l0"]
+STATIONARY_SLOW = ["stationary_l2", "stationary_square3d_l0"]
+PASSAGE_DEFAULT = ["inflow_l0_short", "outflow_l0_short", "inflow_stiff_l0", "inflow_viscous_l0",
+                   "inflow_viscous2_l0"]
+PASSAGE_SLOW = ["inflow_l0", "outflow_l0", "inflow_l1", "outflow_l1", "inflow_viscous_l1", "inflow_viscous2_l1"]
+
+
+def _cases(default, slow):
+    return list(default) + [pytest.param(c, marks=pytest.mark.slow) for c in slow]
+
+
+@pytest.mark.parametrize("case", _cases(STATIONARY_DEFAULT, STATIONARY_SLOW))
+def test_stationary_scene_equals_its_pin(pinned_run, pinned, case):
+    pin = pinned(case)
+    row = pinned_run(case).measures.iloc[0]
+    assert pin["code_clean"], "pins must come from a committed, unmodified rtdc_analysis/"
+    for col in ("deform", "area_um", "inert_ratio_raw", "velocity_m_s"):
+        assert float(row[col]) == pytest.approx(pin[col], rel=1e-6), (case, col, pin["code_commit"])
+
+
+def _spline_difference(x_a, y_a, x_b, y_b, n=400):
+    from scipy.interpolate import CubicSpline
+
+    lo, hi = max(x_a[0], x_b[0]), min(x_a[-1], x_b[-1])
+    grid = np.linspace(lo, hi, n)
+    return np.max(np.abs(CubicSpline(x_a, y_a)(grid) - CubicSpline(x_b, y_b)(grid))), (lo, hi)
+
+
+@pytest.mark.parametrize("case", _cases(PASSAGE_DEFAULT, PASSAGE_SLOW))
+def test_passage_curve_equals_its_pin(pinned_run, pinned, case):
+    pin = pinned(case)
+    res = pinned_run(case)
+    m = res.measures
+    assert pin["code_clean"], "pins must come from a committed, unmodified rtdc_analysis/"
+    kw = pin["keywords"]
+    bound = 2.0 * kw.get("coupling_tol", 1e-2) * kw.get("time_tol", 2e-4)
+    if "newton_sensitivity" in pin:  # the bounds cover what a 10× tighter Newton changed at pinning time
+        sens = pin["newton_sensitivity"]
+        assert sens["max_abs_deform_difference"] < bound and sens["max_rel_area_difference"] < 2 * bound
+        assert sens["max_abs_inert_ratio_difference"] < 4 * bound and sens["max_rel_time_difference"] < 20 * bound
+    assert res.complete == pin["complete"]
+    x, x_pin = m["x_um"].to_numpy(), np.asarray(pin["x_um"])
+    assert x[0] == pytest.approx(x_pin[0], abs=1e-9) and x[-1] >= kw.get("x_end_um", x_pin[-1])
+    # the same curve on the common x range: D absolutely, area relatively (dA/A ≈ 2 dD scale)
+    dd, span = _spline_difference(x, m["deform"].to_numpy(), x_pin, np.asarray(pin["deform"]))
+    assert span[1] - span[0] > 0.9 * (x_pin[-1] - x_pin[0])
+    assert dd <= bound, (case, dd, bound, pin["code_commit"])
+    da, _ = _spline_difference(x, m["area_um"].to_numpy() / pin["area_um"][0], x_pin,
+                               np.asarray(pin["area_um"]) / pin["area_um"][0])
+    assert da <= 2 * bound, (case, da)
+    di, _ = _spline_difference(x, m["inert_ratio_raw"].to_numpy(), x_pin, np.asarray(pin["inert_ratio_raw"]))
+    assert di <= 4 * bound, (case, di)  # I − 1 ≈ 2× the strain, D ≈ its square: I moves ~2× more than D
+    # the clock: the time at which the cell passes a position (the cell velocity integrated)
+    dt, _ = _spline_difference(x, m["time_s"].to_numpy(), x_pin, np.asarray(pin["time_s"]))
+    assert dt <= 20 * bound * pin["time_s"][-1], (case, dt)
+    assert np.max(np.abs(m["volume_change"])) < 1e-8
