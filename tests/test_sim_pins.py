@@ -12,7 +12,10 @@ Tolerances
 Stationary scenes: 1e-6 relative in D, area, inertia ratio and velocity. The old Newton
 is converged to round-off: re-converging with ``coupling_tol=1e-9`` (3D: ``newton_tol=1e-11``)
 changes nothing (``newton_error`` in the pin file), so 1e-6 leaves only room for round-off
-and a different linear solver.
+and a different linear solver. The Newton iterations may not exceed 1.5× the pinned count
+(+2): a wrong Jacobian (e.g. a broken fluid shape derivative) leaves the answer but not
+the convergence (tests/test_sim_3d.py checks the shape derivative against finite
+differences directly).
 
 Passages: the per-step Newton stops when the cell-displacement update is below
 ``coupling_tol·time_tol·a`` (1e-2 · 2e-4 · a by default, 1e-2 · 1e-3 · a for the loose
@@ -39,10 +42,11 @@ import pytest
 pytest.importorskip("skfem")
 pytest.importorskip("gmsh")
 
-STATIONARY_DEFAULT = ["stationary_l0", "stationary_l1", "stationary_square3d_coarse", "stationary_stiff_l0"]
+STATIONARY_DEFAULT = ["stationary_l0", "stationary_l1", "stationary_square3d_coarse", "stationary_e6000_l0",
+                      "stationary_ns_dense_l0"]
 STATIONARY_SLOW = ["stationary_l2", "stationary_square3d_l0"]
-PASSAGE_DEFAULT = ["inflow_l0_short", "outflow_l0_short", "inflow_stiff_l0", "inflow_viscous_l0",
-                   "inflow_viscous2_l0"]
+PASSAGE_DEFAULT = ["inflow_l0_short", "outflow_l0_short", "inflow_viscous_l0", "inflow_viscous2_l0",
+                   "outflow_channel_l0", "outflow_channel_ns_dense_l0"]
 PASSAGE_SLOW = ["inflow_l0", "outflow_l0", "inflow_l1", "outflow_l1", "inflow_viscous_l1", "inflow_viscous2_l1"]
 
 
@@ -57,6 +61,14 @@ def test_stationary_scene_equals_its_pin(pinned_run, pinned, case):
     assert pin["code_clean"], "pins must come from a committed, unmodified rtdc_analysis/"
     for col in ("deform", "area_um", "inert_ratio_raw", "velocity_m_s"):
         assert float(row[col]) == pytest.approx(pin[col], rel=1e-6), (case, col, pin["code_commit"])
+    # a wrong Jacobian changes the convergence, not the answer (halving the fluid shape derivative: 8 → 18
+    # iterations at level 0, 7 → 24 at level 1): the redesigned Newton may need fewer iterations, not more
+    assert _newton_iterations(pinned_run(case).parameters) <= 1.5 * pin["newton_iterations"] + 2, case
+
+
+def _newton_iterations(parameters) -> int:
+    """Newton iterations of a stationary run (today: ``coupling_iterations``, 3D ``newton_iterations``)."""
+    return int(parameters.get("newton_iterations", parameters.get("coupling_iterations")))
 
 
 def _spline_difference(x_a, y_a, x_b, y_b, n=400):
@@ -95,3 +107,6 @@ def test_passage_curve_equals_its_pin(pinned_run, pinned, case):
     dt, _ = _spline_difference(x, m["time_s"].to_numpy(), x_pin, np.asarray(pin["time_s"]))
     assert dt <= 20 * bound * pin["time_s"][-1], (case, dt)
     assert np.max(np.abs(m["volume_change"])) < 1e-8
+    # cost guard: the Newton iterations of all attempted steps must not grow (the redesign is to cut them)
+    total = sum(h.get("newton_iterations", 0) for h in res.history if isinstance(h, dict))
+    assert total <= 1.5 * pin["newton_iterations_total"] + 5, (case, total, pin["newton_iterations_total"])

@@ -234,10 +234,11 @@ def test_stiff_sphere_in_the_reservoir_moves_at_the_haberman_sayre_velocity():
 @pytest.fixture(scope="module")
 def stationary_then_outflow_start(pinned_run):
     """The outflow scene started in the middle of the channel: it must stay stationary."""
-    from rtdc_analysis.sim import simulate
-
-    stat = pinned_run("stationary_l0")  # simulate("stationary", 5.0, 1500.0, mesh_level=0), shared with its pin
-    res = simulate("outflow", 5.0, 1500.0, 0.1, mesh_level=0, x_start_um=120.0, x_end_um=135.0)
+    # simulate("stationary", 5.0, 1500.0, mesh_level=0) and
+    # simulate("outflow", 5.0, 1500.0, 0.1, mesh_level=0, x_start_um=120.0, x_end_um=135.0), shared with their pins
+    stat = pinned_run("stationary_l0")
+    res = pinned_run("outflow_channel_l0")
+    assert res.parameters["x_start_um"] == 120.0 and res.parameters["viscosity_pa_s"] == 0.1
     return stat, res
 
 

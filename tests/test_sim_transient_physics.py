@@ -198,16 +198,16 @@ def test_bdf2_kelvin_voigt_history_converges_at_second_order_at_finite_strain():
 # Part 2: short passages (mesh level 0, the runs shared with tests/test_sim_pins.py)
 # -------------------------------------------------------------------------------------
 # Cases (tests/pins/make_pins.py, re-run here with the stored arguments through ``pinned_run``):
-#   inflow_l0_short     r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s (the seed's reference cell), x = −25 → 30 µm
-#   outflow_l0_short    the same cell, from the stationary shape at x = 288 µm to 324 µm
-#   inflow_stiff_l0     r = 5 µm, E = 3 kPa, η_c = 0.03125 Pa s, x = −15 → 45 µm (stationary by ~35 µm)
+#   inflow_l0_short     r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s (the seed's reference cell), x = −25 → 30 µm,
+#                       time_tol 1e-3, 2 radii per step
+#   outflow_l0_short    the same cell, from the stationary shape at x = 288 µm to 324 µm, default steps
 #   inflow_viscous_l0   r = 5 µm, E = 6 kPa, η_c = 0.5 Pa s, x = −15 → 120 µm, time_tol 1e-3, 2 radii per step
+#                       (stiff: τ_a ≈ 90 µs, stationary by ~100 µm)
 #   inflow_viscous2_l0  the same with η_c = 1 Pa s
 # (each cell starts at rest, as the inflow scene does, a short way before the inlet to keep the runs cheap).
 # τ_a is the project's Kelvin–Voigt fit (rtdc_analysis.relax.fit_relaxation_curve) of I² = inert_ratio_raw²
 # over x = 20 … 120 µm with the simulation time as the clock (seed §3.5 fits from 50 µm; the viscous
-# cells here relax over ~15–35 µm, so the window starts earlier; stiff enough that τ_a is below half the
-# window, where the fit calls τ identified).
+# cells here relax over ~15–35 µm of travel, so the window starts earlier).
 _VISCOUS = ("inflow_viscous_l0", "inflow_viscous2_l0")
 
 
@@ -223,34 +223,38 @@ def _tau_a(result, window=(20.0, 120.0)):
     return fit.tau_s
 
 
-@pytest.mark.parametrize("case", ["inflow_l0_short", "inflow_stiff_l0"])
-def test_inflow_deformation_peaks_at_the_channel_inlet(pinned_run, case):
-    """Seed §3.4, Fig. 3.6: D peaks at the channel inlet (x = 0), well above the stationary D, then relaxes."""
+@pytest.mark.parametrize("case, stationary, peak_factor, drop", [
+    ("inflow_l0_short", "stationary_l0", 1.6, 0.6),  # measured: 1.75× (from −25 µm; 2.1× from −100 µm), 0.47
+    ("inflow_viscous_l0", "stationary_e6000_l0", 1.3, 0.7),  # measured: 1.49×, 0.55
+])
+def test_inflow_deformation_peaks_at_the_channel_inlet(pinned_run, case, stationary, peak_factor, drop):
+    """Seed §3.4, Fig. 3.6: D peaks at the channel inlet (x = 0), well above the stationary D, then falls."""
     res = pinned_run(case)
-    stat = pinned_run("stationary_l0" if case == "inflow_l0_short" else "stationary_stiff_l0")
+    stat = pinned_run(stationary)
     m = res.measures
     assert res.complete
     x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
     k = int(np.argmax(d))
     assert abs(x[k]) < 5.0, x[k]
-    assert d[k] > 1.6 * stat.deform  # 1.75× (reference cell from −25 µm; 2.1× from −100 µm), 3.3× (stiff cell)
-    assert np.interp(20.0, x, d) < 0.6 * d[k]  # a peak, not a plateau: 4 radii later D has fallen by > 40 %
+    assert d[k] > peak_factor * stat.deform
+    assert np.interp(20.0, x, d) < drop * d[k]  # a peak, not a plateau: 4 radii later D has fallen
     assert np.max(np.abs(m["volume_change"])) < 1e-8
 
 
 def test_the_passage_relaxes_to_the_stationary_scene_after_the_inlet(pinned_run):
-    """A stiff, low-viscosity cell (τ = η_c/E = 10 µs) is stationary ~40 µm after the inlet: its D, inertia
-    ratio and velocity there equal those of the stationary scene (the co-moving steady solver, an independent
-    solver) on the same mesh level, within level 0's mesh error (stationary D: 1.1 % from the mesh limit;
-    measured here: +0.3 % in D; the two solvers use different fluid meshes); and the passage has stopped
-    changing (D within 1e-3 over the last 10 µm). (The inertia ratio relaxes more slowly: not yet here.)"""
-    res = pinned_run("inflow_stiff_l0")
-    stat = pinned_run("stationary_stiff_l0").measures.iloc[0]
+    """A stiff cell (E = 6 kPa, η_c = 0.5 Pa s, τ_a ≈ 90 µs ≈ 16 µm of travel) is stationary ~100 µm after the
+    inlet: its D, inertia ratio, velocity and area there equal those of the stationary scene (the co-moving
+    steady solver, an independent solver) on the same mesh level, within level 0's mesh error (stationary D:
+    1.1 % from the mesh limit; measured here: +0.24 % in D, the two solvers use different fluid meshes); and
+    the passage has stopped changing (D within 1e-3 over the last 10 µm)."""
+    res = pinned_run("inflow_viscous_l0")
+    stat = pinned_run("stationary_e6000_l0").measures.iloc[0]
     m = res.measures
     tail = m[m["x_um"] >= m["x_um"].iloc[-1] - 10.0]
     assert len(tail) >= 2
     assert np.ptp(tail["deform"]) < 1e-3 * stat["deform"]
     assert tail["deform"].iloc[-1] == pytest.approx(stat["deform"], rel=1e-2)
+    assert tail["inert_ratio_raw"].iloc[-1] - 1 == pytest.approx(stat["inert_ratio_raw"] - 1, rel=5e-2)
     assert tail["velocity_m_s"].iloc[-1] == pytest.approx(stat["velocity_m_s"], rel=2e-3)
     assert tail["area_um"].iloc[-1] == pytest.approx(stat["area_um"], rel=1e-3)
 
@@ -315,3 +319,68 @@ def test_outflow_shows_the_second_deformation_peak_behind_the_outlet(pinned_run)
     before = (x > 290.0) & (x < 305.0)
     assert d[before].min() < 0.9 * d_stat  # the relaxation before the compression
     assert np.max(np.abs(m["volume_change"])) < 1e-8
+
+
+def test_navier_stokes_passage_has_the_inertia_effect_of_the_stationary_solver(pinned_run):
+    """inertia=True (ALE Navier–Stokes on the moving mesh, ρ(∂u/∂t + (u − w_m)·∇u)) against Stokes, at 10× the
+    buffer's density (Re ≈ 3: the effect is ~1 % in D, far above the Newton tolerance).
+
+    The outflow scene started mid-channel (x = 120 → 135 µm) from the stationary shape carries the cell with
+    the same inertia effect as the stationary co-moving solver (an independent, steady formulation with
+    ρ(u − U)·∇u): the cell slows by dv (stationary −3.9e-5 m/s; passage −4.4 … −5.0e-5) and elongates by dD
+    (stationary +7.2e-5; passage +7.1 … +8.5e-5, the passage's own mesh drifting it). Dropping the ALE frame
+    velocity w_m leaves a spurious ρ w_m·∇u: dv −3.1e-5 → +0.7e-5, dD up to +9.9e-5.
+    """
+    stokes = pinned_run("outflow_channel_l0").measures
+    ns = pinned_run("outflow_channel_ns_dense_l0").measures
+    st_s = pinned_run("stationary_l0").measures.iloc[0]
+    st_ns = pinned_run("stationary_ns_dense_l0").measures.iloc[0]
+    assert pinned_run("outflow_channel_ns_dense_l0").parameters["inertia"] is True
+    dv_stat = st_ns["velocity_m_s"] - st_s["velocity_m_s"]
+    dd_stat = st_ns["deform"] - st_s["deform"]
+    assert dv_stat < 0 < dd_stat  # inertia: slower and longer (stationary solver, benchmarks: +0.08 % D at ρ_water)
+    assert ns["deform"].iloc[0] == pytest.approx(st_ns["deform"], rel=1e-6)  # the NS start is the NS stationary shape
+    x = np.linspace(122.0, min(stokes["x_um"].iloc[-1], ns["x_um"].iloc[-1]), 8)
+    dv = np.interp(x, ns["x_um"], ns["velocity_m_s"]) - np.interp(x, stokes["x_um"], stokes["velocity_m_s"])
+    dd = np.interp(x, ns["x_um"], ns["deform"]) - np.interp(x, stokes["x_um"], stokes["deform"])
+    assert np.all((dv / dv_stat > 0.8) & (dv / dv_stat < 1.5)), dv / dv_stat
+    assert np.all((dd / dd_stat > 0.9) & (dd / dd_stat < 1.3)), dd / dd_stat
+
+
+# -------------------------------------------------------------------------------------
+# the full reference passages (slow: the pinned full runs, shared with tests/test_sim_pins.py)
+# -------------------------------------------------------------------------------------
+@pytest.mark.slow
+def test_full_reference_inflow_peak_relaxation_and_stationary_end(pinned_run):
+    """r = 5 µm, E = 1.5 kPa, η_c = 0.125 Pa s, x = −100 → 300 µm on mesh level 0 (the seed's Fig. 3.6/3.12 cell).
+
+    The inlet peak within a few µm of x = 0 at > 2× the stationary D; D at 250 µm equals the stationary scene
+    (independent co-moving solver, same level) within 0.5 % (benchmarks: −0.03 %); η_a = E·τ_a of I² over
+    50 … 250 µm (seed §3.5 window) is 1.3 … 1.9 η_c (benchmarks: 1.59; seed Fig. 3.12b: ≈ 2η_c at
+    0.06 Pa s, → η_c at high η_c): a doubled Kelvin–Voigt term gives ≈ 2.6.
+    """
+    res = pinned_run("inflow_l0")
+    stat = pinned_run("stationary_l0")
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    k = int(np.argmax(d))
+    assert abs(x[k]) < 5.0 and d[k] > 2.0 * stat.deform
+    assert np.interp(250.0, x, d) == pytest.approx(stat.deform, rel=5e-3)
+    eta_a_over_eta = 1500.0 * _tau_a(res, window=(50.0, 250.0)) / 0.125
+    assert 1.3 < eta_a_over_eta < 1.9
+
+
+@pytest.mark.slow
+def test_full_reference_outflow_relaxes_after_the_second_peak(pinned_run):
+    """The reference cell's outflow (x = 250 → 400 µm, level 0): the minimum near the outlet, the second peak
+    behind it (seed §3.4), then relaxation towards the sphere (D at the end below a third of the peak)."""
+    res = pinned_run("outflow_l0")
+    m = res.measures
+    assert res.complete
+    x, d = m["x_um"].to_numpy(), m["deform"].to_numpy()
+    behind = x > 300.0
+    k = int(np.flatnonzero(behind)[np.argmax(d[behind])])
+    assert 305.0 < x[k] < 325.0 and d[k] > 1.5 * d[0]
+    assert d[(x > 290.0) & (x < 305.0)].min() < 0.9 * d[0]
+    assert d[-1] < d[k] / 3

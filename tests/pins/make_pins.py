@@ -68,8 +68,8 @@ CASES = {
     "stationary_square3d_coarse": ("default", "stationary", 5.0, 1500.0, None, "square3d",
                                    dict(mesh_level=0, **COARSE_3D)),
     "stationary_square3d_l0": ("slow", "stationary", 5.0, 1500.0, None, "square3d", dict(mesh_level=0)),
-    # the end state of the stiff passage below (independent co-moving solver, same mesh level)
-    "stationary_stiff_l0": ("default", "stationary", 5.0, 3000.0, None, "axisymmetric", dict(mesh_level=0)),
+    # the end state of the stiff viscous passage below (independent co-moving solver, same mesh level)
+    "stationary_e6000_l0": ("default", "stationary", 5.0, 6000.0, None, "axisymmetric", dict(mesh_level=0)),
     # -- passages -------------------------------------------------------------------------------------
     # reference case, shortened for the default suite: the inlet peak and the start of the relaxation (loose
     # steps); the outlet minimum and the second peak (default steps: with loose ones a 10× tighter Newton
@@ -78,11 +78,8 @@ CASES = {
                         dict(mesh_level=0, x_start_um=-25.0, x_end_um=30.0, **LOOSE)),
     "outflow_l0_short": ("default", "outflow", 5.0, 1500.0, 0.125, "axisymmetric",
                          dict(mesh_level=0, x_start_um=288.0, x_end_um=324.0)),
-    # stiff, low-viscosity cell: stationary within ~40 µm after the inlet
-    "inflow_stiff_l0": ("default", "inflow", 5.0, 3000.0, 0.03125, "axisymmetric",
-                        dict(mesh_level=0, x_start_um=-15.0, x_end_um=45.0, **LOOSE)),
-    # viscous cells (the Kelvin–Voigt branch dominates τ_a): η_c and 2η_c; stiff enough (τ_a ≈ 90, 185 µs)
-    # that τ_a is identified by the fit within the short channel section (τ < half the window)
+    # viscous cells (the Kelvin–Voigt branch dominates τ_a): η_c and 2η_c; stiff enough (τ_a ≈ 90, 180 µs)
+    # that the relaxation fits into the short channel section; the first is stationary by ~100 µm
     "inflow_viscous_l0": ("default", "inflow", 5.0, 6000.0, 0.5, "axisymmetric",
                           dict(mesh_level=0, x_start_um=-15.0, x_end_um=120.0, **LOOSE)),
     "inflow_viscous2_l0": ("default", "inflow", 5.0, 6000.0, 1.0, "axisymmetric",
@@ -91,6 +88,16 @@ CASES = {
                           dict(mesh_level=1, x_start_um=-15.0, x_end_um=120.0, **LOOSE)),
     "inflow_viscous2_l1": ("reference", "inflow", 5.0, 6000.0, 1.0, "axisymmetric",
                            dict(mesh_level=1, x_start_um=-15.0, x_end_um=120.0, **LOOSE)),
+    # Navier–Stokes (inertia=True) against Stokes in the channel: the outflow scene started mid-channel from the
+    # stationary shape (Stokes: the run of tests/test_sim_transient.py), at 10× the buffer's density (Re ≈ 3)
+    # so that the inertia effect (~1 % in D) stands far above the Newton tolerance
+    "outflow_channel_l0": ("default", "outflow", 5.0, 1500.0, 0.1, "axisymmetric",
+                           dict(mesh_level=0, x_start_um=120.0, x_end_um=135.0)),
+    "stationary_ns_dense_l0": ("default", "stationary", 5.0, 1500.0, None, "axisymmetric",
+                               dict(mesh_level=0, inertia=True, fluid_density_kg_m3=1e4)),
+    "outflow_channel_ns_dense_l0": ("default", "outflow", 5.0, 1500.0, 0.1, "axisymmetric",
+                                    dict(mesh_level=0, x_start_um=120.0, x_end_um=135.0, inertia=True,
+                                         fluid_density_kg_m3=1e4)),
     # the full reference passages (slow tests)
     "inflow_l0": ("slow", "inflow", 5.0, 1500.0, 0.125, "axisymmetric", dict(mesh_level=0)),
     "outflow_l0": ("slow", "outflow", 5.0, 1500.0, 0.125, "axisymmetric", dict(mesh_level=0)),
@@ -99,7 +106,7 @@ CASES = {
 }
 
 #: passage cases whose Newton sensitivity (coupling_tol 1e-2 → 1e-3) is measured (the short default ones)
-SENSITIVITY_CASES = ("inflow_l0_short", "outflow_l0_short", "inflow_stiff_l0", "inflow_viscous_l0")
+SENSITIVITY_CASES = ("inflow_l0_short", "outflow_l0_short", "inflow_viscous_l0", "outflow_channel_ns_dense_l0")
 
 
 def _git(*args) -> str:
@@ -162,6 +169,8 @@ def record(name: str) -> dict:
     if scene == "stationary":
         row = m.iloc[0]
         entry.update({c: float(row[c]) for c in cols if c in m})
+        p = res.parameters  # the 3D scene calls them newton_iterations, the axisymmetric one coupling_iterations
+        entry["newton_iterations"] = int(p.get("newton_iterations", p.get("coupling_iterations")))
         # the 3D scene calls its tolerance newton_tol (default 1e-8), the axisymmetric one coupling_tol (1e-4)
         tight_kw = {"newton_tol": 1e-11} if geometry == "square3d" else {"coupling_tol": 1e-9}
         tight, _, _ = run(name, **tight_kw)
@@ -173,6 +182,9 @@ def record(name: str) -> dict:
         entry.update({c: m[c].astype(float).tolist() for c in cols})
         entry["steps"] = int(res.parameters["steps"])
         entry["rejected_steps"] = int(res.parameters["rejected_steps"])
+        # Newton iterations of all attempted steps (accepted and rejected)
+        entry["newton_iterations_total"] = int(sum(h.get("newton_iterations", 0) for h in res.history
+                                                   if isinstance(h, dict)))
         entry["complete"] = bool(res.complete)
         entry.update(tau_fit(name, m))
         k = int(np.argmax(m["deform"].to_numpy()))
