@@ -22,28 +22,43 @@ section header below.
 """
 from __future__ import annotations
 
-import json
-import pathlib
-
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
 
 pytest.importorskip("skfem")
 
-PINS = pathlib.Path(__file__).parent / "pins" / "transient_pins.json"
-
 
 # -------------------------------------------------------------------------------------
 # Part 1: the Kelvin–Voigt material under a known load
 # -------------------------------------------------------------------------------------
+def _time_stepping():
+    """The module with the passage's ``bdf2_coefficients`` and ``inflow_ramp`` (public API, either layout)."""
+    try:  # after the redesign (issue #13)
+        from rtdc_analysis.sim import timestepping
+
+        return timestepping
+    except ImportError:  # 362b94d
+        from rtdc_analysis.sim import transient
+
+        return transient
+
+
 class _Bar:
     """A homogeneously stretched specimen: axisymmetric cylinder (L × R₀) or a cube (3D)."""
 
     def __init__(self, geometry: str, emodulus_pa: float, viscosity_pa_s: float, length_m: float = 2e-6):
         from skfem import (
-            Basis, ElementTetP1, ElementTetP2, ElementTriP1, ElementTriP2, ElementVector, FacetBasis, LinearForm,
-            MeshTet, MeshTri,
+            Basis,
+            ElementTetP1,
+            ElementTetP2,
+            ElementTriP1,
+            ElementTriP2,
+            ElementVector,
+            FacetBasis,
+            LinearForm,
+            MeshTet,
+            MeshTri,
         )
 
         from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
@@ -87,11 +102,11 @@ class _Bar:
         Exactly the passage's Kelvin–Voigt history: S* = −(a₁Sⁿ + a₂Sⁿ⁻¹)/a₀, Δt_eff = 1/a₀.
         """
         if bdf2 is None:
-            from rtdc_analysis.sim.transient import bdf2_coefficients as bdf2
+            bdf2 = _time_stepping().bdf2_coefficients
         mat, basis = self.material, self.basis
         x = np.zeros(basis.N)
         s_rest = self.stress_iso(x)
-        (x_p, s_p), (x_n, s_n) = (x, s_rest), (x, s_rest)
+        x_n, s_n, s_p = x, s_rest, s_rest  # the cell has no inertia: its only memory is S_iso (3.7)
         dt_prev = times_s[1] - times_s[0]  # the state at rest before t = 0
         strain = [0.0]
         for k in range(1, len(times_s)):
@@ -109,7 +124,7 @@ class _Bar:
                     break
             else:
                 raise AssertionError("Newton did not converge in the creep test")
-            (x_p, s_p), (x_n, s_n) = (x_n, s_n), (y, self.stress_iso(y))
+            x_n, s_n, s_p = y, self.stress_iso(y), s_n
             dt_prev = dt
             strain.append(float(np.mean(y[self.end_dofs])) / self.length_m)
         return np.array(strain)
@@ -140,8 +155,8 @@ def test_kelvin_voigt_creep_and_recovery_have_the_time_constant_eta_over_e(geome
 
     Reference: σ = E(ε + τε̇) ⇒ ε = ε∞(1 − e^(−t/τ)), recovery ∝ e^(−t/τ), τ = η_c/E (seed (3.7), §3.5).
     The project's Kelvin–Voigt fit (:func:`rtdc_analysis.relax.fit_kelvin_voigt`) of both halves must
-    return η_c/E to 0.5 % (BDF2 at τ/20: 0.05 %; backward Euler would give +2.5 %, a doubled viscous term
-    +100 %); ε∞ = σ/E to 0.1 % and full recovery.
+    return η_c/E to 0.5 % (BDF2 at τ/20, measured: +0.04 %, −0.05 %; backward Euler gives +2.5 %, a doubled
+    viscous term +100 %); ε∞ = σ/E to 0.1 % and full recovery.
     """
     from rtdc_analysis.relax import fit_kelvin_voigt
 
@@ -160,8 +175,9 @@ def test_kelvin_voigt_creep_and_recovery_have_the_time_constant_eta_over_e(geome
     assert recovery.tau_s == pytest.approx(tau, rel=5e-3)
     assert creep.eps1 == pytest.approx(sigma / E, rel=1e-3)  # E ε∞ = σ (μ = E/3, incompressible)
     assert abs(recovery.eps1) < 1e-3 * sigma / E
-    # the curve itself, once the start transient of the load step has decayed (t ≥ τ)
-    late = on & (times >= tau)
+    # the curve itself, once the start transient of the load step has decayed: BDF2 started from rest under a
+    # step load is first order in its first step (2.6 %·e^(−t/τ) here; measured 0.33 % at t ≥ 2τ)
+    late = on & (times >= 2 * tau)
     analytic = sigma / E * (1 - np.exp(-times[late] / tau))
     assert np.max(np.abs(strain[late] - analytic)) < 1e-2 * sigma / E
 
@@ -169,10 +185,10 @@ def test_kelvin_voigt_creep_and_recovery_have_the_time_constant_eta_over_e(geome
 def test_bdf2_kelvin_voigt_history_converges_at_second_order_at_finite_strain():
     """Smooth load ramp to 0.3 E (λ → 1.1), alternating steps h, 2h (ω = 2, ½: the variable-step formula
     matters), h halved twice: the error against the finite-strain ODE of the homogeneous bar must fall
-    as h² (backward-Euler coefficients give h¹; a wrong τ or a wrong Ṡ_iso gives no convergence).
+    as h² (measured orders 1.88, 1.95, finest error 6e-4; backward-Euler coefficients give 0.92, 0.96; a
+    wrong τ or a wrong Ṡ_iso gives no convergence).
     """
-    from rtdc_analysis.sim.transient import inflow_ramp
-
+    inflow_ramp = _time_stepping().inflow_ramp
     E, eta = 1500.0, 0.125
     tau = eta / E
     bar = _Bar("axisymmetric", E, eta)
