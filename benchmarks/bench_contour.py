@@ -252,7 +252,7 @@ def main(argv=None):
     fig.tight_layout()
     out = HERE / "bench_contour.png"
     fig.savefig(out, dpi=120)
-    print(f"\nD_even/D_odd error vs N̄: " + ", ".join(
+    print("\nD_even/D_odd error vs N̄: " + ", ".join(
         f"{nr}: {e:.1e} ({c:.1f} µs)" for nr, e, c in zip(res_list, errs, costs)))
     print(f"chart: {out}")
 

@@ -185,7 +185,7 @@ def _reference(rows):
 
 def _convergence_table(rows):
     ref = _reference(rows)
-    print(f"\nreference (finest mesh + time correction): " + ", ".join(f"{k} {v:.6g}" for k, v in ref.items()))
+    print("\nreference (finest mesh + time correction): " + ", ".join(f"{k} {v:.6g}" for k, v in ref.items()))
     hdr = (f"{'run':<24} {'wall s':>7} {'steps':>5} {'|ΔV/V|max':>9} {'D_peak':>8} {'err':>8} {'D(250)':>8} "
            f"{'vs stat.':>9} {'τ_a µs':>7} {'err':>8}")
     print(hdr)

@@ -2,9 +2,18 @@
 
 Real recordings live in ``../shared/data`` (read-only); tests never write there.
 A missing data folder is a test failure, not a skip: CI must not pass silently.
+
+The same holds for the test-time references (dclab's look-up tables
+HE-2D-FEM-22, HE-3D-FEM-22, LE-2D-FEM-19 and its viscosity model, dcnum,
+dask.distributed, all in the ``test`` extra that CI installs): the tests reach
+them through ``pytest.importorskip``, which skips on a developer's machine
+without them, but when the environment variable ``CI`` is set (any value but
+"", "0", "false", "no") such a skip is reported as a failure instead
+(:func:`pytest_runtest_makereport`, :func:`pytest_make_collect_report`).
 """
 from __future__ import annotations
 
+import os
 import pathlib
 
 import pytest
@@ -99,3 +108,83 @@ def slow_writer(folder, target, wait_s: float, n: int, *, wait: bool = True):
             pytest.fail("the writer never started writing")
         time.sleep(0.02)
     return proc
+
+
+# -- in CI, a missing reference package fails instead of skipping -----------------------
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no")
+
+
+def _is_import_skip(excinfo) -> bool:
+    """A skip raised by ``pytest.importorskip`` ("could not import 'dclab…'")."""
+    return (excinfo is not None and excinfo.errisinstance(pytest.skip.Exception)
+            and "could not import" in str(excinfo.value))
+
+
+_CI_MESSAGE = "CI is set: a missing test-time reference package is a failure, not a skip "
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and _in_ci() and _is_import_skip(call.excinfo):
+        report.outcome = "failed"
+        report.longrepr = _CI_MESSAGE + f"({call.excinfo.value})"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and _in_ci():
+        # a module-level importorskip: longrepr is (path, line, "Skipped: could not import …")
+        message = str(report.longrepr[2]) if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        if "could not import" in message:
+            report.outcome = "failed"
+            report.longrepr = _CI_MESSAGE + f"({message})"
+
+
+# -- pinned simulator cases (tests/pins/*.json, made by tests/pins/make_pins.py) ------------------
+PINS_DIR = ROOT / "tests" / "pins"
+
+
+def load_pin(name: str) -> dict:
+    """The stored case ``name`` of tests/pins/stationary_pins.json or transient_pins.json."""
+    import json
+
+    for fname in ("stationary_pins.json", "transient_pins.json"):
+        path = PINS_DIR / fname
+        if path.exists():
+            cases = json.loads(path.read_text())["cases"]
+            if name in cases:
+                return cases[name]
+    pytest.fail(f"no pinned case {name!r} in {PINS_DIR} (run tests/pins/make_pins.py --case {name})")
+
+
+@pytest.fixture(scope="session")
+def pinned_run():
+    """``pinned_run(name)``: the SimulationResult of a pinned case re-run with exactly its stored arguments.
+
+    Once per test session: the short passages and the coarse 3D point serve the pin comparisons
+    (tests/test_sim_pins.py), the physics checks (tests/test_sim_transient_physics.py) and
+    tests/test_sim_3d.py alike.
+    """
+    cache: dict = {}
+
+    def get(name: str):
+        if name not in cache:
+            from rtdc_analysis.sim import simulate
+
+            case = load_pin(name)
+            cache[name] = simulate(case["scene"], case["radius_um"], case["emodulus_pa"], case["viscosity_pa_s"],
+                                   geometry=case["geometry"], **case["keywords"])
+        return cache[name]
+
+    return get
+
+
+@pytest.fixture(scope="session")
+def pinned():
+    """``pinned(name)``: the stored dict of a pinned case (arguments, commit, results)."""
+    return load_pin

@@ -1,7 +1,6 @@
 """Contour measures against analytic shapes, invariances and bad input."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest

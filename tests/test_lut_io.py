@@ -77,7 +77,7 @@ def test_write_then_dclab_reads_it(tmp_path):
 @pytest.mark.parametrize("ident", SHIPPED)
 def test_rewritten_shipped_table_gives_dclab_same_moduli(tmp_path, ident):
     # dclab's files hold 6 significant digits: our default format reproduces them
-    path = lutio.write_lut(tmp_path / f"lut_copy.txt", lutio.read_lut(ident))
+    path = lutio.write_lut(tmp_path / "lut_copy.txt", lutio.read_lut(ident))
     np.testing.assert_array_equal(dclab_em.load_mtext(path)[0], dclab_em.load_lut(ident)[0])
     rng = np.random.default_rng(0)
     area, deform = rng.uniform(30, 250, 500), rng.uniform(0.005, 0.1, 500)

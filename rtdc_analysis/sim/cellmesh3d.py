@@ -198,7 +198,6 @@ def _gmsh_tetrahedra(a, hw, hh, up, down, sizes):
         for i, (name, surfs) in enumerate(groups.items()):
             gmsh.model.addPhysicalGroup(2, surfs, 10 + i, name)
 
-        field = gmsh.model.mesh.field
         cell_only, fluid_only = _interface_size_fields(3, groups["interface"], cell_vol, fluid_vol, sizes,
                                                        fluid_grading_um=2.5 * min(hw, hh) + 0.5 * a,
                                                        cell_grading_um=0.5 * a, sampling=60)

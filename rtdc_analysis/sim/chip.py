@@ -298,7 +298,8 @@ class ChipFlow:
         cell_type = "tetra" if self.mesh.dim() == 3 else "triangle"
         point_data = {"velocity_m_s": vel, "speed_m_s": np.linalg.norm(vel, axis=1), "pressure_pa": pres}
         if self.model == "depth-averaged":
-            point_data["midplane_velocity_m_s"] = vel * _slit_shape(0.0, self.geometry.height_um * UM, self.fluid.flow_index)
+            point_data["midplane_velocity_m_s"] = vel * _slit_shape(0.0, self.geometry.height_um * UM,
+                                                                    self.fluid.flow_index)
         meshio.write(str(path), meshio.Mesh(pts, [(cell_type, self.mesh.t.T)], point_data=point_data))
         return str(path)
 

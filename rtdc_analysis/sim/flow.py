@@ -405,7 +405,8 @@ def developed_flow(
         u_mean = Q / (4 * a * b)
         gamma_ref = 6.0 * u_mean / (2 * min(a, b))
         res = _solve_section(
-            basis, lambda b_: 1.0, 4.0, Q, fluid.consistency_pa_sn, fluid.flow_index, fluid.shear_rate_sq_floor_s2, gamma_ref,
+            basis, lambda b_: 1.0, 4.0, Q, fluid.consistency_pa_sn, fluid.flow_index, fluid.shear_rate_sq_floor_s2,
+            gamma_ref,
             wall, rtol=rtol, max_iter=max_iter, name="developed duct flow",
         )
         u, G = res.x[: basis.N], float(res.x[basis.N])

@@ -150,7 +150,8 @@ class PowerLawFluid:
         if not (math.isfinite(self.consistency_pa_sn) and self.consistency_pa_sn > 0):
             raise ValueError(f"consistency_pa_sn must be a positive number, got {self.consistency_pa_sn!r}")
         if not (math.isfinite(self.flow_index) and self.flow_index > 0):
-            raise ValueError(f"flow_index (the flow behaviour index n) must be positive (1 is Newtonian), got {self.flow_index!r}")
+            raise ValueError("flow_index (the flow behaviour index n) must be positive (1 is Newtonian), "
+                             f"got {self.flow_index!r}")
         if not (math.isfinite(self.density_kg_m3) and self.density_kg_m3 >= 0):
             raise ValueError(f"density_kg_m3 must be >= 0, got {self.density_kg_m3!r}")
         if not (math.isfinite(self.shear_rate_sq_floor_s2) and self.shear_rate_sq_floor_s2 > 0):
@@ -187,7 +188,8 @@ class PowerLawFluid:
             return 0.0 * g
         active = g > self.shear_rate_sq_floor_s2
         gb = np.where(active, g, self.shear_rate_sq_floor_s2)
-        return np.where(active, 0.5 * (self.flow_index - 1.0) * self.consistency_pa_sn * gb ** (0.5 * (self.flow_index - 3.0)), 0.0)
+        n = self.flow_index
+        return np.where(active, 0.5 * (n - 1.0) * self.consistency_pa_sn * gb ** (0.5 * (n - 3.0)), 0.0)
 
     def viscosity_and_derivative(self, shear_rate_sq_s2):
         """(η, dη/d(γ̇²)) in one call."""

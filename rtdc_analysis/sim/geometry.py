@@ -361,7 +361,7 @@ def funnel_mesh(geometry: ChipGeometry = ChipGeometry(), *, channel_cells: int =
         lines = [geo.addLine(axis_pts[0], axis_pts[1]), geo.addLine(axis_pts[1], wall_pts[0])]
         lines += [geo.addLine(wall_pts[k], wall_pts[k + 1]) for k in range(len(wall_pts) - 1)]
         lines.append(geo.addLine(wall_pts[-1], axis_pts[0]))
-        surf = geo.addPlaneSurface([geo.addCurveLoop(lines)])
+        geo.addPlaneSurface([geo.addCurveLoop(lines)])
         geo.synchronize()
         field = gmsh.model.mesh.field
         box = field.add("Box")

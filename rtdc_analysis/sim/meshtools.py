@@ -172,7 +172,8 @@ class MeshMotion:
         if self._parts is None:
             self._parts = []
             for free, fixed in zip(self.free, self.fixed):
-                self._parts.append((free, fixed, factorize(self.K[free][:, free], self.linear_method, symmetric_structure=True),
+                fac = factorize(self.K[free][:, free], self.linear_method, symmetric_structure=True)
+                self._parts.append((free, fixed, fac,
                                     self.K[free][:, fixed]))
         return self._parts
 

@@ -239,7 +239,8 @@ def choose_model(radius_um: float, emodulus_pa: float, tolerance: float, error_m
     if correction is not None and correction.max_error <= tolerance:
         return ModelChoice("axisymmetric+correction", correction.max_error,
                            f"axisymmetric error {100 * err:.3g} % > {100 * tolerance:.3g} %, the fitted correction's "
-                           f"residual {100 * correction.max_error:.3g} % meets it", MODEL_COST_S["axisymmetric+correction"])
+                           f"residual {100 * correction.max_error:.3g} % meets it",
+                           MODEL_COST_S["axisymmetric+correction"])
     return ModelChoice("square3d", 0.0, f"axisymmetric error {100 * err:.3g} % > {100 * tolerance:.3g} %"
                        + ("" if correction is None else
                           f" and the correction's residual {100 * correction.max_error:.3g} % too"),

@@ -294,7 +294,8 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
                     theta = np.inf
                 except (ArithmeticError, ValueError, np.linalg.LinAlgError):
                     theta = np.inf
-                limit = reused_contraction if reused else (full_step_contraction if alpha == 1.0 else 1.0 - 0.25 * alpha)
+                limit = (reused_contraction if reused
+                         else (full_step_contraction if alpha == 1.0 else 1.0 - 0.25 * alpha))
                 if np.isfinite(theta) and theta <= limit:
                     break
                 alpha *= 0.5

@@ -172,7 +172,11 @@ def _inflow_profile(domain, flow_rate_m3_s, buffer, source: str):
     V = flow.velocity_at_m(P)
     ux, ur = V[0], V[1]
     ux[-1] = ur[-1] = 0.0
-    return lambda X: np.vstack([np.interp(np.asarray(X[1], float), r_s, ux), np.interp(np.asarray(X[1], float), r_s, ur)])
+    def profile(X):
+        r = np.asarray(X[1], float)
+        return np.vstack([np.interp(r, r_s, ux), np.interp(r, r_s, ur)])
+
+    return profile
 
 
 _CHIP_CACHE: dict = {}
@@ -188,7 +192,8 @@ def _chip_flow(chip, flow_rate_m3_s, buffer):
         # the funnel model merges the three inlets; their split does not matter in it
         _CHIP_CACHE[key] = solve_chip_flow(chip, "axisymmetric", sample_flow_ul_s=q_ul_s / 4,
                                            sheath_flow_ul_s=3 * q_ul_s / 8,
-                                           consistency_pa_sn=buffer.consistency_pa_sn, flow_index=buffer.flow_index, density_kg_m3=buffer.density_kg_m3,
+                                           consistency_pa_sn=buffer.consistency_pa_sn, flow_index=buffer.flow_index,
+                                           density_kg_m3=buffer.density_kg_m3,
                                            inertia=buffer.density_kg_m3 > 0)
     return _CHIP_CACHE[key]
 
@@ -216,7 +221,9 @@ class Passage:
         self.scene = scene
         n = scene.numerics
         self.numerics = n
-        chip = ChipGeometry(channel_width_um=scene.channel.width_um) if scene.channel.chip is None else scene.channel.chip
+        chip = scene.channel.chip
+        if chip is None:
+            chip = ChipGeometry(channel_width_um=scene.channel.width_um)
         self.domain = PassageDomain(chip, *scene.channel.roi_um)
         R_c_um = self.domain.channel_radius_um
         r_um = scene.cell.radius_um
@@ -464,8 +471,7 @@ class Passage:
             if ramp_last != ramp_new:  # the inflow ramp: the last field scaled to the new inflow
                 y = self._scaled(mesh.fluid, ys[-1], ramp_new / ramp_last if ramp_last > 0 else 1.0)
             elif len(ys) == 3 and all(s[3] == ramp_new for s in mesh.states[-3:]):
-                s_n, s_p, s_pp = self.states[-1], self.states[-2], self.states[-3]
-                w = extrapolation_weights(self.dt, s_n.dt, s_p.dt)
+                w = extrapolation_weights(self.dt, self.states[-1].dt, self.states[-2].dt)
                 y = w[0] * ys[-1] + w[1] * ys[-2] + w[2] * ys[-3]
             else:
                 y = ys[-1].copy()

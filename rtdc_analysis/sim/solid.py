@@ -81,7 +81,8 @@ class NeoHookeanKelvinVoigt:
         if not (np.isfinite(self.emodulus_pa) and self.emodulus_pa > 0):
             raise ValueError(f"Young's modulus must be a positive number of Pa, got {self.emodulus_pa!r}")
         if self.bulk_modulus_pa is not None and not (self.bulk_modulus_pa > 0):
-            raise ValueError(f"bulk modulus must be positive (or None for incompressible), got {self.bulk_modulus_pa!r}")
+            raise ValueError("bulk modulus must be positive (or None for incompressible), "
+                             f"got {self.bulk_modulus_pa!r}")
         if not (np.isfinite(self.viscosity_pa_s) and self.viscosity_pa_s >= 0):
             raise ValueError(f"cell viscosity must be ≥ 0 Pa s, got {self.viscosity_pa_s!r}")
         if self.geometry not in GEOMETRIES:

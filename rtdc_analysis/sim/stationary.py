@@ -371,7 +371,8 @@ def simulate_stationary(scene, *, progress: bool = False) -> SimulationResult:
             "reference_volume_um3": model.volume_factor * state.reference_volume_m3 * 1e18,
             "n_fluid_dofs": int(state.fluid.N), "n_cell_dofs": int(cell.basis.N),
             "coupled_unknowns": int(linear[-1]["unknowns"]) if linear else 0,
-            "factorisation_bytes_estimate": float(max((s["estimated_bytes"] or 0.0) for s in linear)) if linear else 0.0,
+            "factorisation_bytes_estimate": (float(max((s["estimated_bytes"] or 0.0) for s in linear))
+                                             if linear else 0.0),
             "linear_solve_time_s": float(sum(s["time_s"] for s in linear)),
         })
         surface = surface_stresses(state.fluid, state.fluid_mesh, state.fluid_state, centroid_x_m)

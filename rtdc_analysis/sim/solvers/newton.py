@@ -59,7 +59,8 @@ def newton(
 
     Convergence: ‖R_free‖ ≤ max(atol, rtol·‖R_free(x0)‖), or the relative step
     ‖δx‖/‖x‖ ≤ step_rtol once the residual has dropped by 10⁶ (a solution to
-    round-off; mind that ‖x‖ mixes units — scale unknowns to similar sizes). ``symmetric_structure`` is passed to :func:`factorize`;
+    round-off; mind that ‖x‖ mixes units — scale unknowns to similar sizes).
+    ``symmetric_structure`` is passed to :func:`factorize`;
     ``progress`` prints one line per iteration (residual, step, linear solve time).
     Backtracking halves the step until ‖R‖ decreases (at most
     ``max_halvings`` times). With a direct solver the factorisation object is
