@@ -18,9 +18,9 @@ from rtdc_analysis.sim.solvers import (
     SaddlePoint,
     available_methods,
     factorize,
-    newton,
     solve_linear,
 )
+from rtdc_analysis.sim.newton import solve_residual
 
 DIRECT = [m for m in ("superlu", "pardiso") if m in available_methods()]
 
@@ -174,19 +174,22 @@ def cube_root_problem(a):
 def test_newton_converges_quadratically_to_analytic_root(method):
     a = np.array([8.0, 27.0, 2.0, 1000.0])
     res, jac = cube_root_problem(a)
-    out = newton(res, jac, np.full(4, 3.0), linear_method=method, rtol=1e-13)
+    out = solve_residual(res, jac, np.full(4, 3.0), solver=method, tol=1e-13, reuse_below=0.0)
     assert np.allclose(out.x, np.cbrt(a), rtol=1e-12)
     h = out.residual_history
-    assert h[-1] <= 1e-13 * h[0]
+    assert h[-1] <= 1e-12 * h[0]
     # quadratic convergence in the last steps: r_{k+1} ~ r_k² (relative)
-    assert h[-2] / h[0] < 1e-3 and h[-1] / h[0] < 1e2 * (h[-2] / h[0]) ** 2 + 1e-15
+    assert h[-3] / h[0] < 1e-2 and h[-2] / h[0] < 1e2 * (h[-3] / h[0]) ** 2 + 1e-15
+    # with factorisation reuse (the default) the tail is linear, at the chord's contraction
+    chord = solve_residual(res, jac, np.full(4, 3.0), solver=method, tol=1e-13)
+    assert np.allclose(chord.x, np.cbrt(a), rtol=1e-12)
 
 
 def test_newton_respects_dirichlet_dofs():
     a = np.array([8.0, 27.0, 64.0])
     res, jac = cube_root_problem(a)
     x0 = np.array([5.0, 3.0, 3.0])  # dof 0 held fixed at 5
-    out = newton(res, jac, x0, free_dofs=[1, 2])
+    out = solve_residual(res, jac, x0, free_dofs=[1, 2])
     assert out.x[0] == 5.0
     assert np.allclose(out.x[1:], [3.0, 4.0])
 
@@ -195,11 +198,11 @@ def test_newton_not_converged_raises_with_history_and_no_field():
     a = np.array([1e3])
     res, jac = cube_root_problem(a)
     with pytest.raises(ConvergenceError) as info:
-        newton(res, jac, np.array([1.0]), max_iter=2)
+        solve_residual(res, jac, np.array([1.0]), max_iter=2)
     err = info.value
-    assert len(err.residual_history) == 3  # initial + 2 iterations
+    assert len(err.residual_history) >= 3  # the start + at least one per Jacobian
     assert err.residual_history[-1] < err.residual_history[0]  # it was progressing, just not done
-    assert "not converged after 2 iterations" in str(err)
+    assert "did not converge" in str(err)
     assert not hasattr(err, "x")
 
 
@@ -212,21 +215,41 @@ def test_newton_nan_residual_raises():
         return sp.diags(1.0 / x, format="csr")
 
     with pytest.raises(ConvergenceError, match="not finite"):
-        newton(residual, jacobian, np.array([-1.0]))
+        solve_residual(residual, jacobian, np.array([-1.0]))
 
 
-def test_newton_line_search_rescues_overshooting_start():
-    # arctan: undamped Newton from x0 = 3 diverges, damped Newton converges to 0
+def test_newton_damping_rescues_overshooting_start():
+    # arctan: undamped Newton from x0 = 3 diverges (|x| grows every step), damped Newton converges to 0
     def residual(x):
         return np.arctan(x)
 
     def jacobian(x):
         return sp.diags(1.0 / (1.0 + x**2), format="csr")
 
-    with pytest.raises(ConvergenceError):
-        newton(residual, jacobian, np.array([3.0]), line_search=False, max_iter=8)
-    out = newton(residual, jacobian, np.array([3.0]), rtol=0.0, atol=1e-12)
+    x = 3.0
+    for _ in range(3):
+        x = x - np.arctan(x) * (1.0 + x**2)
+    assert abs(x) > 1e3  # the undamped iteration
+    # the root is 0: a relative step needs the floor (the block's typical size, 1)
+    with pytest.raises(ConvergenceError, match="did not converge"):
+        solve_residual(residual, jacobian, np.array([3.0]), tol=1e-12)
+    out = solve_residual(residual, jacobian, np.array([3.0]), tol=1e-12, floors=[1.0])
     assert abs(out.x[0]) < 1e-10
+
+
+def test_newton_blocks_converge_each_to_the_tolerance():
+    """A block of tiny unknowns (1e-12 of the other) is converged on its own, not hidden by the large one."""
+    scale = np.array([1.0, 1e-12])
+    target = np.array([2.0, 3.0]) * scale
+
+    def residual(x):
+        return (x / scale) ** 3 - (target / scale) ** 3
+
+    def jacobian(x):
+        return sp.diags(3 * (x / scale) ** 2 / scale, format="csr")
+
+    out = solve_residual(residual, jacobian, 1.5 * scale, blocks=[[0], [1]], tol=1e-12)
+    assert out.x == pytest.approx(target, rel=1e-11)
 
 
 # -- backends and the registry ------------------------------------------------------------

@@ -30,7 +30,7 @@ def test_uniaxial_stretch_matches_analytic_neo_hookean(kappa):
     from skfem import ElementTriP1, ElementTriP2, ElementVector, FacetBasis, LinearForm
 
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
-    from rtdc_analysis.sim.solvers import newton
+    from rtdc_analysis.sim.newton import solve_residual
 
     L, R0, E, T = 2e-6, 1e-6, 1000.0, 500.0
     m, basis = _axisymmetric_bar(L, R0)
@@ -49,8 +49,8 @@ def test_uniaxial_stretch_matches_analytic_neo_hookean(kappa):
     axis = ub.get_dofs(lambda x: np.isclose(x[1], 0))
     fixed = np.concatenate([iu[left.nodal["u^1"]], iu[left.facet["u^1"]], iu[axis.nodal["u^2"]], iu[axis.facet["u^2"]]])
     free = np.setdiff1d(np.arange(basis.N), fixed)
-    res = newton(lambda x: mat.assemble_residual(basis, x) - f, lambda x: mat.assemble(basis, x)[0],
-                 np.zeros(basis.N), free_dofs=free)
+    res = solve_residual(lambda x: mat.assemble_residual(basis, x) - f, lambda x: mat.assemble(basis, x)[0],
+                         np.zeros(basis.N), free_dofs=free)
     stretch = 1 + res.x[iu[ub.get_dofs(lambda x: np.isclose(x[0], L)).nodal["u^1"]]].mean() / L
     # incompressible neo-Hookean: nominal stress T = μ(λ − λ⁻²), μ = E/3
     expected = brentq(lambda s: E / 3 * (s - s**-2) - T, 1.0, 3.0)

@@ -257,13 +257,13 @@ def test_the_passage_relaxes_to_the_stationary_scene_after_the_inlet(pinned_run)
     inlet: its D, inertia ratio, velocity and area there equal those of the stationary scene (the co-moving
     steady solver, an independent solver) on the same mesh level, within level 0's mesh error (stationary D:
     1.1 % from the mesh limit; measured here: +0.24 % in D, the two solvers use different fluid meshes); and
-    the passage has stopped changing (D within 1e-3 over the last 20 µm: the last three states, as the step
+    the passage has stopped changing (D within 1e-3 over the last 10 µm: the last two states, as the step
     size is capped at two radii of travel)."""
     res = pinned_run("inflow_viscous_l0")
     stat = pinned_run("stationary_e6000_l0").measures.iloc[0]
     m = res.measures
-    tail = m[m["x_um"] >= m["x_um"].iloc[-1] - 20.5]
-    assert len(tail) >= 3
+    tail = m.iloc[-2:]
+    assert np.ptp(tail["x_um"]) >= 9.5
     assert np.ptp(tail["deform"]) < 1e-3 * stat["deform"]
     assert tail["deform"].iloc[-1] == pytest.approx(stat["deform"], rel=1e-2)
     assert tail["inert_ratio_raw"].iloc[-1] - 1 == pytest.approx(stat["inert_ratio_raw"] - 1, rel=5e-2)

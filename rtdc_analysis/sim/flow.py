@@ -37,7 +37,7 @@ y = 0 and z = 0 carry the natural condition ∂u/∂n = 0), the mesh graded
 towards the walls where the power-law profile is steep; the pipe is solved in
 1D in r with the weight 2πr (the axis condition is natural). Newton starts
 from the Newtonian solution at a typical shear rate and uses
-:func:`rtdc_analysis.sim.solvers.newton` (ConvergenceError with the residual
+:func:`rtdc_analysis.sim.newton.solve_residual` (ConvergenceError with the residual
 history if it fails).
 """
 from __future__ import annotations
@@ -251,7 +251,8 @@ def _solve_section(basis, weight, multiplicity, Q, m, n, floor, gamma_ref, wall_
     import scipy.sparse as sp
     import skfem
 
-    from rtdc_analysis.sim.solvers import newton, solve_linear
+    from rtdc_analysis.sim.newton import NewtonResult, solve_residual
+    from rtdc_analysis.sim.solvers import solve_linear
 
     coefficients, jac_form, visc_form, load_form = _scalar_forms(m, n, floor)
     wq = weight(basis)
@@ -286,12 +287,12 @@ def _solve_section(basis, weight, multiplicity, Q, m, n, floor, gamma_ref, wall_
     z0[free] = solve_linear(A0[free][:, free], b0[free])
     if n == 1.0:
         # Newtonian: the start is the solution (the problem is linear); report its residual
-        from rtdc_analysis.sim.solvers import NewtonResult
-
         result = NewtonResult(z0, [float(np.linalg.norm(residual(z0)[free]))], [], 0, "linear")
     else:
-        result = newton(residual, jacobian, z0, free_dofs=free, rtol=rtol, max_iter=max_iter, name=name,
-                        symmetric_structure=True)
+        # the velocity and the pressure gradient converge each to rtol (relative Newton step)
+        result = solve_residual(residual, jacobian, z0, free_dofs=free, tol=rtol, max_iter=max_iter, name=name,
+                                blocks=[np.flatnonzero(free < N), np.flatnonzero(free == N)],
+                                reuse_below=0.0)  # a scalar section: its Jacobian costs a residual
     result.x = result.x.copy()
     result.x[N] *= G_ref  # back to Pa/m
     return result

@@ -612,44 +612,53 @@ def solve_steady(
     zeros); ``free_dofs`` are the unknowns. For n ≠ 1 the velocity field of a
     Newtonian fluid with η = m·γ̇_ref^(n−1) (γ̇_ref = ``shear_rate_s`` or
     :func:`reference_shear_rate_s`) is solved first: started from rest, the
-    bounded viscosity (3.4) is ~10³× too large and Newton's residual-based line
-    search stalls. If Newton still fails, n is continued from 1 to its value.
+    bounded viscosity (3.4) is ~10³× too large and the damped Newton creeps.
+    If Newton still fails, n is continued from 1 to its value. The Newton is
+    :func:`rtdc_analysis.sim.newton.solve_residual`: converged when the
+    relative steps of the velocity and the pressure are at most ``rtol``.
     ``krylov=True`` solves with ``amg-krylov`` and the block preconditioner.
-    Returns the :class:`~rtdc_analysis.sim.solvers.NewtonResult` of the last
+    Returns the :class:`~rtdc_analysis.sim.newton.NewtonResult` of the last
     solve, with ``stages`` (list of (n, iterations)) attached; raises
     :class:`~rtdc_analysis.sim.solvers.ConvergenceError` with the history of the
     failed stage — never a partial field.
     """
-    from rtdc_analysis.sim.solvers import ConvergenceError, SaddlePoint, newton
+    from rtdc_analysis.sim.newton import solve_residual
+    from rtdc_analysis.sim.solvers import AmgKrylov, ConvergenceError, SaddlePoint
 
     fluid = ns.fluid
     free_dofs = np.asarray(free_dofs)
     stages = []
+    iu_all, ip_all = basis.split_indices()
+    is_velocity = np.zeros(basis.N, dtype=bool)
+    is_velocity[iu_all] = True
+    blocks = [np.flatnonzero(is_velocity[free_dofs]), np.flatnonzero(~is_velocity[free_dofs])]
+    blocks = [b for b in blocks if b.size]
 
     def run(forms, x_start, stage_name):
-        saddle = None
-        method = linear_method
+        solver = linear_method
         if krylov:
-            method = "amg-krylov"
-            iu, ip = basis.split_indices()
             comp = np.zeros(basis.N, dtype=int)
             for k in range(basis.mesh.dim()):
                 comp[velocity_dofs(basis, None, k)] = k
-            B = np.stack([comp[iu] == k for k in range(basis.mesh.dim())], axis=1).astype(float)
+            B = np.stack([comp[iu_all] == k for k in range(basis.mesh.dim())], axis=1).astype(float)
             schur = forms.assemble_schur(basis, x_start, **coefficient_kwargs)
-            saddle = SaddlePoint(iu, ip, schur, symmetric=not forms.inertia and forms.fluid.is_newtonian,
+            saddle = SaddlePoint(iu_all, ip_all, schur, symmetric=not forms.inertia and forms.fluid.is_newtonian,
                                  near_nullspace=B)
-        result = newton(
+            # inexact Newton: the damping test and the step need far less than a converged linear solve
+            solver = AmgKrylov(saddle.restricted(free_dofs), rtol=1e-6)
+        result = solve_residual(
             lambda z: forms.assemble_residual(basis, z, **coefficient_kwargs),
             lambda z: forms.assemble(basis, z, **coefficient_kwargs)[0],
             x_start,
             free_dofs=free_dofs,
-            rtol=rtol,
+            blocks=blocks,
+            tol=rtol,
             max_iter=max_iter,
-            linear_method=method,
-            saddle_point=saddle,
+            solver=solver,
+            equilibrate=not krylov,  # the saddle-point preconditioner is built for the unscaled blocks
             name=f"{name} ({stage_name})",
             progress=progress,
+            dim=basis.mesh.dim(),
         )
         stages.append((forms.fluid.flow_index, result.iterations))
         return result

@@ -33,7 +33,8 @@ from rtdc_analysis.sim.errors import SimulationError
 from rtdc_analysis.sim.solid import InvertedElementError
 from rtdc_analysis.sim.solvers import factorize
 
-__all__ = ["Chord", "NewtonOutcome", "newton", "equilibrated", "check_memory", "available_memory_bytes"]
+__all__ = ["Chord", "NewtonOutcome", "NewtonResult", "newton", "solve_residual", "equilibrated", "check_memory",
+           "available_memory_bytes"]
 
 
 def equilibrated(A):
@@ -114,6 +115,12 @@ def in_fixed_pattern(A, owner) -> sp.csr_matrix:
     """
     A = sp.csr_matrix(A)
     A.sort_indices()
+    seen = getattr(owner, "_jacobian_seen", None)
+    if (seen is not None and np.array_equal(seen[0], A.indptr) and np.array_equal(seen[1], A.indices)
+            and seen[3] is getattr(owner, "_jacobian_keys", None)):
+        # the same stored pattern as last time (the usual case): its place in the fixed pattern is known
+        pos, known = seen[2], seen[3]
+        return _on_pattern(A, pos, known)
     keys = _keys(A)
     known = getattr(owner, "_jacobian_keys", None)
     if known is None and hasattr(owner, "structural_pattern"):
@@ -131,14 +138,33 @@ def in_fixed_pattern(A, owner) -> sp.csr_matrix:
         except AttributeError:  # pragma: no cover - an owner without attributes: no reuse
             return A
         pos = np.searchsorted(known, keys)
+    try:
+        owner._jacobian_seen = (A.indptr.copy(), A.indices.copy(), pos, known)
+    except AttributeError:  # pragma: no cover
+        pass
+    return _on_pattern(A, pos, known)
+
+
+def _on_pattern(A, pos, known) -> sp.csr_matrix:
+    """A's entries placed at ``pos`` of the sorted key pattern ``known`` (row·n + col)."""
+    n = A.shape[1]
+    cached = _PATTERN_CSR.get(id(known))
+    if cached is None or cached[0] is not known:
+        indptr = np.zeros(A.shape[0] + 1, dtype=np.int64)
+        np.cumsum(np.bincount(known // n, minlength=A.shape[0]), out=indptr[1:])
+        cached = (known, indptr, (known % n).astype(np.int32 if n < 2**31 else np.int64))
+        _PATTERN_CSR.clear()  # one system topology at a time
+        _PATTERN_CSR[id(known)] = cached
     data = np.zeros(known.size)
     data[pos] = A.data
-    n = A.shape[1]
-    indptr = np.zeros(A.shape[0] + 1, dtype=np.int64)
-    np.cumsum(np.bincount(known // n, minlength=A.shape[0]), out=indptr[1:])
-    out = sp.csr_matrix((data, (known % n).astype(np.int32 if n < 2**31 else np.int64), indptr), shape=A.shape)
+    # copies: a caller may sort or prune its matrix in place
+    out = sp.csr_matrix((data, cached[2].copy(), cached[1].copy()), shape=A.shape)
     out.has_sorted_indices = True
     return out
+
+
+#: the CSR index arrays of the last fixed pattern (its keys, indptr, indices)
+_PATTERN_CSR: dict = {}
 
 
 @dataclass
@@ -176,7 +202,7 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
            linear_log: Optional[list] = None, log: Optional[Callable[[str], None]] = None,
            reuse_below: float = 0.2, chord: Optional[Chord] = None, keep_chord: bool = False,
            memory_check: bool = True, reused_contraction: float = 0.75, full_step_contraction: float = 0.75,
-           label: str = "") -> NewtonOutcome:
+           equilibrate: bool = True, label: str = "") -> NewtonOutcome:
     """Solve ``system`` from Y by damped Newton; returns a :class:`NewtonOutcome`.
 
     Damping: a step α·ΔY is accepted when the simplified Newton correction at
@@ -193,7 +219,9 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
     last one instead of freeing it. ``reuse_below=0`` gives plain Newton.
     ``memory_check``: estimate the factorisation's memory before the first one
     (:func:`check_memory`; a solve that repeats on systems of one size needs
-    it once).
+    it once). ``equilibrate``: factorise diag(r)·J·diag(c) with the scalings of
+    :func:`equilibrated` (off: J itself, for a backend whose preconditioner is
+    built for the unscaled blocks).
 
     Converged when every block's relative step ‖ΔY_b‖/max(‖Y_b‖, floor_b) is
     at most ``tol``. ``max_iter`` bounds the steps with a fresh Jacobian;
@@ -238,8 +266,12 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
                 if A is None:
                     R, A, state = system.evaluate(Y)
                 A = in_fixed_pattern(A, system)
-                rr, cc = equilibrated(A)
-                As = _scaled(A, rr, cc)
+                if equilibrate:
+                    rr, cc = equilibrated(A)
+                    As = _scaled(A, rr, cc)
+                else:
+                    rr = cc = np.ones(A.shape[0])
+                    As = A
                 A = None  # only the scaled copy is factorised: do not hold both while the solver works
                 if memory_need is None and memory_check:
                     memory_need = check_memory(As, solver, memory_limit_bytes, system.dim, history, fields)
@@ -275,7 +307,8 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
                 except InvertedElementError as exc:
                     raise SimulationError(f"{prefix}{exc} in the final correction", _reason(exc), history) from exc
                 history.append({"label": label, "iteration": it, "theta": 0.0, "step": 1.0,
-                                "relative_change": full_rel, "reused_factorisation": reused})
+                                "relative_change": full_rel, "reused_factorisation": reused,
+                                "residual_norm": float(np.linalg.norm(R))})
                 log(f"  {prefix}Newton {it}: final correction, max relative change {full_rel:.2e}")
                 return _done(Y, state, it, n_jacobians, theta_hist, fac, keep_chord)
             alpha = 1.0
@@ -312,7 +345,8 @@ def newton(system, Y: np.ndarray, *, tol: float, max_iter: int, solver: str = "a
             A = None
             theta_hist.append(theta)
             history.append({"label": label, "iteration": it, "theta": theta, "step": alpha,
-                            "relative_change": rel, "reused_factorisation": reused})
+                            "relative_change": rel, "reused_factorisation": reused,
+                            "residual_norm": float(np.linalg.norm(R))})
             log(f"  {prefix}Newton {it}: step {alpha:g}, contraction θ = {theta:.2e}, max relative change "
                 f"{rel:.2e}, {Y.size:,} unknowns" + (" (reused factorisation)" if reused else ""))
             if rel <= tol and alpha == 1.0:
@@ -336,3 +370,102 @@ def _done(Y, state, it, n_jacobians, theta_hist, fac, keep_chord) -> NewtonOutco
         fac.free()
         fac = None
     return NewtonOutcome(Y, state, it, n_jacobians, theta_hist, fac)
+
+
+# -- R(x) = 0 given as functions: the flow solves ------------------------------------------
+@dataclass
+class NewtonResult:
+    """A converged :func:`solve_residual`: ``x`` and the residual norms (first: at the start)."""
+
+    x: np.ndarray
+    residual_history: list = field(default_factory=list)
+    step_history: list = field(default_factory=list)
+    iterations: int = 0
+    linear_method: str = ""
+    time_s: float = 0.0
+
+
+class _FreeDofSystem:
+    """R(x) = 0 on the free DOFs of x, from functions of the full vector (Dirichlet values kept)."""
+
+    def __init__(self, residual, jacobian, x0, free, blocks, floors, dim):
+        self.residual, self.jacobian, self.x0, self.free = residual, jacobian, x0, free
+        self._blocks, self._floors = blocks, floors
+        self.dim = dim
+        self.first_norm = None
+
+    def full(self, Y):
+        x = self.x0.copy()
+        x[self.free] = Y
+        return x
+
+    def blocks(self):
+        return self._blocks
+
+    def block_floors(self):
+        return self._floors
+
+    def evaluate(self, Y, jacobian=True):
+        x = self.full(Y)
+        last = getattr(self, "_last", None)
+        if last is not None and np.array_equal(last[0], Y):
+            R = last[1]  # the accepted trial point again, now for its Jacobian
+        else:
+            R = np.asarray(self.residual(x), dtype=float)[self.free]
+            self._last = (np.array(Y, copy=True), R)
+        norm = float(np.linalg.norm(R))
+        if self.first_norm is None:
+            self.first_norm = norm
+        if not np.isfinite(norm):
+            raise ArithmeticError("the residual is not finite")
+        A = sp.csr_matrix(self.jacobian(x))[self.free][:, self.free] if jacobian else None
+        return R, A, x
+
+
+def solve_residual(residual: Callable, jacobian: Callable, x0, *, free_dofs=None, blocks=None, floors=None,
+                   tol: float = 1e-10, max_iter: int = 30, solver="auto", equilibrate: bool = True,
+                   reuse_below: float = 0.2, name: str = "Newton", progress: bool = False,
+                   dim: int = 2) -> NewtonResult:
+    """Solve R(x) = 0 on ``free_dofs`` with :func:`newton` (the flows: duct sections, chip flow).
+
+    ``residual(x)`` and ``jacobian(x)`` take the full vector; ``x0`` holds the
+    Dirichlet values on the other DOFs (kept) and the start elsewhere.
+    ``blocks``: index arrays into the free DOFs whose relative step is tested
+    on its own (e.g. velocity and pressure; default all free DOFs together);
+    converged when each is at most ``tol``; ``floors``: per block, the norm
+    below which a block counts as zero (its typical size; needed when the
+    solution of a block may vanish). ``solver``: a backend name or a
+    :class:`~rtdc_analysis.sim.solvers.Backend` (e.g. ``AmgKrylov`` with the
+    saddle point, then ``equilibrate=False``); ``reuse_below``: see :func:`newton`
+    (0: a fresh Jacobian every step, quadratic convergence). Raises
+    :class:`~rtdc_analysis.sim.solvers.ConvergenceError` with the residual
+    history (the reason in the message) — never an unconverged field.
+    """
+    from rtdc_analysis.sim.solvers import ConvergenceError, resolve_method
+
+    x0 = np.array(x0, dtype=float, copy=True)
+    free = np.arange(x0.size) if free_dofs is None else np.asarray(free_dofs, dtype=np.int64)
+    if free.size == 0:
+        raise ValueError(f"{name}: no free DOFs")
+    blocks = [np.arange(free.size)] if blocks is None else [np.asarray(b, dtype=np.int64) for b in blocks]
+    floors = [0.0] * len(blocks) if floors is None else [float(f) for f in floors]
+    if len(floors) != len(blocks):
+        raise ValueError(f"{name}: {len(floors)} floors for {len(blocks)} blocks")
+    system = _FreeDofSystem(residual, jacobian, x0, free, blocks, floors, dim)
+    history: list = []
+    t0 = time.perf_counter()
+    log = (lambda msg: print(msg, flush=True)) if progress else None
+
+    def norms():
+        return [system.first_norm] + [h["residual_norm"] for h in history]
+
+    try:
+        out = newton(system, x0[free], tol=tol, max_iter=max_iter, solver=solver, history=history, log=log,
+                     memory_check=False, equilibrate=equilibrate, reuse_below=reuse_below, label=name)
+    except SimulationError as exc:
+        raise ConvergenceError(str(exc), norms(), [h["relative_change"] for h in history]) from exc
+    except ArithmeticError as exc:
+        raise ConvergenceError(f"{name}: {exc} at the start", [system.first_norm]) from exc
+    method = solver.name if hasattr(solver, "name") else resolve_method(solver, free.size)
+    return NewtonResult(system.full(out.Y), norms(), [h["relative_change"] for h in history], out.iterations,
+                        method, time.perf_counter() - t0)

@@ -85,7 +85,7 @@ Module API
 :func:`solve_linear` ``(A, b, method="auto", *, saddle_point=None, rtol, maxiter,
 x0, info, fields)``, :func:`memory_estimate_bytes` ``(A, method="auto", *, fields=None)``,
 :func:`resolve_method` ``(method, n_dofs=None, nnz=None)`` (the name "auto" stands
-for), :func:`newton` (damped Newton with a residual history),
+for) — the Newton that uses them is :mod:`rtdc_analysis.sim.newton`,
 :class:`ConvergenceError` (a Newton or Krylov solve that did not converge, with
 ``residual_history``), :func:`available_methods` (= :func:`available_backends`).
 """
@@ -107,7 +107,6 @@ from rtdc_analysis.sim.solvers.core import (
 )
 from rtdc_analysis.sim.solvers.direct import Pardiso, SuperLU
 from rtdc_analysis.sim.solvers.krylov import AmgKrylov, SaddlePoint
-from rtdc_analysis.sim.solvers.newton import NewtonResult, newton
 
 __all__ = [
     "AUTO_PARDISO_MIN_DOFS",
@@ -121,7 +120,6 @@ __all__ = [
     "Pardiso",
     "AmgKrylov",
     "BlockKrylov",
-    "NewtonResult",
     "register_backend",
     "backend",
     "available_backends",
@@ -130,5 +128,4 @@ __all__ = [
     "factorize",
     "memory_estimate_bytes",
     "resolve_method",
-    "newton",
 ]
