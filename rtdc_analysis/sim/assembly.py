@@ -74,16 +74,21 @@ def _chunk_step(d, ns, npr, Q):
     return max(1, int(_CHUNK_VALUES // per_elem))
 
 
-def _split_indices(basis):
-    """``basis.split_indices()`` (velocity, pressure DOF indices), computed once per basis."""
-    cached = getattr(basis, "_rtdc_split_indices", None)
+def _cached_on(basis, name: str, build):
+    """``build()``, computed once per basis and kept on it as attribute ``name``."""
+    cached = getattr(basis, name, None)
     if cached is None:
-        cached = tuple(basis.split_indices())
+        cached = build()
         try:
-            basis._rtdc_split_indices = cached
+            setattr(basis, name, cached)
         except AttributeError:  # pragma: no cover - slotted basis classes
             pass
     return cached
+
+
+def _split_indices(basis):
+    """``basis.split_indices()`` (velocity, pressure DOF indices), computed once per basis."""
+    return _cached_on(basis, "_rtdc_split_indices", lambda: tuple(basis.split_indices()))
 
 
 def split_bases(basis):
@@ -93,17 +98,12 @@ def split_bases(basis):
     point again (1.6 GB for a 36 k-tetrahedron mesh); only its DOF numbering is
     needed, so it is built on a one-point rule. The pressure basis is small.
     """
-    cached = getattr(basis, "_rtdc_split_bases", None)
-    if cached is None:
+    def build():
         first, second = basis.elem.elems
-        ub = type(basis)(basis.mesh, first, basis.mapping, intorder=1)
-        pb = type(basis)(basis.mesh, second, basis.mapping, quadrature=basis.quadrature)
-        cached = (ub, pb)
-        try:
-            basis._rtdc_split_bases = cached
-        except AttributeError:  # pragma: no cover
-            pass
-    return cached
+        return (type(basis)(basis.mesh, first, basis.mapping, intorder=1),
+                type(basis)(basis.mesh, second, basis.mapping, quadrature=basis.quadrature))
+
+    return _cached_on(basis, "_rtdc_split_bases", build)
 
 
 # -------------------------------------------------------------------------------------
@@ -121,9 +121,10 @@ def assembly_data(basis):
     """
     if isinstance(basis, dict):
         return basis
-    cached = getattr(basis, "_rtdc_assembly_data", None)
-    if cached is not None:
-        return cached
+    return _cached_on(basis, "_rtdc_assembly_data", lambda: _assembly_data(basis))
+
+
+def _assembly_data(basis):
     import skfem
 
     ub, pb = split_bases(basis)
@@ -134,7 +135,7 @@ def assembly_data(basis):
     d = basis.mesh.dim()
     ns = scalar.Nbfun
     dx = np.asarray(basis.dx)
-    data = dict(
+    return dict(
         d=d, ns=ns, npr=pb.Nbfun,
         phi=np.array([scalar.basis[a][0] for a in range(ns)]),
         grad=np.array([scalar.basis[a][0].grad for a in range(ns)]),
@@ -145,11 +146,6 @@ def assembly_data(basis):
         nodes=np.asarray(scalar.element_dofs), n_nodes=scalar.N, doflocs=basis.mesh.doflocs,
         reference=_reference_tables(basis),
     )
-    try:
-        basis._rtdc_assembly_data = data
-    except AttributeError:  # pragma: no cover
-        pass
-    return data
 
 
 def _reference_tables(basis):

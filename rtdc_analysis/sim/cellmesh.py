@@ -26,6 +26,7 @@ from typing import Optional
 import numpy as np
 
 from rtdc_analysis.sim.gmshtools import gmsh_model
+from rtdc_analysis.sim.meshtools import boundary_nodes
 
 __all__ = ["CellChannelMesh", "build_cell_channel_mesh", "mesh_sizes_for_level", "remesh_fluid_around"]
 
@@ -159,8 +160,8 @@ def build_cell_channel_mesh(
     fluid = _snap_interface(fluid, a)
     cell = _snap_interface(cell, a)
 
-    f_if = _boundary_p2_nodes(fluid, "interface")
-    c_if = _boundary_p2_nodes(cell, "interface")
+    f_if = boundary_nodes(fluid, "interface")
+    c_if = boundary_nodes(cell, "interface")
     f_order = np.argsort(-_polar_angle(fluid.doflocs[:, f_if]))
     c_order = np.argsort(-_polar_angle(cell.doflocs[:, c_if]))
     f_if, c_if = f_if[f_order], c_if[c_order]
@@ -168,21 +169,20 @@ def build_cell_channel_mesh(
         fluid.doflocs[:, f_if], cell.doflocs[:, c_if], atol=1e-9 * a
     ):
         raise RuntimeError("fluid and cell meshes do not share the interface nodes")
-    centre = np.flatnonzero(np.all(np.abs(cell.doflocs) < 1e-9 * a, axis=0))
+    return cell_channel_mesh(fluid, cell, f_if, c_if, a, channel_radius_um * scale, up * scale, down * scale,
+                             {k: v * scale for k, v in sizes.items()})
+
+
+def cell_channel_mesh(fluid, cell, f_if, c_if, radius_m: float, channel_radius_m: float, upstream_m: float,
+                      downstream_m: float, sizes_m: dict, **geometry) -> "CellChannelMesh":
+    """The :class:`CellChannelMesh` of matched fluid/cell meshes (interface nodes in matching order);
+    finds the cell's centre node. ``geometry``: the 3D duct's fields."""
+    centre = np.flatnonzero(np.all(np.abs(cell.doflocs) < 1e-9 * radius_m, axis=0))
     if centre.size != 1:
         raise RuntimeError("the cell mesh has no node at its centre")
-    return CellChannelMesh(
-        fluid=fluid,
-        cell=cell,
-        fluid_interface_nodes=f_if,
-        cell_interface_nodes=c_if,
-        cell_centre_node=int(centre[0]),
-        radius_m=a,
-        channel_radius_m=channel_radius_um * scale,
-        upstream_m=up * scale,
-        downstream_m=down * scale,
-        sizes_m={k: v * scale for k, v in sizes.items()},
-    )
+    return CellChannelMesh(fluid=fluid, cell=cell, fluid_interface_nodes=f_if, cell_interface_nodes=c_if,
+                           cell_centre_node=int(centre[0]), radius_m=radius_m, channel_radius_m=channel_radius_m,
+                           upstream_m=upstream_m, downstream_m=downstream_m, sizes_m=sizes_m, **geometry)
 
 
 def _polar_angle(xy: np.ndarray) -> np.ndarray:
@@ -393,13 +393,6 @@ def _snap_interface(mesh, a):
     return replace(mesh, doflocs=doflocs)
 
 
-def _boundary_p2_nodes(mesh, name):
-    facets = mesh.boundaries[name]
-    vert = np.unique(mesh.facets[:, facets])
-    mid = np.unique(mesh.dofs.facet_dofs[:, facets])
-    return np.concatenate([vert, mid]).astype(np.int64)
-
-
 def remesh_fluid_around(mesh: CellChannelMesh, cell_interface_positions_m: np.ndarray) -> CellChannelMesh:
     """A new fluid mesh around the *deformed* cell; the cell mesh stays (its reference configuration).
 
@@ -455,7 +448,7 @@ def remesh_fluid_around(mesh: CellChannelMesh, cell_interface_positions_m: np.nd
     for (a, b), fm in zip(fluid_ends.T.tolist(), f_mids):
         doflocs[:, fm] = node_pos[:, key[(a, b)]]
     fluid = replace(fluid, doflocs=doflocs)
-    f_if = _boundary_p2_nodes(fluid, "interface")
+    f_if = boundary_nodes(fluid, "interface")
     dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(pos.T)
     if np.max(dist) > 1e-9 * mesh.radius_m or np.unique(idx).size != idx.size:
         raise RuntimeError("the remeshed fluid does not share the cell's interface nodes")

@@ -32,8 +32,9 @@ from typing import Optional
 import numpy as np
 
 from rtdc_analysis.sim.gmshtools import gmsh_model
+from rtdc_analysis.sim.meshtools import boundary_nodes
 
-from rtdc_analysis.sim.cellmesh import CellChannelMesh, _distance_threshold, _interface_size_fields
+from rtdc_analysis.sim.cellmesh import CellChannelMesh, _distance_threshold, _interface_size_fields, cell_channel_mesh
 
 __all__ = ["build_cell_duct_mesh", "duct_mesh_sizes_for_level", "remesh_duct_fluid_around",
            "FLUID_BOUNDARIES_3D", "CELL_BOUNDARIES_3D"]
@@ -117,27 +118,12 @@ def build_cell_duct_mesh(
     fluid = _snap_interface(fluid, a)
     cell = _snap_interface(cell, a)
 
-    f_if = _boundary_p2_nodes(fluid, "interface")
-    c_if = _boundary_p2_nodes(cell, "interface")
+    f_if = boundary_nodes(fluid, "interface")
+    c_if = boundary_nodes(cell, "interface")
     f_if, c_if = _match_nodes(fluid.doflocs, f_if, cell.doflocs, c_if, 1e-9 * a)
-    centre = np.flatnonzero(np.all(np.abs(cell.doflocs) < 1e-9 * a, axis=0))
-    if centre.size != 1:
-        raise RuntimeError("the cell mesh has no node at its centre")
-    return CellChannelMesh(
-        fluid=fluid,
-        cell=cell,
-        fluid_interface_nodes=f_if,
-        cell_interface_nodes=c_if,
-        cell_centre_node=int(centre[0]),
-        radius_m=a,
-        channel_radius_m=half * scale,
-        upstream_m=up * scale,
-        downstream_m=down * scale,
-        sizes_m={k: v * scale for k, v in sizes.items()},
-        geometry="square3d",
-        channel_half_width_m=0.5 * W * scale,
-        channel_half_height_m=0.5 * H * scale,
-    )
+    return cell_channel_mesh(fluid, cell, f_if, c_if, a, half * scale, up * scale, down * scale,
+                             {k: v * scale for k, v in sizes.items()}, geometry="square3d",
+                             channel_half_width_m=0.5 * W * scale, channel_half_height_m=0.5 * H * scale)
 
 
 def _match_nodes(xf, f_nodes, xc, c_nodes, tol):
@@ -273,13 +259,6 @@ def _snap_interface(mesh, a):
     return replace(mesh, doflocs=doflocs)
 
 
-def _boundary_p2_nodes(mesh, name):
-    facets = mesh.boundaries[name]
-    vert = np.unique(mesh.facets[:, facets])
-    mid = mesh.nvertices + np.unique(mesh.f2e[:, facets])
-    return np.concatenate([vert, mid]).astype(np.int64)
-
-
 def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelMesh:
     """Fresh fluid tetrahedra inside the boundary of the ALE-moved fluid mesh; the cell mesh stays.
 
@@ -331,7 +310,7 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     # stiffening keeps the small elements at Γ_c nearly rigid)
     from rtdc_analysis.sim.meshtools import MeshMotion
 
-    f_if = _boundary_p2_nodes(fluid, "interface")
+    f_if = boundary_nodes(fluid, "interface")
     curving = np.zeros((3, fluid.doflocs.shape[1]))
     if_edges_new = np.unique(fluid.f2e[:, fluid.boundaries["interface"]])
     for e in if_edges_new:
@@ -340,7 +319,7 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
         curving[:, node] = fl.doflocs[:, old_key[(a, b)]] - fluid.doflocs[:, node]
     spread = MeshMotion(fluid, f_if).extend(curving[:, f_if])
     fluid = replace(fluid, doflocs=fluid.doflocs + spread)
-    f_if = _boundary_p2_nodes(fluid, "interface")
+    f_if = boundary_nodes(fluid, "interface")
     target = fl.doflocs[:, mesh.fluid_interface_nodes]
     dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(target.T)
     if np.max(dist) > 1e-9 * mesh.radius_m or np.unique(idx).size != idx.size:
