@@ -2,7 +2,7 @@
 
 The file ``rtdc_analysis/data/reference_curves.h5`` is a reference-curve store
 (:mod:`rtdc_analysis.store`) with a handful of inflow passages simulated by this
-project's axisymmetric transient solver (:mod:`rtdc_analysis.sim.transient`,
+project's axisymmetric transient solver (:mod:`rtdc_analysis.sim.passage`,
 seed §3.2.3/§3.3.2): the cell starts at rest at x = −100 µm, enters the
 channel at x = 0 and is followed to x = 300 µm. Each run holds the measures
 of every stored state (``time_s``, ``x_um``, ``velocity_m_s``, ``area_um``,

@@ -19,7 +19,7 @@ rear, measured about the cell's centroid).
 Saved to HDF5 with every parameter (JSON attribute ``parameters``), so a
 result file alone tells how it was made.
 
-Transient scenes (``inflow``, ``outflow``; :mod:`rtdc_analysis.sim.transient`)
+Transient scenes (``inflow``, ``outflow``; :mod:`rtdc_analysis.sim.passage`)
 store one row per accepted time step, the first at t = 0; a run that stopped
 early keeps the rows up to the failure and is flagged: :attr:`SimulationResult.complete`
 is False and ``parameters["failure_reason"]`` / ``["failure_message"]`` say why
