@@ -47,26 +47,84 @@ __all__ = [
     "MEASURE_LABELS",
 ]
 
-#: axis labels of the measures, with units
+#: axis labels of the measures, with units ("[1]": a ratio of two lengths or areas)
 MEASURE_LABELS = {
-    "deform": "deformation D",
-    "inert_ratio_sq": "squared inertia ratio I²",
-    "inert_ratio_raw": "inertia ratio I",
-    "deform_even": "D_even",
-    "deform_odd": "D_odd",
+    "deform": "deformation D [1]",
+    "inert_ratio_sq": "squared inertia ratio I² [1]",
+    "inert_ratio_raw": "inertia ratio I [1]",
+    "deform_even": "D_even [1]",
+    "deform_odd": "D_odd [1]",
     "area_um": "area [µm²]",
     "volume_rot": "rotational volume [µm³]",
+    "emodulus_pa": "Young's modulus E_a [kPa]",
 }
+
+#: the parameters a sweep varies: (symbol, unit of the label, factor from the column's unit)
+PARAMETER_LABELS = {
+    "viscosity_pa_s": ("η", "Pa s", 1.0),
+    "emodulus_pa": ("E", "kPa", 1e-3),
+    "radius_um": ("r", "µm", 1.0),
+    "mesh_level": ("mesh level", "", 1.0),
+    "frame_rate_hz": ("frame rate", "Hz", 1.0),
+}
+
+
+def parameter_text(name: str, value) -> str:
+    """'η = 0.25 Pa s', 'E = 1.5 kPa' for a column name and value (else 'name = value')."""
+    sym, unit, scale = PARAMETER_LABELS.get(name, (name, "", 1.0))
+    try:
+        text = f"{scale * float(value):g}"
+    except (TypeError, ValueError):
+        text = str(value)
+    return f"{sym} = {text}" + (f" {unit}" if unit else "")
+
+
+# ----------------------------------------------------------------------------
+# the one style of every figure
+# ----------------------------------------------------------------------------
+#: categorical colours, safe for colour-blind readers (Okabe & Ito 2008); one per series
+PALETTE = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#000000",
+           "#F0E442")
+#: sequential colour map for a quantity (perceptually uniform, colour-blind safe)
+SEQUENTIAL = "viridis"
+#: reference lines (channel inlet and outlet, lines of agreement): grey, clearly dashed
+REFERENCE = {"color": "0.45", "ls": (0, (6, 4)), "lw": 1.0}
+#: fitted curves: identified fits solid, unidentified ones dotted and thinner
+FIT_LINE = {True: {"ls": "-", "lw": 1.8}, False: {"ls": (0, (1.5, 1.5)), "lw": 1.3}}
+#: markers of identified (filled) and unidentified (open) fitted values
+FIT_MARKER = {True: {}, False: {"mfc": "none"}}
+#: the note under a figure (what is left out, what the lines are)
+NOTE_STYLE = {"fontsize": 7.5, "color": "0.25"}
+#: ``gid`` of artists that only mark a reference (not data): the style audit skips them
+REFERENCE_GID = "reference"
+#: ``gid`` of a text in an axes saying that the axes leaves data out on purpose
+CLIP_NOTE_GID = "clip-note"
+
+
+def color(k: int) -> str:
+    """The k-th categorical colour of :data:`PALETTE` (cycling)."""
+    return PALETTE[k % len(PALETTE)]
 
 
 def new_figure(nrows: int = 1, ncols: int = 1, *, width_in: float = 6.4,
                height_in: float = 4.2, **kw):
-    """A pyplot-free figure and its axes (``squeeze`` as in matplotlib)."""
+    """A pyplot-free figure and its axes (``squeeze`` as in matplotlib), in the house style.
+
+    The axes cycle through :data:`PALETTE`; constrained layout keeps titles,
+    legends outside the axes and notes (:func:`add_note`) from overlapping.
+    """
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width_in, height_in), layout="constrained")
     axes = fig.subplots(nrows, ncols, **kw)
+    for ax in np.atleast_1d(axes).ravel():
+        _style_axes(ax)
     return fig, axes
+
+
+def _style_axes(ax) -> None:
+    ax.set_prop_cycle(color=list(PALETTE))
+    ax.tick_params(labelsize=8)
 
 
 def _figure_of(ax, **kw):
@@ -74,6 +132,215 @@ def _figure_of(ax, **kw):
         fig, ax = new_figure(**kw)
         return fig, ax
     return ax.figure, ax
+
+
+def add_note(fig, *lines: str) -> None:
+    """Notes under the figure (what is left out, what a symbol means); never over the data.
+
+    Repeated calls add lines; empty ones are dropped.
+    """
+    lines = [ln for ln in lines if ln]
+    if not lines:
+        return
+    fig._rtdc_notes = getattr(fig, "_rtdc_notes", []) + lines
+    fig.supxlabel("\n".join(fig._rtdc_notes), x=0.01, ha="left", **NOTE_STYLE)
+
+
+def shown_note(n_shown: int, n_total: int, what: str, how: str = "") -> str:
+    """'8 of 25 cells shown (the first by track id)', or '' when nothing is left out."""
+    if n_shown >= n_total:
+        return ""
+    return f"{n_shown} of {n_total} {what} shown" + (f" ({how})" if how else "")
+
+
+def reference_lines(ax, xs=(0.0, 300.0), *, label: str | None = "channel inlet and outlet",
+                    vertical: bool = True) -> None:
+    """Dashed grey reference lines (by default the channel inlet and outlet)."""
+    draw = ax.axvline if vertical else ax.axhline
+    for k, xv in enumerate(xs):
+        draw(xv, gid=REFERENCE_GID, label=label if k == 0 else None, **REFERENCE)
+
+
+def line_of_agreement(ax, lo: float, hi: float, label: str = "agreement (y = x)") -> None:
+    """The dashed grey line y = x from lo to hi."""
+    ax.plot([lo, hi], [lo, hi], gid=REFERENCE_GID, label=label, **REFERENCE)
+
+
+def kpa(value_pa) -> float:
+    """Pa → kPa (moduli are shown in kPa everywhere)."""
+    return float(value_pa) / 1e3
+
+
+def legend_outside(target, handles=None, labels=None, *, ncol: int = 1, **kw):
+    """A legend beside the data: right of one axes, or right of a whole figure."""
+    from matplotlib.figure import Figure
+
+    args = () if handles is None else (handles, labels)
+    if isinstance(target, Figure):
+        return target.legend(*args, loc="outside right upper", ncol=ncol, fontsize=7.5,
+                             frameon=False, **kw)
+    return target.legend(*args, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7.5,
+                         frameon=False, ncol=ncol, borderaxespad=0.0, **kw)
+
+
+def key_handles(entries) -> tuple[list, list]:
+    """Legend handles of a key: ``entries`` = [(label, Line2D keywords or "patch:<colour>")]."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles, labels = [], []
+    for label, style in entries:
+        if isinstance(style, str) and style.startswith("patch:"):
+            handles.append(Patch(color=style[6:]))
+        else:
+            handles.append(Line2D([], [], **{"color": "k", **style}))
+        labels.append(label)
+    return handles, labels
+
+
+def audit(fig) -> list[str]:
+    """What in ``fig`` breaks the house style; [] when nothing does.
+
+    Checked on every axes that shows data (colour bars aside): an x and a y
+    label each with a unit in brackets (``[1]`` for ratios), no pixel units,
+    moduli in kPa; no empty panel; no data point outside the axes limits (or
+    ≤ 0 on a log axis) unless a text of the axes with gid
+    :data:`CLIP_NOTE_GID` says so; every colour of the data named in a
+    legend of the figure or mapped by a colour bar; colours only from
+    :data:`PALETTE`, grey, or the :data:`SEQUENTIAL` map.
+    """
+    problems = []
+    named = _legend_colours(fig)
+    has_colorbar = any(_is_colorbar(ax) for ax in fig.axes)
+    for i, ax in enumerate(fig.axes):
+        if not ax.get_visible() or _is_colorbar(ax):
+            continue
+        where = f"axes {i}" + (f" ({ax.get_title()!r})" if ax.get_title() else "")
+        problems += [f"{where}: {p}" for p in _audit_axes(ax, named, has_colorbar)]
+    for cax in (ax for ax in fig.axes if _is_colorbar(ax)):
+        label = cax.get_ylabel() or cax.get_xlabel()
+        problems += [f"colour bar: {p}" for p in _label_problems(label)]
+    return problems
+
+
+def _label_problems(label: str) -> list[str]:
+    if not label:
+        return ["no label"]
+    if "[" not in label or "]" not in label:
+        return [f"label {label!r} has no unit in brackets"]
+    if "[px]" in label:
+        return [f"label {label!r} in pixels (µm on the camera side)"]
+    if "modulus" in label and "[kPa]" not in label:
+        return [f"label {label!r}: moduli in kPa"]
+    return []
+
+
+def _audit_axes(ax, named, has_colorbar) -> list[str]:
+    from matplotlib.collections import LineCollection, PathCollection, PolyCollection
+    from matplotlib.image import AxesImage
+    from matplotlib.lines import Line2D
+
+    problems, points, has_area = [], [], False
+    data = [a for a in ax.get_children() if a.get_visible() and a.get_gid() != REFERENCE_GID
+            and isinstance(a, (Line2D, PathCollection, LineCollection, PolyCollection,
+                               AxesImage))]
+    for a in data:
+        colours = []
+        if isinstance(a, Line2D):
+            points.append(np.column_stack([np.asarray(a.get_xdata(), float),
+                                           np.asarray(a.get_ydata(), float)]))
+            colours = [a.get_color()]
+        elif isinstance(a, PathCollection):
+            points.append(np.asarray(a.get_offsets(), float).reshape(-1, 2))
+            if a.get_array() is None:
+                colours = list(a.get_facecolors()) or list(a.get_edgecolors())
+            elif not has_colorbar:
+                problems.append("colour-mapped points without a colour bar")
+        elif isinstance(a, LineCollection):
+            segs = a.get_segments()
+            if segs:
+                points.append(np.concatenate(segs))
+            if a.get_array() is None:
+                colours = list(a.get_colors())
+        else:  # images, fill_between, bars: areas
+            has_area = True
+        for c in colours:
+            if not _allowed_colour(c):
+                problems.append(f"colour {_hex(c)} is not in the palette")
+            elif not _named_colour(c, named):
+                problems.append(f"colour {_hex(c)} is named in no legend")
+    pts = np.concatenate(points) if points else np.empty((0, 2))
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not len(pts) and not has_area:
+        return problems + ["empty panel"]
+    for axis, label in (("x", ax.get_xlabel()), ("y", ax.get_ylabel())):
+        problems += [f"{axis}: {p}" for p in _label_problems(label)]
+    if len(pts) and not any(t.get_gid() == CLIP_NOTE_GID for t in ax.texts):
+        n_out = int(_outside(ax, pts).sum())
+        if n_out:
+            problems.append(f"{n_out} of {len(pts)} data points outside the axes")
+    return problems
+
+
+def _outside(ax, pts) -> np.ndarray:
+    (x0, x1), (y0, y1) = sorted(ax.get_xlim()), sorted(ax.get_ylim())
+    tx, ty = 1e-9 * (x1 - x0), 1e-9 * (y1 - y0)
+    out = ((pts[:, 0] < x0 - tx) | (pts[:, 0] > x1 + tx) | (pts[:, 1] < y0 - ty)
+           | (pts[:, 1] > y1 + ty))
+    if ax.get_xscale() == "log":
+        out |= pts[:, 0] <= 0
+    if ax.get_yscale() == "log":
+        out |= pts[:, 1] <= 0
+    return out
+
+
+def _hex(c) -> str:
+    import matplotlib.colors as mcolors
+
+    return mcolors.to_hex(c)
+
+
+def _rgb(c) -> np.ndarray:
+    import matplotlib.colors as mcolors
+
+    return np.asarray(mcolors.to_rgba(c)[:3], float)
+
+
+def _allowed_colour(c) -> bool:
+    rgb = _rgb(c)
+    if np.ptp(rgb) < 1e-6:  # grey
+        return True
+    pal = np.array([_rgb(p) for p in PALETTE])
+    seq = _cmap(SEQUENTIAL)(np.linspace(0, 1, 256))[:, :3]
+    return bool(np.abs(pal - rgb).max(axis=1).min() < 2e-3
+                or np.abs(seq - rgb).max(axis=1).min() < 1e-2)
+
+
+def _named_colour(c, named) -> bool:
+    rgb = _rgb(c)
+    return bool(np.ptp(rgb) < 1e-6 or any(np.abs(rgb - n).max() < 2e-3 for n in named))
+
+
+def _is_colorbar(ax) -> bool:
+    return getattr(ax, "_colorbar", None) is not None
+
+
+def _legend_colours(fig) -> list:
+    """RGB of every legend handle of the figure and its axes."""
+    import matplotlib.colors as mcolors
+
+    legends = list(fig.legends) + [ax.get_legend() for ax in fig.axes if ax.get_legend()]
+    out = []
+    for leg in legends:
+        for h in leg.legend_handles:
+            for getter in ("get_color", "get_facecolor", "get_edgecolor",
+                           "get_markerfacecolor", "get_markeredgecolor"):
+                try:
+                    arr = mcolors.to_rgba_array(getattr(h, getter)())
+                except (AttributeError, ValueError, TypeError):
+                    continue
+                out += [row[:3] for row in np.atleast_2d(arr)]
+    return out
 
 
 # ----------------------------------------------------------------------------
@@ -138,6 +405,10 @@ def _marching_triangles(x, y, z, tri, level):
     return sel
 
 
+#: isoelastic levels tried by default [kPa]; only those that cross the plot are drawn
+ISOELASTIC_LEVELS_KPA = (0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0)
+
+
 def area_deform_scatter(events: pd.DataFrame, lut=None, *, ax=None,
                         levels_kpa: Sequence[float] | None = None,
                         channel_width_um: float | None = None,
@@ -147,55 +418,133 @@ def area_deform_scatter(events: pd.DataFrame, lut=None, *, ax=None,
                         lut_note: str = "", title: str = ""):
     """Events in the (area_um [µm²], deform) plane with isoelastic lines from ``lut``.
 
-    ``color``: a column to colour the points by (e.g. ``emodulus_pa``) or a
-    matplotlib colour. Without a LUT the lines are omitted and ``lut_note``
-    (why) is written in the plot.
+    The axes frame the events (not the table). ``color``: a column to colour
+    the points by (``emodulus_pa`` is shown in kPa on the same colour map as
+    the isoelastic lines, so a point has the colour of the line it sits on)
+    or a matplotlib colour. Only the isoelastic lines that cross the plot are
+    drawn, each labelled in kPa at its right end. Without a LUT the lines are
+    omitted and ``lut_note`` (why) is written under the figure.
     """
-    import matplotlib.collections as mcoll
+    import matplotlib.colors as mcolors
 
     fig, ax = _figure_of(ax)
     a = events["area_um"].to_numpy(float)
     d = events["deform"].to_numpy(float)
     ok = np.isfinite(a) & np.isfinite(d)
+    xlim, ylim = _data_window(a[ok], d[ok])
+    cmap = _cmap(SEQUENTIAL)
+    values = None
     if isinstance(color, str) and color in events:
-        c = events[color].to_numpy(float)[ok]
-        sc = ax.scatter(a[ok], d[ok], c=c, s=12, cmap="viridis", label=label, zorder=3)
-        fig.colorbar(sc, ax=ax, label=MEASURE_LABELS.get(color, color.replace("_pa", " [Pa]")))
-    else:
-        ax.scatter(a[ok], d[ok], s=12, color=color or "k", alpha=0.7, label=label, zorder=3)
-    pad_a = 0.15 * max(np.ptp(a[ok]) if ok.any() else 1.0, 10.0)
-    xlim = ((a[ok].min() - pad_a, a[ok].max() + pad_a) if ok.any() else (0, 300))
-    ylim = (0.0, max(0.05, (d[ok].max() * 1.3) if ok.any() else 0.05))
+        values = events[color].to_numpy(float)[ok]
+        if color.endswith("_pa"):
+            values = values / 1e3
+    segs = {}
     if lut is not None:
         from rtdc_analysis.io.lut import resolve_lut
 
         lut = resolve_lut(lut)
-        if levels_kpa is None:
-            levels_kpa = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 5.0)
-        segs = isoelastic_segments(lut, levels_kpa, channel_width_um=channel_width_um,
+        segs = isoelastic_segments(lut, levels_kpa or ISOELASTIC_LEVELS_KPA,
+                                   channel_width_um=channel_width_um,
                                    flow_rate_ul_s=flow_rate_ul_s,
                                    viscosity_mpa_s=viscosity_mpa_s, pixel_size_um=pixel_size_um)
-        cmap = _cmap("plasma")
-        for k, (level, s) in enumerate(segs.items()):
-            if not len(s):
-                continue
-            col = cmap(0.1 + 0.8 * k / max(1, len(segs) - 1))
-            ax.add_collection(mcoll.LineCollection(s, colors=[col], linewidths=1.0,
-                                                   label=f"E = {level:g} kPa", zorder=2))
-        lut_note = lut_note or f"isoelastics: {lut.identifier}"
+        segs = _labelled_isoelastics(segs, xlim, ylim)
+        lut_note = lut_note or (f"lines of equal Young's modulus from the look-up table "
+                                f"{lut.identifier}, labelled in kPa")
+    finite_values = values[np.isfinite(values)] if values is not None else np.array([])
+    span = list(segs) + list(finite_values)
+    norm = mcolors.Normalize(min(span), max(span)) if span else mcolors.Normalize(0, 1)
+    if values is not None:
+        sc = ax.scatter(a[ok], d[ok], c=values, cmap=cmap, norm=norm, s=14, label=label,
+                        zorder=3, edgecolors="k", linewidths=0.3)
+        unit = " [kPa]" if color.endswith("_pa") else ""
+        cbar = fig.colorbar(sc, ax=ax, label=MEASURE_LABELS.get(color, color + unit))
+        for level in segs:
+            cbar.ax.axhline(level, color="k", lw=0.6)
+    else:
+        ax.scatter(a[ok], d[ok], s=14, color=color or PALETTE[0], alpha=0.8,
+                   label=label or "events", zorder=3)
+    _draw_isoelastics(ax, segs, cmap, norm, xlim, ylim)
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
-    ax.set_xlabel("area [µm²]")
-    ax.set_ylabel("deformation D")
-    if lut_note:
-        ax.text(0.01, 0.99, lut_note, transform=ax.transAxes, va="top", ha="left",
-                fontsize=8, color="0.3")
+    ax.set_xlabel(MEASURE_LABELS["area_um"])
+    ax.set_ylabel(MEASURE_LABELS["deform"])
+    if values is None:
+        legend_outside(ax)
+    add_note(fig, lut_note)
     if title:
-        ax.set_title(title)
-    handles, _ = ax.get_legend_handles_labels()
-    if handles:
-        ax.legend(fontsize=7, loc="upper right")
+        ax.set_title(title, fontsize=10)
     return fig
+
+
+def _data_window(a, d):
+    """Axes limits that frame the events with a margin (D from 0)."""
+    if not len(a):
+        return (0.0, 300.0), (0.0, 0.05)
+    pad_a = 0.1 * max(np.ptp(a), 2.0)
+    top = float(d.max())
+    return (float(a.min() - pad_a), float(a.max() + pad_a)), (0.0, 1.15 * top if top > 0 else 0.05)
+
+
+def _label_point(segs, xlim, ylim):
+    """Where a line leaves the plot on the right (else its rightmost visible point), or None."""
+    xr = xlim[1] - 1e-6 * (xlim[1] - xlim[0])
+    (x1, y1), (x2, y2) = segs[:, 0].T, segs[:, 1].T
+    span = (np.minimum(x1, x2) <= xr) & (np.maximum(x1, x2) >= xr) & (x1 != x2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y = y1 + (xr - x1) * (y2 - y1) / (x2 - x1)
+    y = y[span & (y >= ylim[0]) & (y <= ylim[1])]
+    if len(y):
+        return xr, float(y[0])
+    pts = segs.reshape(-1, 2)
+    vis = pts[(pts[:, 0] >= xlim[0]) & (pts[:, 0] <= xlim[1]) & (pts[:, 1] >= ylim[0])
+              & (pts[:, 1] <= ylim[1])]
+    return tuple(vis[np.argmax(vis[:, 0])]) if len(vis) else None
+
+
+def _crosses(segs, xlim, ylim) -> bool:
+    """Whether any segment (m, 2, 2) passes through the rectangle (sampled along each)."""
+    if not len(segs):
+        return False
+    s = np.linspace(0, 1, 17)[None, :, None]
+    pts = segs[:, :1, :] + s * (segs[:, 1:, :] - segs[:, :1, :])
+    inside = ((pts[..., 0] >= xlim[0]) & (pts[..., 0] <= xlim[1]) & (pts[..., 1] >= ylim[0])
+              & (pts[..., 1] <= ylim[1]))
+    return bool(inside.any())
+
+
+def _labelled_isoelastics(segs, xlim, ylim, min_gap: float = 0.04) -> dict:
+    """{level: (segments, label point)} of the lines that cross the plot and whose label does
+    not crowd the label of a lower level (closer than ``min_gap`` of the axes height): a line
+    is drawn only with its label, so none covers another unnamed."""
+    out, placed = {}, []
+    for level in sorted(segs):
+        s = segs[level]
+        if not _crosses(s, xlim, ylim):
+            continue
+        at = _label_point(s, xlim, ylim)
+        if at is None:
+            continue
+        frac = (at[1] - ylim[0]) / (ylim[1] - ylim[0])
+        if any(abs(frac - p) < min_gap for p in placed):
+            continue
+        placed.append(frac)
+        out[level] = (s, at)
+    return out
+
+
+def _draw_isoelastics(ax, segs, cmap, norm, xlim, ylim) -> None:
+    """Isoelastic lines ({level: (segments, label point)}) in the colour of their modulus,
+    labelled in kPa at the right edge."""
+    import matplotlib.collections as mcoll
+
+    for level, (s, (x, y)) in segs.items():
+        col = cmap(norm(level))
+        ax.add_collection(mcoll.LineCollection(s, colors=[col], linewidths=1.2, zorder=2,
+                                               gid=REFERENCE_GID))
+        ax.annotate(f"{level:g} kPa", (x, y), xytext=(-2, 2), textcoords="offset points",
+                    ha="right", va="bottom", fontsize=7, color=col, zorder=4,
+                    bbox={"boxstyle": "round,pad=0.1", "fc": "white", "ec": "none",
+                          "alpha": 0.7})
 
 
 def _pct(values, q) -> float:
@@ -234,55 +583,99 @@ def _strain(frame: pd.DataFrame, measure: str) -> np.ndarray:
 def curves_with_fits(events: pd.DataFrame, *, inlet_x_um: float = 0.0,
                      fits: dict | None = None, measures: Sequence[str] = ("deform",
                                                                           "inert_ratio_sq"),
-                     window_x_um: tuple = (50.0, 300.0), max_tracks: int = 12, axes=None,
-                     title: str = ""):
+                     window_x_um: tuple = (50.0, 300.0), max_tracks: int = 8, axes=None,
+                     title: str = "", what: str = "cells"):
     """D(x) and I²(x) of tracked cells (or simulated curves) with Kelvin–Voigt fits.
 
     ``events``: rows with ``pos_x`` [µm] (or ``x_um``), ``track_id`` (or
     ``run_id``) and the measure columns. ``fits``: {measure: table indexed
     by track id with ``tau_s``, ``eps1``, ``eps2``, ``velocity_m_s``,
-    ``t_inlet_s``} (the output of :func:`rtdc_analysis.relax.fit_tracks` /
-    ``analyse_tracks``); a fit is drawn over the window as
-    ε1 + ε2·exp(−(x − x_inlet)/(v·τ)) — the fit clock is time since the
-    inlet at constant speed. The x axis is the distance after the inlet.
+    ``identified`` and optionally ``emodulus_pa``, ``eta_a_pa_s``} (the
+    output of :func:`rtdc_analysis.relax.fit_tracks` / ``analyse_tracks``);
+    a fit is drawn over the window as ε1 + ε2·exp(−(x − x_inlet)/(v·τ)) —
+    the fit clock is time since the inlet at constant speed — solid when
+    identified, dotted when not. One colour per track, named in the legend
+    with its E_a and η_a; the fit window is shaded only on panels with fits.
+    The first ``max_tracks`` tracks are drawn (≤ 8, one palette colour
+    each) and a note says how many were left out.
     """
     fits = fits or {}
     if axes is None:
-        fig, axes = new_figure(1, len(measures), width_in=4.2 * len(measures), squeeze=False)
+        fig, axes = new_figure(1, len(measures), width_in=4.3 * len(measures) + 3.4,
+                               height_in=4.6, squeeze=False)
         axes = axes[0]
     else:
         fig = axes[0].figure
     xcol = "pos_x" if "pos_x" in events else "x_um"
     idcol = "track_id" if "track_id" in events else "run_id"
     ev = events[events[idcol].astype(str) != "-1"] if idcol in events else events
-    ids = list(pd.unique(ev[idcol]))[:max_tracks]
-    cmap = _cmap("tab10")
+    all_ids = list(pd.unique(ev[idcol]))
+    ids = all_ids[:min(max_tracks, len(PALETTE))]
+    fitted = [m for m in measures if fits.get(m) is not None]
+    handles, labels = [], []
+    for k, tid in enumerate(ids):
+        sub = ev[ev[idcol] == tid].sort_values(xcol)
+        x = sub[xcol].to_numpy(float) - inlet_x_um
+        for ax, measure in zip(axes, measures):
+            h, = ax.plot(x, _strain(sub, measure), "o--", ms=3, lw=0.7, color=color(k),
+                         alpha=0.85)
+            _draw_track_fit(ax, fits.get(measure), tid, window_x_um, color(k))
+        handles.append(h)
+        labels.append(_track_label(tid, fits, fitted, what))
     for ax, measure in zip(axes, measures):
-        fit_table = fits.get(measure)
-        for k, tid in enumerate(ids):
-            sub = ev[ev[idcol] == tid].sort_values(xcol)
-            x = sub[xcol].to_numpy(float) - inlet_x_um
-            col = cmap(k % 10)
-            ax.plot(x, _strain(sub, measure), "o--", ms=3, lw=0.7, color=col, alpha=0.8)
-            if fit_table is not None and tid in fit_table.index:
-                f = fit_table.loc[tid]
-                if np.isfinite(f["tau_s"]) and np.isfinite(f["velocity_m_s"]):
-                    xs = np.linspace(window_x_um[0], window_x_um[1], 100)
-                    t = xs * 1e-6 / f["velocity_m_s"]
-                    ax.plot(xs, f["eps1"] + f["eps2"] * np.exp(-t / f["tau_s"]), "-",
-                            lw=1.6, color=col)
-        for xv in (0.0, 300.0):
-            ax.axvline(xv, color="0.6", ls="--", lw=0.8)
-        ax.axvspan(*window_x_um, color="0.92", zorder=0)
+        reference_lines(ax)
+        if measure in fitted:
+            ax.axvspan(*window_x_um, color="0.92", zorder=0)
         ax.set_xlabel("distance after the channel inlet x [µm]")
         ax.set_ylabel(MEASURE_LABELS.get(measure, measure))
-    if fits:
-        axes[-1].text(0.99, 0.99, "symbols: measured; lines: Kelvin–Voigt fit\n"
-                      f"shaded: fit window {window_x_um[0]:g}–{window_x_um[1]:g} µm",
-                      transform=axes[-1].transAxes, ha="right", va="top", fontsize=7)
+        ax.set_title(MEASURE_LABELS.get(measure, measure).split(" [")[0]
+                     + (" with Kelvin–Voigt fits" if measure in fitted else " (not fitted)"),
+                     fontsize=9)
+    key = [("measured (symbols)", {"marker": "o", "ls": "--", "lw": 0.7, "ms": 3,
+                                   "color": "0.3"}),
+           ("channel inlet and outlet", REFERENCE)]
+    if fitted:
+        key += [("Kelvin–Voigt fit, τ identified", {**FIT_LINE[True], "color": "0.3"}),
+                ("fit, τ not identified", {**FIT_LINE[False], "color": "0.3"}),
+                (f"fit window {window_x_um[0]:g}–{window_x_um[1]:g} µm", "patch:0.92")]
+    kh, kl = key_handles(key)
+    legend_outside(fig, handles + kh, labels + kl)
+    add_note(fig, shown_note(len(ids), len(all_ids), what, f"the first {len(ids)} by id"))
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=10)
     return fig
+
+
+def _draw_track_fit(ax, fit_table, tid, window_x_um, col) -> None:
+    if fit_table is None or tid not in fit_table.index:
+        return
+    f = fit_table.loc[tid]
+    if not (np.isfinite(f["tau_s"]) and np.isfinite(f["velocity_m_s"])):
+        return
+    xs = np.linspace(window_x_um[0], window_x_um[1], 100)
+    t = xs * 1e-6 / f["velocity_m_s"]
+    ax.plot(xs, f["eps1"] + f["eps2"] * np.exp(-t / f["tau_s"]), color=col,
+            **FIT_LINE[bool(f.get("identified", True))])
+
+
+def _track_label(tid, fits, fitted, what) -> str:
+    """'cell 3: E_a 1.47 kPa, η_a 0.30 Pa s' (or 'τ not identified') from the first fit table."""
+    name = {"cells": "cell", "tracks": "track", "runs": "run"}.get(what, what)
+    label = f"{name} {tid}"
+    table = fits.get(fitted[0]) if fitted else None
+    if table is None or tid not in table.index:
+        return label
+    f = table.loc[tid]
+    parts = []
+    if "emodulus_pa" in f and np.isfinite(f["emodulus_pa"]):
+        parts.append(f"E_a {kpa(f['emodulus_pa']):.2f} kPa")
+    if not bool(f.get("identified", True)):
+        parts.append("τ not identified")
+    elif "eta_a_pa_s" in f and np.isfinite(f["eta_a_pa_s"]):
+        parts.append(f"η_a {f['eta_a_pa_s']:.2f} Pa s")
+    elif np.isfinite(f.get("tau_s", np.nan)):
+        parts.append(f"τ {1e3 * f['tau_s']:.2f} ms")
+    return label + (": " + ", ".join(parts) if parts else "")
 
 
 def measure_curves(curves: pd.DataFrame, measure: str = "deform", *, x: str = "x_um",
@@ -354,44 +747,80 @@ def contour_snapshots(contours: Sequence[np.ndarray], x_um: np.ndarray, *,
 # ----------------------------------------------------------------------------
 # charts
 # ----------------------------------------------------------------------------
+#: marker of each strain measure in the viscosity charts
+MEASURE_MARKERS = {"inert_ratio_sq": "o", "deform_even": "s", "deform_odd": "^"}
+
+
 def viscosity_chart(rows: pd.DataFrame, *, corrected: pd.Series | None = None, ax=None,
                     title: str = "apparent against true cell viscosity"):
-    """η_a against the true η per strain measure, with the line of agreement (Fig. 3.12b).
+    """η_a against the true η per strain measure, with η_corr and the line of agreement
+    (Fig. 3.12b).
 
     ``rows``: columns ``measure``, ``eta_true_pa_s``, ``eta_a_pa_s`` (and
     optionally ``eta_a_err_low``/``eta_a_err_high`` for error bars, e.g. the
-    spread over noise realisations); ``corrected``: η_corr of the I² rows.
+    spread over noise realisations; ``identified``: unidentified fits are
+    drawn as open markers; ``eta_corr_pa_s``: η_corr of the I² rows);
+    ``corrected``: η_corr of the I² rows, in their order (instead of the
+    column). The series are set slightly apart along x so that none hides
+    another; η_corr ≤ 0 cannot be drawn on the log axis and is counted in a
+    note.
     """
     from rtdc_analysis.closedloop import FIT_MEASURES
 
-    fig, ax = _figure_of(ax)
-    markers = {"inert_ratio_sq": "o", "deform_even": "s", "deform_odd": "^"}
-    for k, (measure, sub) in enumerate(rows.groupby("measure", sort=False)):
-        yerr = None
-        if "eta_a_err_low" in sub and "eta_a_err_high" in sub:
-            yerr = np.vstack([sub["eta_a_pa_s"] - sub["eta_a_err_low"],
-                              sub["eta_a_err_high"] - sub["eta_a_pa_s"]])
-            yerr = np.clip(yerr, 0, None)
-        ax.errorbar(sub["eta_true_pa_s"], sub["eta_a_pa_s"], yerr=yerr, fmt=markers.get(
-            measure, "o"), ms=5, capsize=2, lw=0.8, color=f"C{k}",
-            label=f"η_a from {FIT_MEASURES.get(measure, measure)}")
+    fig, ax = _figure_of(ax, width_in=7.4, height_in=4.4)
+    groups = list(rows.groupby("measure", sort=False))
+    i2 = rows[rows["measure"] == "inert_ratio_sq"]
+    if corrected is None and "eta_corr_pa_s" in rows and i2["eta_corr_pa_s"].notna().any():
+        corrected = i2["eta_corr_pa_s"]
+    n_series = len(groups) + (corrected is not None)
+    for k, (measure, sub) in enumerate(groups):
+        ident = (sub["identified"].astype(bool).to_numpy() if "identified" in sub
+                 else np.ones(len(sub), bool))
+        for flag in (True, False):
+            part = sub[ident == flag]
+            if not len(part):
+                continue
+            ax.errorbar(_dodge(part["eta_true_pa_s"], k, n_series), part["eta_a_pa_s"],
+                        yerr=_error_bars(part, "eta_a_pa_s"), fmt=MEASURE_MARKERS.get(measure, "o"),
+                        ms=5, capsize=2, lw=0.8, color=color(k), alpha=0.85,
+                        label=f"η_a from {FIT_MEASURES.get(measure, measure)}"
+                        + ("" if flag else ", τ not identified"), **FIT_MARKER[flag])
+    notes = []
     if corrected is not None:
-        i2 = rows[rows["measure"] == "inert_ratio_sq"]
         corrected = np.asarray(corrected, float)
         pos = corrected > 0
-        hidden = "" if pos.all() else f"; {(~pos).sum()} ≤ 0 not shown"
-        ax.plot(i2["eta_true_pa_s"].to_numpy()[pos], corrected[pos], "x", color="k",
-                label=f"η_corr (regression){hidden}")
+        if (~pos & np.isfinite(corrected)).any():
+            notes.append(f"{int((~pos & np.isfinite(corrected)).sum())} η_corr ≤ 0 not shown "
+                         "(log axis)")
+        ax.plot(_dodge(i2["eta_true_pa_s"], len(groups), n_series)[pos], corrected[pos], "x",
+                ms=6, color=color(len(groups)), label="η_corr (η_a of I², corrected by the "
+                "regression)")
     lo = np.nanmin(rows["eta_true_pa_s"]) / 2
     hi = np.nanmax(rows["eta_true_pa_s"]) * 2
-    ax.plot([lo, hi], [lo, hi], "--", color="0.5", lw=1, label="η_a = η")
+    line_of_agreement(ax, lo, hi, "η_a = η")
     ax.set_xscale("log")
     ax.set_yscale("log")  # η_a = E_a·τ_a > 0; negative η_corr are left out (see the maps)
     ax.set_xlabel("true cell viscosity η [Pa s]")
     ax.set_ylabel("apparent viscosity η_a [Pa s]")
-    ax.legend(fontsize=7)
+    handles, labels = ax.get_legend_handles_labels()
+    order = sorted(range(len(labels)), key=lambda i: (not labels[i].startswith("η_a from"),
+                                                      not labels[i].startswith("η_corr"), i))
+    legend_outside(ax, [handles[i] for i in order], [labels[i] for i in order])
+    add_note(fig, *notes)
     ax.set_title(title, fontsize=10)
     return fig
+
+
+def _dodge(x, k: int, n: int) -> np.ndarray:
+    """Series k of n set apart by a few per cent along a log x axis."""
+    return np.asarray(x, float) * np.exp(0.06 * (k - (n - 1) / 2))
+
+
+def _error_bars(part: pd.DataFrame, col: str):
+    if "eta_a_err_low" not in part or "eta_a_err_high" not in part:
+        return None
+    return np.clip(np.vstack([part[col] - part["eta_a_err_low"],
+                              part["eta_a_err_high"] - part[col]]), 0, None)
 
 
 def relaxation_fits_chart(curves: dict, fits: dict, *,
@@ -404,110 +833,160 @@ def relaxation_fits_chart(curves: dict, fits: dict, *,
     ``curves``: {label: measures table with ``time_s``, ``x_um`` and the strain
     columns}; ``fits``: {label: table of
     :func:`rtdc_analysis.closedloop.fit_passage_curves` (one row per
-    measure)}. Dashed: the simulated curve; solid: ε1 + ε2·exp(−t/τ) over the
-    fit window; circles: the fitted samples; grey dashed lines: the channel
-    inlet and outlet.
+    measure)}. One palette colour per run, named in the figure's legend;
+    thin dashed: the simulated curve; circles: the fitted samples; thick: the
+    fit ε1 + ε2·exp(−t/τ) over the fit window, solid when τ is identified and
+    dotted when not; grey dashed: the channel inlet and outlet. τ_a of each
+    fit is in the panel's own legend.
     """
     from rtdc_analysis.closedloop import FIT_MEASURES
     from rtdc_analysis.passages import crossing_time
     from rtdc_analysis.relax import strain_measure
 
-    fig, axes = new_figure(1, len(measures), width_in=4.3 * len(measures), height_in=3.8,
-                           squeeze=False)
+    labels = list(curves)[:len(PALETTE)]
+    fig, axes = new_figure(1, len(measures), width_in=4.0 * len(measures) + 2.4,
+                           height_in=4.0, squeeze=False)
     axes = axes[0]
-    cmap = _cmap("viridis")
-    n = max(1, len(curves) - 1)
-    for k, (label, m) in enumerate(curves.items()):
+    t_out = []
+    for k, label in enumerate(labels):
+        m = curves[label]
         t = m["time_s"].to_numpy(float)
         x = m["x_um"].to_numpy(float) - inlet_x_um
         t0 = crossing_time(t, x, 0.0)
-        t1 = crossing_time(t, x, 300.0)
+        t_out.append(1e3 * (crossing_time(t, x, 300.0) - t0))
         tt = 1e3 * (t - t0)
         win = (x >= window_x_um[0]) & (x <= window_x_um[1])
-        col = cmap(k / n)
         f = fits.get(label)
         for ax, measure in zip(axes, measures):
             y = strain_measure(m, measure)
-            ax.plot(tt, y, "--", color=col, lw=0.9)
-            ax.plot(tt[win], y[win], "o", ms=2.5, mfc="none", color=col, alpha=0.6)
-            if f is not None:
-                row = f[f["measure"] == measure]
-                if len(row) and np.isfinite(row["tau_s"].iloc[0]):
-                    r = row.iloc[0]
-                    ts = np.linspace(t[win].min() - t0, t[win].max() - t0, 120)
-                    ax.plot(1e3 * ts, r["eps1"] + r["eps2"] * np.exp(-ts / r["tau_s"]), "-",
-                            color=col, lw=1.6,
-                            label=f"{label}: τ_a = {1e3 * r['tau_s']:.3f} ms")
-            if k == 0 and np.isfinite(t1):
-                for tv in (0.0, 1e3 * (t1 - t0)):
-                    ax.axvline(tv, color="0.6", ls="--", lw=0.8)
+            ax.plot(tt, y, "--", color=color(k), lw=0.9)
+            ax.plot(tt[win], y[win], "o", ms=2.5, mfc="none", color=color(k), alpha=0.6)
+            row = f[f["measure"] == measure] if f is not None else []
+            if len(row) and np.isfinite(row["tau_s"].iloc[0]) and win.any():
+                r = row.iloc[0]
+                ident = bool(r.get("identified", True))
+                ts = np.linspace(t[win].min() - t0, t[win].max() - t0, 120)
+                ax.plot(1e3 * ts, r["eps1"] + r["eps2"] * np.exp(-ts / r["tau_s"]),
+                        color=color(k), label=f"τ_a = {1e3 * r['tau_s']:.3g} ms"
+                        + ("" if ident else " (not identified)"), **FIT_LINE[ident])
+    t_out = [v for v in t_out if np.isfinite(v)]
     for ax, measure in zip(axes, measures):
+        reference_lines(ax, (0.0, float(np.median(t_out))) if t_out else (0.0,), label=None)
         ax.set_xlabel("time since the channel inlet t [ms]")
         ax.set_ylabel(MEASURE_LABELS.get(measure, FIT_MEASURES.get(measure, measure)))
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6.5, loc="upper right", title="fits", title_fontsize=6.5)
+    handles, names = key_handles([(lb, {"color": color(k), "lw": 1.6})
+                                  for k, lb in enumerate(labels)] + [
+        ("simulated curve", {"ls": "--", "lw": 0.9, "color": "0.3"}),
+        ("fitted samples", {"marker": "o", "ls": "none", "mfc": "none", "ms": 3,
+                            "color": "0.3"}),
+        ("Kelvin–Voigt fit, τ identified", {**FIT_LINE[True], "color": "0.3"}),
+        ("fit, τ not identified", {**FIT_LINE[False], "color": "0.3"}),
+        ("channel inlet and outlet", REFERENCE)])
+    legend_outside(fig, handles, names)
+    add_note(fig, shown_note(len(labels), len(curves), "runs", "one colour each"))
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
 
 
+def _viscosity_series(ax, sub, eta_col, k, label, marker="o", n_series: int = 1) -> None:
+    """η_a of rows ``sub`` against the true η: filled when τ is identified, open when not;
+    series k of ``n_series`` set a few per cent apart along x so that none hides another."""
+    ident = (sub["identified"].astype(bool).to_numpy() if "identified" in sub
+             else np.ones(len(sub), bool))
+    for flag in (True, False):
+        part = sub[ident == flag]
+        if not len(part):
+            continue
+        yerr = None
+        if "eta_a_err_low" in part and "eta_a_err_high" in part:
+            yerr = np.clip(np.vstack([part[eta_col] - part["eta_a_err_low"],
+                                      part["eta_a_err_high"] - part[eta_col]]), 0, None)
+        ax.errorbar(_dodge(part["eta_true_pa_s"], k, n_series), part[eta_col], yerr=yerr,
+                    capsize=2, fmt=marker,
+                    ms=5, color=color(k), lw=0.8, label=label + ("" if flag else
+                                                                 ", τ not identified"),
+                    **FIT_MARKER[flag])
+
+
 def viscosity_panels(rows: pd.DataFrame, *, corrected=None, reference: dict | None = None,
                      eta_a_column: str = "eta_a_pa_s", title: str = ""):
-    """Fig. 3.12b in three panels: η_a of I², D_even, D_odd at the reference cell, then
-    η_a(I²) over the true η coloured by the radius and by Young's modulus.
+    """Fig. 3.12b: η_a of I², D_even, D_odd at the reference cell, then η_a(I²) over the
+    true η coloured by the radius and by Young's modulus.
 
     ``rows``: :func:`rtdc_analysis.closedloop.viscosity_rows` (``measure``,
     ``radius_um``, ``emodulus_pa``, ``eta_true_pa_s``, ``eta_a_column``;
-    optional ``eta_a_err_low``/``eta_a_err_high``); ``corrected``: η_corr of
-    the I² rows (same order); ``reference``: the cell of the left panel,
-    default r = 5 µm, E = 1500 Pa.
+    optional ``identified`` — unidentified fits are drawn as open markers —
+    and ``eta_a_err_low``/``eta_a_err_high``); ``corrected``: η_corr of the
+    I² rows (same order); ``reference``: the cell of the left panel, default
+    r = 5 µm, E = 1500 Pa. The radius and modulus panels are drawn only when
+    the rows hold more than one radius (modulus) at the reference modulus
+    (radius); a note says which panel was left out and why.
     """
     from rtdc_analysis.closedloop import FIT_MEASURES
 
     ref = {"radius_um": 5.0, "emodulus_pa": 1500.0, **(reference or {})}
-    fig, axes = new_figure(1, 3, width_in=13.5, height_in=4.2, squeeze=False)
-    axes = axes[0]
-    markers = {"inert_ratio_sq": "o", "deform_even": "s", "deform_odd": "^"}
-    at_ref = np.isclose(rows["radius_um"].to_numpy(float), ref["radius_um"]) & np.isclose(
-        rows["emodulus_pa"].to_numpy(float), ref["emodulus_pa"])
-    for k, (measure, sub) in enumerate(rows[at_ref].groupby("measure", sort=False)):
-        yerr = None
-        if "eta_a_err_low" in sub and "eta_a_err_high" in sub:
-            yerr = np.clip(np.vstack([sub[eta_a_column] - sub["eta_a_err_low"],
-                                      sub["eta_a_err_high"] - sub[eta_a_column]]), 0, None)
-        axes[0].errorbar(sub["eta_true_pa_s"], sub[eta_a_column], yerr=yerr, capsize=2,
-                         fmt=markers.get(measure, "o"), ms=5, color=f"C{k}", lw=0.8,
-                         label=f"η_a from {FIT_MEASURES.get(measure, measure)}")
-    axes[0].set_title(f"r = {ref['radius_um']:g} µm, E = {ref['emodulus_pa'] / 1e3:g} kPa",
-                      fontsize=9)
     i2 = rows[rows["measure"] == "inert_ratio_sq"].reset_index(drop=True)
     corr = None if corrected is None else np.asarray(corrected, float)
-    for ax, by, fixed, unit, scale, sym in ((axes[1], "radius_um", "emodulus_pa", "µm", 1.0, "r"),
-                                            (axes[2], "emodulus_pa", "radius_um", "kPa", 1e-3,
-                                             "E")):
-        fixed_val = ref[fixed]
-        sel = np.isclose(i2[fixed].to_numpy(float), fixed_val)
+    sweeps, notes = [], []
+    for by, fixed, unit, scale, sym in (("radius_um", "emodulus_pa", "µm", 1.0, "r"),
+                                        ("emodulus_pa", "radius_um", "kPa", 1e-3, "E")):
+        sel = np.isclose(i2[fixed].to_numpy(float), ref[fixed])
         values = sorted(i2.loc[sel, by].unique())
+        if len(values) > 1:
+            sweeps.append((by, fixed, unit, scale, sym, sel, values[:len(PALETTE)]))
+        else:
+            notes.append(f"no panel over {sym}: the runs hold one {sym} "
+                         f"({', '.join(f'{scale * v:g}' for v in values) or 'none'} {unit})")
+    n = 1 + len(sweeps)
+    fig, axes = new_figure(1, n, width_in=4.3 * n + 0.6, height_in=4.4, squeeze=False)
+    axes = axes[0]
+    at_ref = np.isclose(rows["radius_um"].to_numpy(float), ref["radius_um"]) & np.isclose(
+        rows["emodulus_pa"].to_numpy(float), ref["emodulus_pa"])
+    groups = list(rows[at_ref].groupby("measure", sort=False))
+    for k, (measure, sub) in enumerate(groups):
+        _viscosity_series(axes[0], sub, eta_a_column, k,
+                          f"η_a from {FIT_MEASURES.get(measure, measure)}",
+                          MEASURE_MARKERS.get(measure, "o"), len(groups))
+    axes[0].set_title(f"r = {ref['radius_um']:g} µm, E = {ref['emodulus_pa'] / 1e3:g} kPa",
+                      fontsize=9)
+    n_neg = 0
+    for ax, (by, fixed, unit, scale, sym, sel, values) in zip(axes[1:], sweeps):
         for k, v in enumerate(values):
             part = sel & np.isclose(i2[by].to_numpy(float), v)
-            ax.plot(i2.loc[part, "eta_true_pa_s"], i2.loc[part, eta_a_column], "o", ms=5,
-                    color=f"C{k}", label=f"{sym} = {scale * v:g} {unit}")
+            _viscosity_series(ax, i2[part], eta_a_column, k, f"{sym} = {scale * v:g} {unit}",
+                              n_series=len(values))
             if corr is not None:
                 c = corr[part]
                 ok = c > 0
-                ax.plot(i2.loc[part, "eta_true_pa_s"].to_numpy()[ok], c[ok], "x--", lw=0.8,
-                        color=f"C{k}", label="η_corr" if k == 0 else None)
-        fixed_label = (f"E = {fixed_val / 1e3:g} kPa" if fixed == "emodulus_pa"
-                       else f"r = {fixed_val:g} µm")
+                n_neg += int((np.isfinite(c) & ~ok).sum())
+                ax.plot(_dodge(i2.loc[part, "eta_true_pa_s"], k, len(values))[ok], c[ok],
+                        "x--", lw=0.8, color=color(k))
+        fixed_label = (f"E = {ref[fixed] / 1e3:g} kPa" if fixed == "emodulus_pa"
+                       else f"r = {ref[fixed]:g} µm")
         ax.set_title(f"η_a from I², {fixed_label}", fontsize=9)
+        if corr is not None:
+            h, lb = ax.get_legend_handles_labels()
+            kh, kl = key_handles([("η_corr (regression), same colour", {
+                "marker": "x", "ls": "--", "lw": 0.8, "color": "0.3"})])
+            ax.legend(h + kh, lb + kl, fontsize=7)
+    if n_neg:
+        notes.append(f"{n_neg} η_corr ≤ 0 not shown (log axis)")
+    notes.append("series set a few per cent apart along η so that none hides another; "
+                 "open markers: τ not identified")
+    lo = np.nanmin(rows["eta_true_pa_s"]) / 2
+    hi = np.nanmax(rows["eta_true_pa_s"]) * 2
     for ax in axes:
-        lo = np.nanmin(rows["eta_true_pa_s"]) / 2
-        hi = np.nanmax(rows["eta_true_pa_s"]) * 2
-        ax.plot([lo, hi], [lo, hi], "--", color="0.5", lw=1)
+        line_of_agreement(ax, lo, hi, "η_a = η")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("true cell viscosity η [Pa s]")
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("apparent viscosity η_a = E·τ_a [Pa s]")
+        ax.set_ylabel("apparent viscosity η_a = E·τ_a [Pa s]")
+        if ax.get_legend() is None:
+            ax.legend(fontsize=7)
+    add_note(fig, *notes)
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
@@ -741,3 +1220,82 @@ def plot_chip_flow(flow, path=None, *, roi_x_um: tuple | None = None, grid: int 
     if path is not None:
         fig.savefig(path, dpi=150)
     return fig
+
+
+# ----------------------------------------------------------------------------
+# per-track fits (the figure of ``rtdc-analysis fit``)
+# ----------------------------------------------------------------------------
+_STRAIN_SYMBOL = {"inert_ratio_sq": "I²", "deform_even": "D_even", "deform_odd": "D_odd",
+                  "deform": "D"}
+
+
+def track_fits_grid(events: pd.DataFrame, results: pd.DataFrame, *, inlet_x_um: float,
+                    measure: str = "inert_ratio_sq", window_x_um: tuple = (50.0, 300.0),
+                    max_tracks: int = 16, ncols: int = 4):
+    """Strain against time since the inlet with the fitted curve, one panel per track.
+
+    Only tracks with sightings get a panel (the first ``max_tracks`` by
+    track id; a note says how many were left out); None when no track has
+    any. Every sighting is inside its panel's axes; the fitted ones are
+    coloured, the others grey; the fit is solid when τ is identified and
+    dotted when not.
+    """
+    import warnings
+
+    from rtdc_analysis import relax
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", relax.StrainMeasureWarning)
+        strain = np.asarray(relax.strain_measure(events, measure), float)
+    track = events["track_id"].to_numpy()
+    has_data = [tid for tid in results.index
+                if np.isfinite(strain[track == tid]).any()]
+    ids = has_data[:max_tracks]
+    if not ids:
+        return None
+    ncol = min(ncols, len(ids))
+    nrow = int(np.ceil(len(ids) / ncol))
+    fig, axes = new_figure(nrow, ncol, width_in=3.1 * ncol + 2.2, height_in=2.5 * nrow + 0.6,
+                           squeeze=False)
+    symbol = _STRAIN_SYMBOL.get(measure, measure)
+    x_rel = events["pos_x"].to_numpy(float) - inlet_x_um
+    time = events["time"].to_numpy(float)
+    for ax, tid in zip(axes.flat, ids):
+        _track_fit_panel(ax, results.loc[tid], tid, time[track == tid], x_rel[track == tid],
+                         strain[track == tid], window_x_um, symbol)
+    for ax in list(axes.flat)[len(ids):]:
+        fig.delaxes(ax)
+    handles, labels = key_handles([
+        (f"in the fit window ({window_x_um[0]:g}–{window_x_um[1]:g} µm after the inlet)",
+         {"marker": "o", "ls": "none", "ms": 3, "color": PALETTE[0]}),
+        ("outside the fit window (not fitted)", {"marker": "o", "ls": "none", "ms": 3,
+                                                 "color": "0.6"}),
+        ("Kelvin–Voigt fit, τ identified", {**FIT_LINE[True], "color": PALETTE[3]}),
+        ("fit, τ not identified", {**FIT_LINE[False], "color": PALETTE[3]})])
+    legend_outside(fig, handles, labels)
+    fig.suptitle(f"Kelvin–Voigt fits of {symbol} per track", fontsize=10)
+    add_note(fig, shown_note(len(ids), len(has_data), "tracks with sightings",
+                             f"the first {len(ids)} by track id"),
+             shown_note(len(has_data), len(results), "tracks have sightings", ""))
+    return fig
+
+
+def _track_fit_panel(ax, row, tid, time, x_rel, strain, window_x_um, symbol) -> None:
+    from rtdc_analysis import relax
+
+    t_ms = (time - row["t_inlet_s"]) * 1e3 if np.isfinite(row.get("t_inlet_s", np.nan)) \
+        else (time - np.nanmin(time)) * 1e3
+    inside = (x_rel >= window_x_um[0]) & (x_rel <= window_x_um[1])
+    ax.plot(t_ms[~inside], strain[~inside], "o", ms=3, color="0.6")
+    ax.plot(t_ms[inside], strain[inside], "o", ms=3, color=PALETTE[0])
+    identified = bool(row.get("identified", False))
+    if np.isfinite(row.get("tau_s", np.nan)) and inside.any():
+        tt = np.linspace(t_ms[inside].min(), t_ms[inside].max(), 200)
+        fit = relax.kelvin_voigt(tt * 1e-3, row["eps1"], row["eps2"], row["tau_s"])
+        ax.plot(tt, fit, color=PALETTE[3], **FIT_LINE[identified])
+    tau = row.get("tau_s", np.nan)
+    status = "" if identified else " (not identified)"
+    tau_text = f"τ = {tau * 1e3:.3g} ms" if np.isfinite(tau) else "no fit"
+    ax.set_title(f"track {tid}: {tau_text}{status}", fontsize=8)
+    ax.set_xlabel("time since the inlet t [ms]", fontsize=8)
+    ax.set_ylabel(f"{symbol} [1]", fontsize=8)

@@ -157,6 +157,38 @@ _SOURCE_NOTE = {"bundled": "simulated passages bundled with the package",
                 "analytic": "analytic Kelvin–Voigt passages"}
 
 
+def _rel_error(found, true) -> np.ndarray:
+    found, true = np.asarray(found, float), np.asarray(true, float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (found - true) / true
+
+
+def _signed(err, high: str = "high", low: str = "low") -> str:
+    """'+41 % (reads high)', '−7.4 % (reads low)' — the wording follows the sign."""
+    if not np.isfinite(err):
+        return "—"
+    digits = 1 if abs(err) < 0.1 else 0
+    word = high if err > 0 else low if err < 0 else ""
+    return f"{100 * err:+.{digits}f} %" + (f" ({word})" if word else "")
+
+
+def _per_kind_errors(cells: pd.DataFrame, found: str, true: str, only_identified: bool):
+    """Median relative error per kind of cell (NaN-free), keyed by (r, E, η)."""
+    sub = cells[cells["tau_i2_identified"].astype(bool)] if only_identified else cells
+    err = pd.Series(_rel_error(sub[found], sub[true]), index=sub.index)
+    keys = ["radius_true_um", "emodulus_true_pa", "eta_true_pa_s"]
+    return err.groupby([sub[k] for k in keys]).median().dropna()
+
+
+def _error_line(name: str, overall, per_kind: pd.Series, high: str, low: str) -> str:
+    line = f"{name}: median error over all cells {_signed(overall, high, low)}"
+    if len(per_kind) > 1:
+        lo, hi = per_kind.min(), per_kind.max()
+        line += (f"; per kind of cell from {100 * lo:+.1f} % to {100 * hi:+.1f} % "
+                 "(see the table)")
+    return line
+
+
 def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> str:
     s = res.settings
     ok = cells[cells["tau_i2_identified"].astype(bool)]
@@ -176,28 +208,50 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
         "for the frame rate, or too long for the window)",
     ]
     if len(ok):
-        tau_err = (ok["tau_i2_s"] - ok["tau_true_s"]) / ok["tau_true_s"]
-        lines.append(f"    τ error of identified cells: median {100 * np.median(tau_err):+.0f} %, "
-                     f"middle half {100 * np.percentile(tau_err, 25):+.0f} … "
-                     f"{100 * np.percentile(tau_err, 75):+.0f} % against τ = η/E")
+        tau_err = _rel_error(ok["tau_i2_s"], ok["tau_true_s"])
+        lines.append("    τ of identified cells against τ = η/E: " + _error_line(
+            "τ", np.median(tau_err), _per_kind_errors(cells, "tau_i2_s", "tau_true_s", True),
+            "too long", "too short").split(": ", 1)[1]
+            + f"; middle half {100 * np.percentile(tau_err, 25):+.0f} … "
+            f"{100 * np.percentile(tau_err, 75):+.0f} %")
         if "tau_curve_s" in ok and ok["tau_curve_s"].notna().any():
-            model = (ok["tau_curve_s"] - ok["tau_true_s"]) / ok["tau_true_s"]
-            cam = (ok["tau_i2_s"] - ok["tau_curve_s"]) / ok["tau_curve_s"]
+            model = _rel_error(ok["tau_curve_s"], ok["tau_true_s"])
+            cam = _rel_error(ok["tau_i2_s"], ok["tau_curve_s"])
             lines.append(f"      of which the Kelvin–Voigt model itself (fit of the true I² curve, no "
-                         f"camera): median {100 * np.nanmedian(model):+.0f} %; the camera "
-                         f"(segment, track, pooled sightings): median {100 * np.nanmedian(cam):+.0f} %")
+                         f"camera): median {_signed(np.nanmedian(model), 'too long', 'too short')}; "
+                         "the camera (segment, track, pooled sightings): median "
+                         f"{_signed(np.nanmedian(cam), 'too long', 'too short')}")
     if cells["emodulus_pa"].notna().any():
-        e_err = (cells["emodulus_pa"] - cells["emodulus_true_pa"]) / cells["emodulus_true_pa"]
-        lines.append(f"  Young's modulus E_a: median error {100 * np.nanmedian(e_err):+.1f} % "
-                     f"(pixel contours sit half a pixel inside the edge: areas read low)")
+        e_err = _rel_error(cells["emodulus_pa"], cells["emodulus_true_pa"])
+        lines.append("  " + _error_line(
+            "Young's modulus E_a", np.nanmedian(e_err),
+            _per_kind_errors(cells, "emodulus_pa", "emodulus_true_pa", False),
+            "reads high", "reads low"))
         if len(ok):
-            eta_err = ok["eta_a_rel_error"]
-            lines.append(f"  viscosity η_a = E_a·τ of identified cells: median error "
-                         f"{100 * np.nanmedian(eta_err):+.0f} %; η_corr (the paper's "
-                         f"regression) median {np.nanmedian(ok['eta_corr_pa_s']):.3f} Pa s")
-    lines.append("  per kind of cell (identified cells only):")
-    lines.append("     r [µm]  E [kPa]  η [Pa s]  τ true [ms]  τ curve [ms]  τ found [ms]  "
-                 "E_a [kPa]  η_a [Pa s]  η_corr [Pa s]")
+            lines.append("  " + _error_line(
+                "viscosity η_a = E_a·τ of identified cells", np.nanmedian(ok["eta_a_rel_error"]),
+                _per_kind_errors(cells, "eta_a_pa_s", "eta_true_pa_s", True),
+                "reads high", "reads low"))
+            corr_err = _rel_error(ok["eta_corr_pa_s"], ok["eta_true_pa_s"])
+            lines.append("  " + _error_line(
+                "η_corr (η_a corrected by the paper's regression)", np.nanmedian(corr_err),
+                _per_kind_errors(cells, "eta_corr_pa_s", "eta_true_pa_s", True),
+                "reads high", "reads low"))
+    lines += _per_kind_table(cells)
+    for n in res.notes:
+        lines.append(f"  note: {n}")
+    lines.append(f"  time: {seconds:.1f} s (render {res.seconds.get('render', 0):.1f}, segment "
+                 f"{res.seconds.get('segment', 0):.1f}, track {res.seconds.get('track', 0):.1f}, "
+                 f"fit {res.seconds.get('fit', 0):.1f})")
+    return "\n".join(lines)
+
+
+def _per_kind_table(cells: pd.DataFrame) -> list:
+    """The per-kind table: medians of the found values and their errors against the truth."""
+    lines = ["  per kind of cell (τ, η of identified cells; E_a of all; errors: median of "
+             "(found − true)/true):",
+             "     r [µm]  E [kPa]  η [Pa s]  τ true [ms]  τ curve [ms]  τ found [ms]  "
+             "E_a [kPa]  E_a err  η_a [Pa s]   η_a err  η_corr [Pa s]  η_corr err"]
     grp = cells.groupby(["radius_true_um", "emodulus_true_pa", "eta_true_pa_s"])
     for (r, e, eta), g in grp:
         gi = g[g["tau_i2_identified"].astype(bool)]
@@ -207,16 +261,18 @@ def _summary_text(res, cells: pd.DataFrame, lut_note: str, seconds: float) -> st
             v = v[np.isfinite(v)]
             return f"{scale * np.median(v):.3f}" if v.size else "—"
 
+        def err(col, true, sub=gi):
+            v = _rel_error(sub[col], sub[true])
+            v = v[np.isfinite(v)]
+            return f"{100 * np.median(v):+.1f} %" if v.size else "—"
+
         lines.append(f"     {r:6.1f}  {e / 1e3:7.1f}  {eta:8.4g}  {1e3 * eta / e:11.3f}  "
                      f"{med('tau_curve_s', 1e3, g) if 'tau_curve_s' in g else '—':>12s}  "
                      f"{med('tau_i2_s', 1e3):>12s}  {med('emodulus_pa', 1e-3, g):>9s}  "
-                     f"{med('eta_a_pa_s'):>10s}  {med('eta_corr_pa_s'):>13s}")
-    for n in res.notes:
-        lines.append(f"  note: {n}")
-    lines.append(f"  time: {seconds:.1f} s (render {res.seconds.get('render', 0):.1f}, segment "
-                 f"{res.seconds.get('segment', 0):.1f}, track {res.seconds.get('track', 0):.1f}, "
-                 f"fit {res.seconds.get('fit', 0):.1f})")
-    return "\n".join(lines)
+                     f"{err('emodulus_pa', 'emodulus_true_pa', g):>7s}  "
+                     f"{med('eta_a_pa_s'):>10s}  {err('eta_a_pa_s', 'eta_true_pa_s'):>8s}  "
+                     f"{med('eta_corr_pa_s'):>13s}  {err('eta_corr_pa_s', 'eta_true_pa_s'):>10s}")
+    return lines
 
 
 #: the files of a demo report (viscosity.png only when a viscosity is identified)
@@ -281,36 +337,8 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
                            "velocity_um_s") if c in res.events]
     save.csv(res.events[ev_cols], "events.csv")
 
-    inlet = res.stack.meta["inlet_x_image_um"]
-    s = settings
-    ev = res.events[res.events["track_id"] >= 0]
-    x_rel = ev["pos_x"].to_numpy(float) - inlet
-    stat = ev[(x_rel >= s.stationary_x_um[0]) & (x_rel <= s.stationary_x_um[1])]
-    stat = stat.merge(cells[["track_id", "emodulus_pa"]], on="track_id", how="left")
-    fig = plots.area_deform_scatter(
-        stat, lut, pixel_size_um=s.pixel_size_um, color="emodulus_pa" if lut is not None
-        else None, lut_note="" if lut is not None else "no look-up table: isoelastic lines "
-        "skipped (install dclab for HE-2D-FEM-22)",
-        title=f"stationary cells ({s.stationary_x_um[0]:g}–{s.stationary_x_um[1]:g} µm after "
-        "the inlet)")
-    save(fig, "area_deform.png")
-
-    tr = res.tracks
-    fits = {m: tr[tr["measure"] == m].set_index("track_id") for m in ("inert_ratio_sq",)}
-    fig = plots.curves_with_fits(ev, inlet_x_um=inlet, fits=fits, window_x_um=s.window_x_um,
-                                 max_tracks=8, title="first 8 cells: measured shape along "
-                                 "the channel and the Kelvin–Voigt fit of I²")
-    save(fig, "curves.png")
-
-    rows = tr[["measure", "eta_true_pa_s", "eta_a_pa_s", "identified"]].copy()
-    rows = rows[rows["identified"].astype(bool)]
-    if rows["eta_a_pa_s"].notna().any():
-        fig = plots.viscosity_chart(rows.dropna(subset=["eta_a_pa_s"]),
-                                    title="identified cells: apparent against true viscosity")
-        save(fig, "viscosity.png")
-
-    fig = _frame_figure(res)
-    save(fig, "frame.png")
+    for name, fig in demo_figures(res, cells, lut, settings):
+        save(fig, name)
 
     seconds = time.perf_counter() - t0
     summary = _summary_text(res, cells, lut_note, seconds)
@@ -318,8 +346,55 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
     return DemoReport(out, cells, files, summary, seconds)
 
 
+def demo_figures(res, cells: pd.DataFrame, lut, settings):
+    """The demo's figures: (file name, figure) of area_deform, curves, viscosity (when a
+    viscosity is identified) and frame."""
+    from rtdc_analysis import plots
+
+    inlet = res.stack.meta["inlet_x_image_um"]
+    s = settings
+    ev = res.events[res.events["track_id"] >= 0]
+    x_rel = ev["pos_x"].to_numpy(float) - inlet
+    stat = ev[(x_rel >= s.stationary_x_um[0]) & (x_rel <= s.stationary_x_um[1])]
+    stat = stat.merge(cells[["track_id", "emodulus_pa"]], on="track_id", how="left")
+    yield "area_deform.png", plots.area_deform_scatter(
+        stat, lut, pixel_size_um=s.pixel_size_um, color="emodulus_pa" if lut is not None
+        else None, lut_note="" if lut is not None else "no look-up table: isoelastic lines "
+        "skipped (install dclab for HE-2D-FEM-22)",
+        title=f"stationary cells ({s.stationary_x_um[0]:g}–{s.stationary_x_um[1]:g} µm after "
+        "the inlet), coloured by their E_a")
+
+    tr = res.tracks
+    fits = {m: tr[tr["measure"] == m].set_index("track_id") for m in ("inert_ratio_sq",)}
+    yield "curves.png", plots.curves_with_fits(
+        ev, inlet_x_um=inlet, fits=fits, window_x_um=s.window_x_um, max_tracks=8,
+        title="measured shape along the channel and the Kelvin–Voigt fit of I²")
+
+    cols = [c for c in ("measure", "eta_true_pa_s", "eta_a_pa_s", "eta_corr_pa_s",
+                        "identified") if c in tr]
+    rows = tr[cols][tr["identified"].astype(bool)].dropna(subset=["eta_a_pa_s"])
+    if len(rows):
+        fig = plots.viscosity_chart(rows, title="identified cells: apparent against true "
+                                    "viscosity")
+        n_cells = int(tr["track_id"].nunique())
+        missing = [plots_label for m, plots_label in (("inert_ratio_sq", "I²"),
+                                                       ("deform_even", "D_even"),
+                                                       ("deform_odd", "D_odd"))
+                   if m not in set(rows["measure"])]
+        per = ", ".join(f"{label} {int((rows['measure'] == m).sum())}" for m, label in (
+            ("inert_ratio_sq", "I²"), ("deform_even", "D_even"), ("deform_odd", "D_odd")))
+        plots.add_note(fig, f"cells whose τ is identified, of {n_cells}: {per}; the others "
+                       "are not shown" + (f" (none from {', '.join(missing)})" if missing
+                                          else ""))
+        yield "viscosity.png", fig
+    yield "frame.png", _frame_figure(res)
+
+
 def _frame_figure(res):
-    """The busiest camera frame with the detected contours drawn over it."""
+    """The camera frame with a cell in mid-channel: whole frame and a close-up, in µm from the
+    inlet, true outlines (dashed, on top) over the detected contours."""
+    from matplotlib.patches import Rectangle
+
     from rtdc_analysis import plots
 
     st = res.stack
@@ -330,27 +405,44 @@ def _frame_figure(res):
     frame = int(ev.loc[mid.idxmin(), "frame"]) if len(ev) else 0
     img = st.frames[frame]
     h, w = img.shape
-    fig, ax = plots.new_figure(width_in=9.0, height_in=9.0 * h / w + 0.9)
-    ax.imshow(img, cmap="gray", vmin=0, vmax=255, extent=(-0.5, w - 0.5, h - 0.5, -0.5))
     px = st.pixel_size_um
-    sel = st.truth[(st.truth["frame"] == frame)]
-    for i in sel.index:
-        c = np.asarray(st.contours[i]) / px
-        ax.plot(np.r_[c[:, 0], c[0, 0]], np.r_[c[:, 1], c[0, 1]], "-", color="tab:cyan",
-                lw=0.6)
+    extent = (-0.5 * px - inlet, (w - 0.5) * px - inlet, (h - 0.5) * px, -0.5 * px)
+    fig, (ax, zoom) = plots.new_figure(2, 1, width_in=9.0, height_in=6.2,
+                                       gridspec_kw={"height_ratios": [1, 2.2]})
+    true = [np.asarray(st.contours[i], float) for i in st.truth.index[st.truth["frame"] == frame]]
     seg = res.segmentation
-    if seg is not None:
-        for i in np.flatnonzero(ev["frame"].to_numpy() == frame):
-            c = seg.contour(int(i))
-            ax.plot(np.r_[c[:, 0], c[0, 0]], np.r_[c[:, 1], c[0, 1]], "-",
-                    color="tab:orange", lw=0.8)
-    inlet_px = inlet / px
-    ax.axvline(inlet_px, color="tab:cyan", ls="--", lw=0.8)
-    ax.set_title(f"camera frame {frame}: detected contours (orange), true outlines (cyan), "
-                 "channel inlet (dashed)",
+    found = [] if seg is None else [
+        np.asarray(seg.contour(int(i)), float) * px
+        for i in np.flatnonzero(ev["frame"].to_numpy() == frame)]
+    for a in (ax, zoom):
+        a.imshow(img, cmap="gray", vmin=0, vmax=255, extent=extent)
+        for c in found:
+            a.plot(np.r_[c[:, 0], c[0, 0]] - inlet, np.r_[c[:, 1], c[0, 1]], "-",
+                   color=plots.color(1), lw=1.6, zorder=3)
+        for c in true:
+            a.plot(np.r_[c[:, 0], c[0, 0]] - inlet, np.r_[c[:, 1], c[0, 1]], color=plots.color(0),
+                   lw=1.3, ls=(0, (3, 2)), zorder=4)
+        a.axvline(0.0, color=plots.color(7), ls=(0, (6, 4)), lw=1.4, zorder=2,
+                  gid=plots.REFERENCE_GID)
+        a.set_xlabel("distance after the channel inlet x [µm]")
+        a.set_ylabel("y [µm]")
+    centres = [c.mean(axis=0) for c in (true or found)]
+    if centres:
+        cx, cy = centres[0]
+        zoom.set_xlim(cx - inlet - 15.0, cx - inlet + 15.0)
+        zoom.set_ylim(min(extent[2], cy + 9.0), max(extent[3], cy - 9.0))
+        ax.add_patch(Rectangle((cx - inlet - 15.0, cy - 9.0), 30.0, 18.0, fill=False,
+                               ec="k", lw=0.8, gid=plots.REFERENCE_GID))
+        zoom.text(0.01, 0.98, "close-up: other cells lie outside", transform=zoom.transAxes,
+                  ha="left", va="top", fontsize=7, color="w", gid=plots.CLIP_NOTE_GID)
+    ax.set_title(f"camera frame {frame} (the whole field of view) and a close-up of the cell",
                  fontsize=9)
-    ax.set_xlabel("x [px]")
-    ax.set_ylabel("y [px]")
+    handles, labels = plots.key_handles([
+        ("detected contour (segmentation)", {"color": plots.color(1), "lw": 1.6}),
+        ("true outline (rendered cell)", {"color": plots.color(0), "lw": 1.3, "ls": (0, (3, 2))}),
+        ("channel inlet (x = 0)", {"color": plots.color(7), "ls": (0, (6, 4)), "lw": 1.4}),
+        ("close-up region", {"color": "k", "lw": 0.8})])
+    fig.legend(handles, labels, loc="outside lower center", ncol=4, fontsize=7.5, frameon=False)
     return fig
 
 

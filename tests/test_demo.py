@@ -144,6 +144,32 @@ def test_demo_from_the_bundled_simulations(tmp_path, monkeypatch, capsys):
     assert -0.15 < np.nanmedian(e_err) < 0.05
     np.testing.assert_allclose(cells["eta_a_pa_s"][ok], (cells["emodulus_pa"] * cells["tau_i2_s"])[ok],
                                rtol=1e-9)
+    _check_summary_errors((out / "summary.txt").read_text(), cells)
+
+
+def _check_summary_errors(summary: str, cells: pd.DataFrame) -> None:
+    """The summary states each error overall and per kind of cell, in words that follow the
+    sign (issue 18: '+0.7 %' beside 'areas read low')."""
+    import re
+
+    signed = re.findall(r"([+-]\d+(?:\.\d+)?) % \((reads high|reads low|too long|too short)\)",
+                        summary)
+    assert len(signed) >= 4
+    for value, word in signed:
+        assert (float(value) > 0) == (word in ("reads high", "too long")), (value, word)
+    assert "read low" not in summary.replace("reads low", "")
+    # E_a: the per-kind range in the summary is that of the per-kind medians of cells.csv
+    err = cells["emodulus_pa"] / cells["emodulus_true_pa"] - 1
+    per_kind = err.groupby([cells["radius_true_um"], cells["emodulus_true_pa"],
+                            cells["eta_true_pa_s"]]).median()
+    line = [ln for ln in summary.splitlines() if "Young's modulus E_a" in ln][0]
+    assert (f"per kind of cell from {100 * per_kind.min():+.1f} % to "
+            f"{100 * per_kind.max():+.1f} %") in line
+    overall = float(re.search(r"all cells ([+-][\d.]+) %", line)[1])
+    assert overall == pytest.approx(100 * err.median(), abs=0.051)
+    # the table has an error column per kind for E_a, η_a and η_corr
+    header = [ln for ln in summary.splitlines() if "E_a err" in ln][0]
+    assert "η_a err" in header and "η_corr err" in header
 
 
 def test_bundled_demo_without_a_lookup_table(tmp_path, monkeypatch):

@@ -79,11 +79,29 @@ def test_area_deform_scatter(lut):
     fig = plots.area_deform_scatter(ev, lut, color="emodulus_pa")
     ax = fig.axes[0]
     assert ax.get_xlabel() == "area [µm²]" and "deformation" in ax.get_ylabel()
-    labels = [c.get_label() for c in ax.collections]
-    assert "E = 1.5 kPa" in labels and "E = 3 kPa" in labels
+    assert plots.audit(fig) == []
+    # each isoelastic line is labelled in kPa where it leaves the plot
+    labels = {t.get_text() for t in ax.texts}
+    assert {"1.5 kPa", "3 kPa"} <= labels
     assert ax.collections[0].get_offsets().shape == (40, 2)
+    # the y axis frames the data: no empty upper half
+    top = ax.get_ylim()[1]
+    assert ev["deform"].max() <= top <= 1.3 * ev["deform"].max()
+    # the colour bar is in kPa, like the labels of the lines
+    cbar = [a for a in fig.axes if a is not ax][0]
+    assert "[kPa]" in cbar.get_ylabel()
+    lo, hi = cbar.get_ylim()
+    assert lo <= 1.0 and hi >= 3.0
+    # only lines that cross the plot are drawn and labelled (no 0.5 kPa off the chart)
+    for text in labels:
+        level = float(text.split()[0])
+        segs = plots.isoelastic_segments(lut, (level,))[level].reshape(-1, 2)
+        inside = ((segs[:, 0] >= ax.get_xlim()[0]) & (segs[:, 0] <= ax.get_xlim()[1])
+                  & (segs[:, 1] >= 0) & (segs[:, 1] <= top))
+        assert inside.any(), text
     fig = plots.area_deform_scatter(ev, None, lut_note="no table")
-    assert any(t.get_text() == "no table" for t in fig.axes[0].texts)
+    assert "no table" in fig._supxlabel.get_text()
+    assert plots.audit(fig) == []
 
 
 def test_curves_with_fits_draws_the_fitted_curve_through_the_data():

@@ -235,67 +235,23 @@ def _fit(args, path, out, figure) -> int:
     print(f"{len(table)} tracks, τ identified in {int(ok.sum())}; median τ = "
           f"{median_tau_ms:.3g} ms, median η_a = {median_eta:.3g} Pa s -> {out}")
     if figure is not None:
-        plot_fits(events, results, figure, inlet_x_um=inlet_x_um, measure=args.measure,
-                  window_x_um=tuple(args.window_um), overwrite=args.overwrite)
-        print(f"figure of the fitted curves -> {figure}")
+        written = plot_fits(events, results, figure, inlet_x_um=inlet_x_um,
+                            measure=args.measure, window_x_um=tuple(args.window_um),
+                            overwrite=args.overwrite)
+        print(f"figure of the fitted curves -> {figure}" if written else
+              "no figure: no track has sightings to draw")
     return 0
 
 
 def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tracks=16,
               overwrite: bool = False):
-    """Strain against time since the inlet with the fitted curve, one panel per track."""
-    import warnings
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from rtdc_analysis import relax
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", relax.StrainMeasureWarning)
-        strain = relax.strain_measure(events, measure)
-    ids = list(results.index[:max_tracks])
-    ncol = min(4, max(1, len(ids)))
-    nrow = max(1, int(np.ceil(len(ids) / ncol)))
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.2 * ncol, 2.6 * nrow), squeeze=False,
-                             constrained_layout=True)
-    label = {"inert_ratio_sq": "I²", "deform_even": "D_even", "deform_odd": "D_odd",
-             "deform": "D"}[measure]
-    track = events["track_id"].to_numpy()
-    x_rel = events["pos_x"].to_numpy(dtype=float) - inlet_x_um
-    time = events["time"].to_numpy(dtype=float)
-    for ax, track_id in zip(axes.flat, ids):
-        row = results.loc[track_id]
-        sel = track == track_id
-        t_ms = (time[sel] - row["t_inlet_s"]) * 1e3
-        inside = (x_rel[sel] >= window_x_um[0]) & (x_rel[sel] <= window_x_um[1])
-        ax.plot(t_ms[~inside], strain[sel][~inside], "o", ms=3, color="0.7")
-        ax.plot(t_ms[inside], strain[sel][inside], "o", ms=3, color="C0")
-        if np.isfinite(row["tau_s"]) and inside.any():
-            tt = np.linspace(t_ms[inside].min(), t_ms[inside].max(), 200)
-            fit = relax.kelvin_voigt(tt * 1e-3, row["eps1"], row["eps2"], row["tau_s"])
-            ax.plot(tt, fit, "-", color="C3" if row["identified"] else "C1")
-        if inside.any():
-            # frame the fitted part; the inlet peak may be far larger
-            lo, hi = np.nanmin(strain[sel][inside]), np.nanmax(strain[sel][inside])
-            pad = 0.5 * (hi - lo) + 1e-3 * max(abs(hi), 1e-12)
-            ax.set_ylim(lo - pad, hi + pad)
-        status = "" if row["identified"] else " (not identified)"
-        ax.set_title(f"track {track_id}: τ = {row['tau_s'] * 1e3:.3g} ms{status}", fontsize=8)
-        ax.set_xlabel("time since inlet [ms]", fontsize=8)
-        ax.set_ylabel(label, fontsize=8)
-        ax.tick_params(labelsize=7)
-    for ax in list(axes.flat)[len(ids):]:
-        ax.set_visible(False)
-    fig.suptitle(f"Kelvin–Voigt fits of {label} (blue: fit window, grey: not fitted)",
-                 fontsize=9)
+    """The figure of the fits (:func:`rtdc_analysis.plots.track_fits_grid`) written to ``path``;
+    None (nothing written) when no track has sightings to draw."""
+    from rtdc_analysis import plots
     from rtdc_analysis.io import atomic
 
-    try:
-        atomic.save_figure(fig, path, overwrite=overwrite, dpi=120)
-    finally:
-        plt.close(fig)
-    return path
+    fig = plots.track_fits_grid(events, results, inlet_x_um=inlet_x_um, measure=measure,
+                                window_x_um=window_x_um, max_tracks=max_tracks)
+    if fig is None:
+        return None
+    return atomic.save_figure(fig, path, overwrite=overwrite, dpi=120)
