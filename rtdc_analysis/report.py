@@ -299,7 +299,7 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
     bundled simulated passages, 5 cells of each of the 5 kinds). A previous
     report in ``out_dir`` is replaced only with ``overwrite``.
     """
-    from rtdc_analysis import closedloop, plots
+    from rtdc_analysis import closedloop
 
     t0 = time.perf_counter()
     out = pathlib.Path(out_dir)

@@ -99,3 +99,87 @@ def slow_writer(folder, target, wait_s: float, n: int, *, wait: bool = True):
             pytest.fail("the writer never started writing")
         time.sleep(0.02)
     return proc
+
+
+# ----------------------------------------------------------------------------
+# a real browser: headless Chromium opens an HTML report from disk
+# ----------------------------------------------------------------------------
+BROWSERS = ("chromium-headless-shell", "chromium", "chromium-browser", "google-chrome")
+
+#: injected at the start of <head> of a copy of the page: collects errors and console.error
+_PROBE_HEAD = """<script>window.__errs=[];
+window.addEventListener('error',function(e){__errs.push(String(e.message||
+(e.target&&(e.target.src||e.target.href))||'error'))},true);
+(function(){var f=console.error;console.error=function(){__errs.push(
+Array.prototype.join.call(arguments,' '));f.apply(console,arguments)}})();</script>"""
+#: injected at the end of <body>: once loaded, writes what it found into the title
+_PROBE_TAIL = """<script>window.addEventListener('load',function(){var im=
+Array.prototype.slice.call(document.images);var bad=im.filter(function(i){return !(i.complete
+&&i.naturalWidth>0)}).length;var ext=Array.prototype.slice.call(document.querySelectorAll(
+'[src],[href]')).filter(function(e){var u=e.getAttribute('src')||e.getAttribute('href');
+return /^(https?:)?\\/\\//.test(u)}).length;document.title='PROBE '+JSON.stringify({images:
+im.length,broken:bad,external:ext,errors:window.__errs})});</script>"""
+
+
+def browser_or_skip() -> str:
+    """The headless Chromium to use; a skip here, a failure in CI (env CI set)."""
+    import os
+    import shutil
+
+    for name in BROWSERS:
+        path = shutil.which(name)
+        if path:
+            return path
+    msg = ("no headless Chromium (apt-get install chromium-headless-shell, or chromium); "
+           ".ci/run installs it")
+    if os.environ.get("CI"):
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
+def check_in_browser(html_path, tmp_path, *, min_images: int = 1) -> dict:
+    """Open ``html_path`` from disk in headless Chromium: the screenshot is not blank, every
+    image loads, nothing is fetched from the network, the console shows no error.
+
+    The page itself has no script; a copy with a probe script (collecting errors and
+    checking each <img>) is what the browser dumps, the screenshot is of the page itself.
+    """
+    import json
+    import re
+    import subprocess
+
+    import numpy as np
+
+    exe = browser_or_skip()
+    html_path = pathlib.Path(html_path)
+    flags = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+             "--no-first-run", "--disable-extensions", "--enable-logging=stderr", "--v=0",
+             f"--user-data-dir={tmp_path / 'chromium-profile'}"]
+    shot = tmp_path / "screenshot.png"
+    proc = subprocess.run(flags + [f"--screenshot={shot}", "--window-size=1280,1800",
+                                   html_path.resolve().as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    assert shot.exists(), proc.stderr[-3000:]
+    console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln]
+    assert not [ln for ln in console if "ERROR" in ln or "Uncaught" in ln], console
+    from matplotlib.image import imread
+
+    img = imread(shot)[..., :3]
+    # not blank: neither one colour nor nearly all white
+    assert img.std() > 0.05, "the screenshot is blank"
+    assert (img.mean(axis=2) < 0.9).mean() > 0.02, "the screenshot is nearly all white"
+    assert len(np.unique((img * 255).astype(np.uint8).reshape(-1, 3), axis=0)) > 50
+
+    text = html_path.read_text(encoding="utf-8")
+    probe = tmp_path / "probed.html"
+    probe.write_text(text.replace("<head>", "<head>" + _PROBE_HEAD, 1).replace(
+        "</body>", _PROBE_TAIL + "</body>", 1), encoding="utf-8")
+    proc = subprocess.run(flags + ["--virtual-time-budget=10000", "--dump-dom",
+                                   probe.resolve().as_uri()],
+                          capture_output=True, text=True, timeout=120)
+    m = re.search(r"<title>PROBE (.*?)</title>", proc.stdout, flags=re.S)
+    assert m, "the probe did not run: " + proc.stderr[-3000:]
+    found = json.loads(m.group(1).replace("&quot;", '"').replace("&amp;", "&"))
+    assert found["images"] >= min_images and found["broken"] == 0, found
+    assert found["external"] == 0 and found["errors"] == [], found
+    return found

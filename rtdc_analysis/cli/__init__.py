@@ -22,6 +22,8 @@ SUBCOMMANDS = {
     "sweep": "sweep",
     "demo": "demo",
     "charts": "charts",
+    "plot": "plot",
+    "report": "report",
     "flow": "flow",
     "simulate": "simulate",
     "lut": "lut",
@@ -107,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args._argv = list(sys.argv[1:] if argv is None else argv)  # the command, for provenance
     if getattr(args, "_run", None) is None:
         parser.print_help()
         return 2

@@ -118,7 +118,10 @@ def run(args) -> int:
     if not args.no_figure:
         figure = pathlib.Path(args.figure) if args.figure else out.with_name(
             out.stem + "_fits.png")
-    with atomic.claim_all([out, figure], overwrite=args.overwrite, inputs=[path]):
+    from rtdc_analysis.provenance import settings_path
+
+    with atomic.claim_all([out, figure, settings_path(out)], overwrite=args.overwrite,
+                          inputs=[path]):
         return _fit(args, path, out, figure)
 
 
@@ -229,6 +232,9 @@ def _fit(args, path, out, figure) -> int:
         return warn_nothing_written("fit", f"{path}: no track could be fitted (no linked "
                                     "sightings inside the fit window)")
     write_table(out, table, overwrite=args.overwrite)
+    _write_settings(out, args, path, inlet_x_um=inlet_x_um, pixel_size_um=pixel_size_um,
+                    width=width, flow=flow, medium=medium, viscosity=viscosity,
+                    temperature=temperature)
     ok = table["identified"].to_numpy(dtype=bool)
     median_tau_ms = np.nanmedian(table["tau_s"][ok]) * 1e3 if ok.any() else float("nan")
     median_eta = np.nanmedian(table["eta_a_pa_s"][ok]) if ok.any() else float("nan")
@@ -255,3 +261,32 @@ def plot_fits(events, results, path, *, inlet_x_um, measure, window_x_um, max_tr
     if fig is None:
         return None
     return atomic.save_figure(fig, path, overwrite=overwrite, dpi=120)
+
+
+def _write_settings(out, args, tracks, *, inlet_x_um, pixel_size_um, width, flow, medium,
+                    viscosity, temperature) -> None:
+    """``<results>_settings.json``: how the table was made (read by ``plot`` and ``report``)."""
+    import numpy as np
+
+    from rtdc_analysis import provenance
+    from rtdc_analysis.io import atomic
+
+    if temperature is not None and np.ndim(temperature):
+        temp = f"per event (feature 'temp', {np.nanmin(temperature):.1f}–" \
+               f"{np.nanmax(temperature):.1f} °C)"
+    else:
+        temp = temperature
+    settings = {
+        "command": provenance.command_line(getattr(args, "_argv", None)),
+        "tracks": str(pathlib.Path(tracks).resolve()),
+        "inlet_x_um": inlet_x_um, "measure": args.measure,
+        "window_um": list(args.window_um), "stationary_um": list(args.stationary_um),
+        "lut": args.lut, "channel_width_um": width, "flow_rate_ul_s": flow,
+        "pixel_size_um": pixel_size_um, "medium": medium,
+        "viscosity_mpa_s": viscosity, "temperature_c": temp,
+        "viscosity_model": args.viscosity_model if viscosity is None else
+        "none (medium viscosity given)",
+        "versions": provenance.package_versions(),
+    }
+    atomic.write_text(provenance.settings_path(out), provenance.settings_json(settings),
+                      overwrite=args.overwrite)
