@@ -6,19 +6,25 @@ isoline, so dclab must be installed) relaxes after the channel inlet with
 tracked and fitted; the pooled Kelvin–Voigt fit of I², D_even and D_odd is
 compared with the truth, and with the same fit on the true contours.
 
-    python examples/closedloop_analytic.py [OUT_DIR]
+    python examples/closedloop_analytic.py [OUT_DIR] [--quick]
+
+``--quick``: 4 passages instead of 20 (seconds; what the test suite runs).
 """
+import argparse
 import pathlib
-import sys
 
 from rtdc_analysis import closedloop, plots
 
-out = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "closedloop-example")
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("out_dir", nargs="?", default="closedloop-example")
+ap.add_argument("--quick", action="store_true", help="4 passages (seconds)")
+args = ap.parse_args()
+out = pathlib.Path(args.out_dir)
 out.mkdir(exist_ok=True)
 lut, note = closedloop.default_lut()
 passage = closedloop.kelvin_voigt_passage(5.0, 3e-4, emodulus_pa=1500.0 if lut else None,
                                           eps1=None if lut else 1.5, lut=lut)
-settings = closedloop.ClosedLoopSettings(frame_rate_hz=4000.0, pixel_size_um=0.34, n_cells=20)
+settings = closedloop.ClosedLoopSettings(frame_rate_hz=4000.0, pixel_size_um=0.34, n_cells=4 if args.quick else 20)
 res = closedloop.closed_loop(passage, settings, lut=lut, keep_stack=True)
 print(res.summary())
 res.pooled.to_csv(out / "pooled.csv", index=False)

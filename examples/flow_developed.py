@@ -1,15 +1,23 @@
 """Developed flow of the RT-DC buffer in the 20 × 20 µm channel (seed §3.3.1).
 
-    python examples/flow_developed.py
+    python examples/flow_developed.py [--quick]
+
+(it takes a second either way; ``--quick`` is accepted like in every example)
 
 Prints the centre velocity (seed: 0.184 m/s), the pressure drop, the mean wall
 shear rate and the apparent viscosity (seed: 6 mPa s), the equivalent pipe
 radius (seed/Mietke: 1.094 × the width as diameter), and plots the velocity
 across the channel against the pipe of equal resistance.
 """
+import argparse
+
 import numpy as np
 
 from rtdc_analysis.sim.flow import developed_flow, equivalent_channel
+
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("--quick", action="store_true", help="the same (it takes a second)")
+ap.parse_args()
 
 duct = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle")
 eq = equivalent_channel(20.0)

@@ -1,6 +1,8 @@
 """Seed Fig. 3.12 on the bundled simulated passages, in a few lines (no simulation needed).
 
-    python examples/seed_grid_fig312.py [--store SWEEP/store.h5] [-o fig312.png]
+    python examples/seed_grid_fig312.py [--store SWEEP/store.h5] [-o fig312.png] [--quick]
+
+(seconds on the bundled curves; ``--quick`` is accepted like in every example)
 
 For every simulated inflow run (default: the reference curves bundled with the
 package): Kelvin–Voigt fits of I², D_even and D_odd over 50–280 µm after the inlet
@@ -20,6 +22,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", default=None, help="a sweep store (default: the bundled curves)")
     ap.add_argument("-o", "--output", default="fig312.png")
+    ap.add_argument("--quick", action="store_true", help="the same (seconds)")
     args = ap.parse_args(argv)
     store = refcurves.reference_store() if args.store is None else ReferenceStore(args.store)
     with warnings.catch_warnings():

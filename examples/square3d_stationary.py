@@ -8,10 +8,13 @@ Young's modulus back from dclab's HE-3D-FEM-22 / HE-2D-FEM-22 tables
 :func:`rtdc_analysis.sim.model_selection.choose_model` which model a 2 %
 tolerance needs for a few cells (the error map of our own runs).
 
-    python examples/square3d_stationary.py [OUT_DIR]
+    python examples/square3d_stationary.py [OUT_DIR] [--quick]
+
+``--quick``: a coarse 3D mesh and a short channel section (seconds, for the tests;
+its numbers are a few per cent off).
 """
+import argparse
 import pathlib
-import sys
 
 import matplotlib
 
@@ -23,11 +26,18 @@ from rtdc_analysis.emodulus import get_emodulus
 from rtdc_analysis.sim import simulate
 from rtdc_analysis.sim.model_selection import choose_model, default_error_map
 
-out = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "square3d-example")
+ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+ap.add_argument("out_dir", nargs="?", default="square3d-example")
+ap.add_argument("--quick", action="store_true", help="coarse meshes (seconds)")
+args = ap.parse_args()
+out = pathlib.Path(args.out_dir)
 out.mkdir(exist_ok=True)
 r_um, e_pa = 5.0, 1500.0
-square = simulate("stationary", r_um, e_pa, geometry="square3d", mesh_level=0, progress=True)
-axi = simulate("stationary", r_um, e_pa, geometry="axisymmetric", mesh_level=1)
+coarse = dict(upstream_um=25.0, downstream_um=25.0,
+              sizes_um={"interface": 2.6, "cell": 3.5, "wall": 3.5, "far": 7.0}) if args.quick else {}
+square = simulate("stationary", r_um, e_pa, geometry="square3d", mesh_level=0, progress=not args.quick,
+                  **coarse)
+axi = simulate("stationary", r_um, e_pa, geometry="axisymmetric", mesh_level=0 if args.quick else 1)
 rows = []
 for name, res, lut in (("square3d", square, "HE-3D-FEM-22"), ("axisymmetric", axi, "HE-2D-FEM-22")):
     m = res.measures.iloc[0]

@@ -20,17 +20,15 @@ def main():
     p.add_argument("--emodulus", type=float, default=1500.0, help="Young's modulus in Pa")
     p.add_argument("--mesh-level", type=int, default=1)
     p.add_argument("-o", "--output", default="stationary_cell", help="output prefix (.h5, .png)")
+    p.add_argument("--quick", action="store_true", help="mesh level 0 (seconds)")
     a = p.parse_args()
+    if a.quick:
+        a.mesh_level = 0
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-
+    from rtdc_analysis.resultplots import simulation_figure
     from rtdc_analysis.sim import simulate
 
-    res = simulate("stationary", a.radius, a.emodulus, mesh_level=a.mesh_level, progress=True)
+    res = simulate("stationary", a.radius, a.emodulus, mesh_level=a.mesh_level, progress=not a.quick)
     m = res.measures.iloc[0]
     cols = ["velocity_m_s", "volume_um3", "volume_change", "area_um", "deform", "inert_ratio_raw",
             "deform_even", "deform_odd", "volume_rot"]
@@ -46,24 +44,8 @@ def main():
 
     out = pathlib.Path(a.output)
     res.save(out.with_suffix(".h5"))
-    c = res.contours[0]
-    s = res.surface[0]
-    fig, ax = plt.subplots(1, 3, figsize=(12, 3.6))
-    t = np.linspace(0, 2 * np.pi, 200)
-    ax[0].plot(a.radius * np.cos(t), a.radius * np.sin(t), ":", color="grey", label="undeformed")
-    ax[0].plot(np.r_[c[:, 0], c[0, 0]], np.r_[c[:, 1], c[0, 1]], "-", label="stationary (camera view)")
-    ax[0].set_aspect("equal")
-    ax[0].set_xlabel("x [µm] (flow →)")
-    ax[0].set_ylabel("y [µm]")
-    ax[0].legend(fontsize=7)
-    ax[1].plot(s["theta_rad"], s["pressure_pa"])
-    ax[1].set_xlabel("arc angle θ [rad] (0 = front)")
-    ax[1].set_ylabel("p − p_avg [Pa]")
-    ax[2].plot(s["theta_rad"], s["shear_stress_pa"])
-    ax[2].set_xlabel("arc angle θ [rad] (0 = front)")
-    ax[2].set_ylabel("shear stress [Pa]")
-    fig.suptitle(f"r = {a.radius:g} µm, E = {a.emodulus:g} Pa: D = {m['deform']:.4f}, U = {m['velocity_m_s']:.4f} m/s")
-    fig.tight_layout()
+    # contour and surface stresses along the arc angle in the package's style
+    fig = simulation_figure(res)
     fig.savefig(out.with_suffix(".png"), dpi=110)
     print("wrote", out.with_suffix(".h5"), out.with_suffix(".png"))
 

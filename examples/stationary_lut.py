@@ -5,7 +5,9 @@ Simulates a 3 × 3 grid of cell radii and moduli in two worker processes, writes
 simulated (area, deformation) pair with dclab's ``get_emodulus`` on our table and
 on dclab's HE-2D-FEM-22.
 
-    python examples/stationary_lut.py [--mesh-level 1] [-o lut_RA-example.txt]
+    python examples/stationary_lut.py [--mesh-level 1] [-o lut_RA-example.txt] [--quick]
+
+``--quick``: a 2 × 2 grid at mesh level 0 in one process (seconds, for the tests).
 """
 from __future__ import annotations
 
@@ -17,12 +19,16 @@ def main():
     p.add_argument("--mesh-level", type=int, default=1)
     p.add_argument("--processes", type=int, default=2)
     p.add_argument("-o", "--output", default="lut_RA-example.txt")
+    p.add_argument("--quick", action="store_true", help="2 × 2 grid, mesh level 0, one process")
     a = p.parse_args()
+    radii, moduli = [4.0, 5.0, 6.0], [1500.0, 3000.0, 6000.0]
+    if a.quick:
+        radii, moduli, a.mesh_level, a.processes = [5.0, 6.0], [1500.0, 3000.0], 0, 1
 
     from rtdc_analysis.io.lut import write_lut
     from rtdc_analysis.sim.lutgen import generate_lut, lut_from_points
 
-    points = generate_lut([4.0, 5.0, 6.0], [1500.0, 3000.0, 6000.0], processes=a.processes,
+    points = generate_lut(radii, moduli, processes=a.processes,
                           mesh_level=a.mesh_level)
     print(points[["radius_um", "emodulus_pa", "status", "area_um", "deform", "wall_time_s"]].to_string(index=False))
     lut = lut_from_points(points, identifier="RA-example", sim_kwargs={"mesh_level": a.mesh_level})

@@ -13,7 +13,8 @@ the result and draws D(x), I²(x) with the fit, and the surface stresses
                                         [--mesh-level 1] [-o transient_inflow]
 
 Level 1 (default) takes about 5 min on one core; ``--mesh-level 0`` about 3 min
-(deformation ~1 % high, see benchmarks/README.md, "Transient passage").
+(deformation ~1 % high, see benchmarks/README.md, "Transient passage"). ``--quick``:
+mesh level 0 and only the first 20 µm of the approach (seconds, for the tests; no fit).
 """
 from __future__ import annotations
 
@@ -29,19 +30,19 @@ def main():
     p.add_argument("--mesh-level", type=int, default=1)
     p.add_argument("--x-end", type=float, default=300.0, help="end position of the cell centre in µm")
     p.add_argument("-o", "--output", default="transient_inflow", help="output prefix (.h5, .png)")
+    p.add_argument("--quick", action="store_true", help="mesh level 0, x from −100 to −80 µm")
     a = p.parse_args()
+    if a.quick:
+        a.mesh_level, a.x_end = 0, -80.0
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
 
     from rtdc_analysis.relax import fit_relaxation_curve
+    from rtdc_analysis.resultplots import simulation_figure
     from rtdc_analysis.sim import simulate
 
     res = simulate("inflow", a.radius, a.emodulus, a.viscosity, mesh_level=a.mesh_level, x_end_um=a.x_end,
-                   progress=True, on_failure="return")
+                   progress=not a.quick, on_failure="return")
     out = pathlib.Path(a.output)
     res.save(out.with_suffix(".h5"))
     m = res.measures
@@ -58,26 +59,8 @@ def main():
     print(f"Kelvin–Voigt fit of I² over x = 50–250 µm: τ_a = {fit.tau_s * 1e6:.1f} µs "
           f"(the material's η_c/E = {tau * 1e6:.1f} µs; identified: {fit.identified} {fit.reason})")
 
-    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
-    ax[0].plot(x, d, ".-", ms=3)
-    ax[0].set_ylabel("deformation D")
-    sel = (x >= 50) & (x <= 250)
-    ax[1].plot(x, i2, ".", ms=3, label="simulation")
-    if np.isfinite(fit.tau_s):
-        ax[1].plot(x[sel], fit.predict(t[sel]), "r-", label=f"Kelvin–Voigt fit, τ_a = {fit.tau_s * 1e6:.0f} µs")
-    ax[1].set_ylabel("I² (squared inertia ratio)")
-    ax[1].legend(fontsize=7)
-    ax[2].fill_between(x, m["surface_pressure_min_pa"], m["surface_pressure_max_pa"], alpha=0.4,
-                       label="p − p_avg (min–max)")
-    ax[2].plot(x, m["surface_shear_max_pa"], "r-", label="max shear stress")
-    ax[2].set_ylabel("stress on the cell surface [Pa]")
-    ax[2].legend(fontsize=7)
-    for axis in ax:
-        axis.axvline(0, color="grey", ls="--")
-        axis.axvline(300, color="grey", ls="--")
-        axis.set_xlabel("cell position x [µm] (channel inlet at 0)")
-    fig.suptitle(f"r = {a.radius:g} µm, E = {a.emodulus:g} Pa, η_c = {a.viscosity:g} Pa s")
-    fig.tight_layout()
+    # D(x), area, I, contours, surface stresses in the package's style (as `rtdc-analysis plot`)
+    fig = simulation_figure(res)
     fig.savefig(out.with_suffix(".png"), dpi=120)
     print(f"-> {out.with_suffix('.h5')}, {out.with_suffix('.png')}")
 

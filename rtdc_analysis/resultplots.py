@@ -28,7 +28,7 @@ def _closed(c):
 
 def _title(p: dict) -> str:
     parts = [plots.parameter_text(k, p[k]) for k in ("radius_um", "emodulus_pa",
-                                                      "viscosity_pa_s") if p.get(k) is not None]
+                                                      "viscosity_pa_s") if p.get(k)]
     return ", ".join(parts)
 
 

@@ -145,6 +145,15 @@ def test_demo_from_the_bundled_simulations(tmp_path, monkeypatch, capsys):
     np.testing.assert_allclose(cells["eta_a_pa_s"][ok], (cells["emodulus_pa"] * cells["tau_i2_s"])[ok],
                                rtol=1e-9)
     _check_summary_errors((out / "summary.txt").read_text(), cells)
+    # the demo as one self-contained HTML page, opened in a real browser
+    from conftest import check_in_browser
+
+    html = tmp_path / "demo.html"
+    assert main(["report", str(out), "-o", str(html)]) == 0
+    text = html.read_text(encoding="utf-8")
+    assert text.count('src="data:image/png;base64,') == 4 and "<script" not in text
+    assert "HE-2D-FEM-22" in text and "per kind of cell" in text
+    check_in_browser(html, tmp_path, min_images=4)
 
 
 def _check_summary_errors(summary: str, cells: pd.DataFrame) -> None:

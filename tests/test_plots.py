@@ -227,6 +227,14 @@ def test_charts_command_makes_every_figure(tmp_path):
     vol = pd.read_csv(out / "sim_volume_error.csv")
     assert len(vol) == 6 and vol["stationary_max_abs"].notna().all()
     assert main(["charts", str(tmp_path / "nothing"), "-o", str(out)]) == 2
+    # a sweep as one self-contained HTML page, opened in a real browser
+    from conftest import check_in_browser
+
+    html = tmp_path / "sweep.html"
+    assert main(["report", str(tmp_path / "cl"), "-o", str(html)]) == 0
+    text = html.read_text(encoding="utf-8")
+    assert text.count('src="data:image/png;base64,') >= 2 and "<script" not in text
+    check_in_browser(html, tmp_path, min_images=2)
 
 
 def test_charts_of_the_closed_loop_on_simulated_passages(tmp_path):
