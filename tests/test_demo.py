@@ -20,8 +20,22 @@ def test_demo_end_to_end(tmp_path, monkeypatch, capsys):
     cwd.mkdir()
     monkeypatch.chdir(cwd)
     out = tmp_path / "report"
+    # every figure of the demo in the house style (plots.audit)
+    from rtdc_analysis import plots
+    from rtdc_analysis import report as demo_report
+
+    audits, make = {}, demo_report.demo_figures
+
+    def audited(*a, **kw):
+        for name, fig in make(*a, **kw):
+            audits[name] = plots.audit(fig)
+            yield name, fig
+
+    monkeypatch.setattr(demo_report, "demo_figures", audited)
     t0 = time.perf_counter()
     assert main(["demo", "-o", str(out), "--cells", "analytic"]) == 0
+    assert set(audits) == {n for n in EXPECTED if n.endswith(".png")}
+    assert all(v == [] for v in audits.values()), audits
     seconds = time.perf_counter() - t0
     assert seconds < 120, f"the demo took {seconds:.0f} s (budget: 2 minutes)"
     assert list(cwd.iterdir()) == []  # writes only into the report folder
