@@ -280,6 +280,8 @@ def _audit_axes(ax, named, has_colorbar) -> list[str]:
     if not len(pts) and not has_area:
         return problems + ["empty panel"]
     for axis, label in (("x", ax.get_xlabel()), ("y", ax.get_ylabel())):
+        if not getattr(ax, f"{axis}axis").get_visible():
+            continue  # a twin axes: the label is on the axes it shares
         problems += [f"{axis}: {p}" for p in _label_problems(label)]
     if len(pts) and not any(t.get_gid() == CLIP_NOTE_GID for t in ax.texts):
         n_out = int(_outside(ax, pts).sum())
@@ -713,18 +715,21 @@ def measure_curves(curves: pd.DataFrame, measure: str = "deform", *, x: str = "x
             ls = styles[svals.index(sv) % 4] if sv in svals else "-"
             label = None
             if fv == facets[0] and (sv is None or sv == svals[0]):
-                label = f"{color_by} = {cv:g}" if isinstance(cv, (int, float)) else str(cv)
+                label = parameter_text(color_by, cv)
             ax.plot(run[x], _strain(run, measure), ls, lw=1.1,
                     color=cmap(k / max(1, len(cvals) - 1)), label=label)
-        for xv in inlet_outlet_um:
-            ax.axvline(xv, color="0.6", ls="--", lw=0.8)
+        reference_lines(ax, inlet_outlet_um, label=None)
         ax.set_xlabel("channel position x [µm]")
+        ax.set_ylabel(MEASURE_LABELS.get(measure, measure))
         if fv is not None:
-            ax.set_title(f"{facet_by} = {fv:g}" if isinstance(fv, (int, float)) else str(fv))
-    axes[0].set_ylabel(MEASURE_LABELS.get(measure, measure))
-    axes[0].legend(fontsize=7)
+            ax.set_title(parameter_text(facet_by, fv), fontsize=9)
+    handles, labels = axes[0].get_legend_handles_labels()
+    kh, kl = key_handles([("channel inlet and outlet", REFERENCE)] + [
+        (parameter_text(style_by, sv), {"ls": styles[i % 4], "color": "0.3"})
+        for i, sv in enumerate(svals) if sv is not None])
+    legend_outside(fig, handles + kh, labels + kl)
     if title:
-        fig.suptitle(title)
+        fig.suptitle(title, fontsize=10)
     return fig
 
 
@@ -738,15 +743,13 @@ def contour_snapshots(contours: Sequence[np.ndarray], x_um: np.ndarray, *,
         i = int(np.argmin(np.abs(x_um - xv)))
         c = np.asarray(contours[i], float)
         cc = np.vstack([c, c[:1]])
-        ax.plot(cc[:, 0], cc[:, 1], color=color or "C0", lw=1.0,
-                label=label if k == 0 else None)
-    for xv in (0.0, 300.0):
-        ax.axvline(xv, color="0.6", ls="--", lw=0.8)
+        ax.plot(cc[:, 0], cc[:, 1], color=color or PALETTE[0], lw=1.0,
+                label=(label or "cell contour") if k == 0 else None)
+    reference_lines(ax)
     ax.set_aspect("equal")
     ax.set_xlabel("channel position x [µm]")
     ax.set_ylabel("y [µm]")
-    if label:
-        ax.legend(fontsize=7)
+    legend_outside(ax)
     return fig
 
 
@@ -1008,15 +1011,17 @@ def volume_error_chart(errors: dict, *, ax=None, inlet_outlet_um=(0.0, 300.0),
     fig, ax = _figure_of(ax)
     for k, (label, e) in enumerate(errors.items()):
         e = e.sort_values("x_um")
-        ax.plot(e["x_um"], 100 * e["volume_error"], color=f"C{k % 10}", lw=1.1, label=label)
+        ax.plot(e["x_um"], 100 * e["volume_error"], color=color(k), lw=1.1, label=label)
         if "volume_change" in e:
-            ax.plot(e["x_um"], 100 * e["volume_change"], ":", color=f"C{k % 10}", lw=1)
-    for xv in inlet_outlet_um:
-        ax.axvline(xv, color="0.6", ls="--", lw=0.8)
-    ax.axhline(0, color="0.3", lw=0.6)
+            ax.plot(e["x_um"], 100 * e["volume_change"], ":", color=color(k), lw=1)
+    reference_lines(ax, inlet_outlet_um)
+    ax.axhline(0, color="0.3", lw=0.6, gid=REFERENCE_GID)
     ax.set_xlabel("channel position x [µm]")
     ax.set_ylabel("volume error (V_rot − V₀)/V₀ [%]")
-    ax.legend(fontsize=7)
+    handles, labels = ax.get_legend_handles_labels()
+    kh, kl = key_handles([("the simulator's own volume change (dotted)",
+                           {"ls": ":", "color": "0.3"})])
+    legend_outside(ax, handles + kh, labels + kl)
     ax.set_title(title, fontsize=10)
     return fig
 
@@ -1044,16 +1049,16 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
         lo = g.apply(lambda s: _pct(np.abs(s), 16)).reindex(xs)
         hi = g.apply(lambda s: _pct(np.abs(s), 84)).reindex(xs)
         bias = g.apply(lambda s: _pct(s, 50)).reindex(xs)
-        ax.plot(xs, scale * med_abs, "o-", color=f"C{k}", label=f"{label} |error|")
-        ax.fill_between(xs, scale * lo, scale * hi, color=f"C{k}", alpha=0.15)
-        ax.plot(xs, scale * bias, "x:", color=f"C{k}", label=f"{label} bias (median)")
-    ax.axhline(0, color="0.4", lw=0.6)
+        ax.plot(xs, scale * med_abs, "o-", color=color(k), label=f"{label} |error|")
+        ax.fill_between(xs, scale * lo, scale * hi, color=color(k), alpha=0.15)
+        ax.plot(xs, scale * bias, "x:", color=color(k), label=f"{label} bias (median)")
+    ax.axhline(0, color="0.4", lw=0.6, gid=REFERENCE_GID)
     if percent and ylim_percent is not None:
         lo_y, hi_y = ax.get_ylim()
         if lo_y < ylim_percent[0] or hi_y > ylim_percent[1]:
             ax.set_ylim(max(lo_y, ylim_percent[0]), min(hi_y, ylim_percent[1]))
             ax.text(0.01, 0.01, f"axis clipped at {ylim_percent[0]:g}…{ylim_percent[1]:g} %",
-                    transform=ax.transAxes, fontsize=6, color="0.4")
+                    transform=ax.transAxes, fontsize=6, color="0.4", gid=CLIP_NOTE_GID)
     if logx:
         ax.set_xscale("log")
     _value_ticks(ax, xs)
@@ -1072,8 +1077,13 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
         ax.set_zorder(ax2.get_zorder() + 1)
         ax.patch.set_visible(False)
     # below the axes: error lines cross the whole plot and a legend inside hides them
-    ax.legend(fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2,
-              frameon=False)
+    handles, labels = ax.get_legend_handles_labels()
+    for other in fig.axes:
+        if other is not ax and other.get_shared_x_axes().joined(ax, other):
+            h2, l2 = other.get_legend_handles_labels()
+            handles, labels = handles + h2, labels + l2
+    ax.legend(handles, labels, fontsize=6.5, loc="upper center", bbox_to_anchor=(0.5, -0.16),
+              ncol=2, frameon=False)
     if title:
         ax.set_title(title, fontsize=10)
     return fig
@@ -1081,12 +1091,19 @@ def error_cost_chart(table: pd.DataFrame, param: str, errors: dict, *, cost: str
 
 #: colours and markers of the stability-map categories
 STABILITY_STYLE = {
-    "ok": ("tab:green", "o"),
-    "not identified": ("tab:orange", "s"),
-    "negative η_corr": ("tab:purple", "v"),
-    "failed": ("tab:red", "X"),
+    "ok": (PALETTE[2], "o"),
+    "not identified": (PALETTE[1], "s"),
+    "negative η_corr": (PALETTE[4], "v"),
+    "failed": (PALETTE[3], "X"),
     "not implemented": ("0.6", "P"),
 }
+
+
+def _kpa_column(col: str, label: str | None):
+    """(scale, label) of an axis: moduli (columns ending in ``emodulus_pa``) in kPa."""
+    if str(col).endswith("emodulus_pa"):
+        return 1e-3, (label or "Young's modulus E [Pa]").replace("[Pa]", "[kPa]")
+    return 1.0, label or col
 
 
 def stability_map(table: pd.DataFrame, x: str, y: str, *, category: str = "category",
@@ -1104,6 +1121,8 @@ def stability_map(table: pd.DataFrame, x: str, y: str, *, category: str = "categ
     fig, axes = new_figure(1, len(facets), width_in=3.4 * len(facets) + 1.2, height_in=3.8,
                            squeeze=False)
     axes = axes[0]
+    xs_scale, xlabel = _kpa_column(x, xlabel)
+    ys_scale, ylabel = _kpa_column(y, ylabel)
     for ax, fv in zip(axes, facets):
         sub = table if fv is None else table[table[facet_by] == fv]
         # runs sharing a position (seeds, viscosities) are spread along x so that all show
@@ -1114,32 +1133,31 @@ def stability_map(table: pd.DataFrame, x: str, y: str, *, category: str = "categ
             col, mk = STABILITY_STYLE.get(cat, ("k", "*"))
             k = rank.loc[part.index].to_numpy()
             xv = part[x].to_numpy(float)
-            xv = xv * (1 + 0.025 * k) if logx else xv + 0.012 * span * k
-            ax.scatter(xv, part[y].to_numpy(float), c=col, marker=mk, s=40, label=cat,
-                       edgecolors="k", linewidths=0.3)
+            xv = xs_scale * (xv * (1 + 0.025 * k) if logx else xv + 0.012 * span * k)
+            ax.scatter(xv, ys_scale * part[y].to_numpy(float), color=col, marker=mk, s=40,
+                       label=cat, edgecolors="k", linewidths=0.3)
         if logx:
             ax.set_xscale("log")
         if logy:
             ax.set_yscale("log")
-        _value_ticks(ax, np.sort(table[x].dropna().unique()))
-        ax.set_xlabel(xlabel or x)
+        _value_ticks(ax, xs_scale * np.sort(table[x].dropna().unique()))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel)
         if fv is not None:
             ax.set_title(f"{facet_by} = {fv:g}" if isinstance(fv, (int, float)) else str(fv),
                          fontsize=9)
-    axes[0].set_ylabel(ylabel or y)
     handles, labels = [], []
     for ax in axes:
         for h, lab in zip(*ax.get_legend_handles_labels()):
             if lab not in labels:
                 handles.append(h)
                 labels.append(lab)
-    axes[-1].legend(handles, labels, fontsize=7, loc="best")
+    legend_outside(fig, handles, labels)
     if note and note in table:
         reasons = table.loc[table[category] != "ok", note].astype(str)
         reasons = reasons[reasons != ""].str.slice(0, 90).value_counts().head(3)
         if len(reasons):
-            fig.text(0.01, 0.005, "\n".join(f"{n}×  {r}" for r, n in reasons.items()),
-                     fontsize=6, va="bottom", ha="left", color="0.3")
+            add_note(fig, *(f"{n}×  {r}" for r, n in reasons.items()))
     if title:
         fig.suptitle(title, fontsize=10)
     return fig

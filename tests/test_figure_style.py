@@ -219,3 +219,40 @@ def test_area_deform_draws_only_labelled_lines(lut_name):
     assert len(lines) == len(kpa_labels)
     if lut is not None:
         assert len(lines) >= 2
+
+
+def test_sweep_charts_in_the_style():
+    """The charts of `rtdc-analysis charts`: palette colours, kPa moduli, named colours,
+    reference lines that are not mistaken for data."""
+    from rtdc_analysis.synth import cell_contour
+
+    rng = np.random.default_rng(1)
+    tab = pd.DataFrame({"frame_rate_hz": np.repeat([2000, 4000, 10000], 5),
+                        "err_a": rng.normal(0.1, 0.05, 15), "err_b": rng.normal(-0.2, 0.1, 15),
+                        "seconds": rng.uniform(5, 10, 15)})
+    figs = {"error_cost": plots.error_cost_chart(
+        tab, "frame_rate_hz", {"err_a": "I²", "err_b": "D_odd"}, cost="seconds", logx=True,
+        xlabel="frame rate [Hz]")}
+    runs = pd.DataFrame({"radius_um": [3, 3, 5, 5, 7, 7], "emodulus_pa": [1e3, 3e3] * 3,
+                         "status": ["done", "done", "failed", "done", "failed", "done"],
+                         "reason": ["", "", "ConvergenceError: x", "", "NotImplementedError: y",
+                                    ""]})
+    runs["category"] = runs.apply(plots.stability_category, axis=1)
+    figs["stability"] = plots.stability_map(runs, "radius_um", "emodulus_pa",
+                                            xlabel="cell radius r [µm]",
+                                            ylabel="Young's modulus E [Pa]")
+    assert figs["stability"].axes[0].get_ylabel() == "Young's modulus E [kPa]"
+    y = np.concatenate([c.get_offsets()[:, 1] for c in figs["stability"].axes[0].collections])
+    assert set(np.round(y, 6)) == {1.0, 3.0}
+    x = np.linspace(-50, 350, 30)
+    figs["volume"] = plots.volume_error_chart({"r = 5 µm": pd.DataFrame(
+        {"x_um": x, "volume_error": 0.1 * np.sin(x / 60), "volume_change": 1e-3})})
+    curves = pd.DataFrame({"run_id": np.repeat(["a", "b"], 30), "x_um": np.tile(x, 2),
+                           "deform": np.r_[np.full(30, 0.01), np.full(30, 0.02)],
+                           "viscosity_pa_s": np.repeat([0.1, 0.5], 30), "radius_um": 5.0})
+    figs["measure_curves"] = plots.measure_curves(curves, "deform")
+    labels = [t.get_text() for t in figs["measure_curves"].legends[0].get_texts()]
+    assert "η = 0.1 Pa s" in labels and "η = 0.5 Pa s" in labels
+    conts = [cell_contour(5.0, centre_um=(xi, 0)) for xi in x]
+    figs["snapshots"] = plots.contour_snapshots(conts, x, at_x_um=(0, 150, 300))
+    assert {k: plots.audit(f) for k, f in figs.items()} == {k: [] for k in figs}
