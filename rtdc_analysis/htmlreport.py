@@ -150,7 +150,7 @@ def _demo_sections(folder: pathlib.Path):
     summary = (folder / "summary.txt").read_text(encoding="utf-8")
     lut = next((ln.split(":", 1)[1].strip() for ln in summary.splitlines()
                 if ln.strip().startswith("look-up table:")), "not recorded")
-    meta = Section("Demo run")
+    meta = Section("What was run")
     meta.paragraphs = ["A synthetic dRT-DC recording of cells of known size, stiffness and "
                        "viscosity, analysed end to end; the summary compares every "
                        "extracted quantity with the truth."]
