@@ -231,12 +231,13 @@ def _audit_axes(ax, named, has_colorbar) -> list[str]:
                 problems.append(f"colour {_hex(c)} is not in the palette")
             elif not _named_colour(c, named):
                 problems.append(f"colour {_hex(c)} is named in no legend")
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon, Rectangle
 
-    # bars (histograms) are data too
-    has_area = has_area or any(isinstance(a, Rectangle) and a.get_visible()
-                               and a.get_gid() != REFERENCE_GID and a.get_height() > 0
-                               for a in ax.patches)
+    # bars and step outlines (histograms) are data too
+    has_area = has_area or any(
+        a.get_visible() and a.get_gid() != REFERENCE_GID
+        and ((isinstance(a, Rectangle) and a.get_height() > 0) or isinstance(a, Polygon))
+        for a in ax.patches)
     pts = np.concatenate(points) if points else np.empty((0, 2))
     pts = pts[np.isfinite(pts).all(axis=1)]
     if not len(pts) and not has_area:

@@ -160,11 +160,15 @@ def distributions_figure(results: pd.DataFrame):
     if series:
         allv = np.concatenate([s[0] for s in series])
         lo, hi = allv.min(), allv.max()
-        bins = np.geomspace(lo / 1.1, hi * 1.1, 16) if hi > lo else \
-            np.geomspace(lo / 1.5, hi * 1.5, 6)
-        for v, label, c in series:
-            a_v.hist(v, bins=bins, color=c, alpha=0.6, label=label)
-        a_v.set_xscale("log")
+        wide = hi > 10 * lo   # a log axis only when the values span a decade
+        if hi <= lo:
+            lo, hi = lo / 1.5, hi * 1.5
+        bins = np.geomspace(lo / 1.1, hi * 1.1, 16) if wide else np.linspace(
+            lo - 0.05 * (hi - lo), hi + 0.05 * (hi - lo), 16)
+        for v, label, c in series:   # outlines, so that neither hides the other
+            a_v.hist(v, bins=bins, color=c, histtype="step", lw=2.0, label=label)
+        if wide:
+            a_v.set_xscale("log")
         a_v.legend(fontsize=7)
     else:
         a_v.text(0.5, 0.5, "no identified relaxation time", transform=a_v.transAxes,
@@ -175,6 +179,10 @@ def distributions_figure(results: pd.DataFrame):
                      "the viscosity histogram")
     a_v.set_xlabel("cell viscosity [Pa s]")
     a_v.set_ylabel("tracks [1]")
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in (a_e, a_v):
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle("Young's modulus and viscosity per track", fontsize=10)
     plots.add_note(fig, *notes)
     return fig
