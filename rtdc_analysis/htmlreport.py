@@ -165,7 +165,7 @@ def _demo_sections(folder: pathlib.Path):
     tables = Section("Per cell")
     cells = pd.read_csv(folder / "cells.csv")
     tables.tables.append((cells, "cells.csv: found and true values per cell"))
-    return "Demo run", [meta, model, figs, tables], "rtdc-analysis demo (see the summary)", None
+    return "Demo run", [meta, model, figs, tables], "rtdc-analysis demo (its settings: the summary above)", None
 
 
 def _sweep_sections(store: pathlib.Path):
@@ -190,7 +190,7 @@ def _sweep_sections(store: pathlib.Path):
                         "(lut_RA-HE-2D-FEM) or dclab's, as each run's parameters say (see the "
                         "tables); simulations take the buffer's power-law viscosity (seed: "
                         "m = 0.4057 Pa sⁿ, n = 0.6039)."]
-    return "Sweep", [meta, model, figs, tables], "rtdc-analysis sweep (see index)", None
+    return "Sweep", [meta, model, figs, tables], "rtdc-analysis sweep (the charts and their commands: the index above)", None
 
 
 def _simulation_sections(path: pathlib.Path):
