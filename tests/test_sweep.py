@@ -197,7 +197,9 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
         path = runs_dir / name
         assert (_digest(path), path.stat().st_mtime_ns) == (digest, mtime)
         log = (out / "logs" / name.replace(".h5", ".log")).read_text()
-        assert log.count("=== attempt ") == 2  # started + finished lines of attempt 1
+        # started + finished lines of attempt 1; the kill may fall between the (atomic) result
+        # file and its log's last line, which leaves the started line only — never a second attempt
+        assert log.count("=== attempt 1") in (1, 2) and log.count("=== attempt ") == log.count("=== attempt 1")
         assert "=== attempt 2" not in log
     # every run complete and intact, none done twice after it had finished
     s = store.ReferenceStore(out / "store.h5")
