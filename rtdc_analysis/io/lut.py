@@ -19,6 +19,8 @@ dclab ships three tables (LE-2D-FEM-19, HE-2D-FEM-22, HE-3D-FEM-22). They are
 read from an installed dclab (located without importing it); they are never
 copied into this repository. Our own tables (from the simulator) are written
 with :func:`write_lut` and are read back by dclab's ``load_mtext`` unchanged.
+The package ships one of its own, ``RA-HE-2D-FEM`` (alias ``"ours"``,
+:data:`BUNDLED_LUTS`), in the same format.
 """
 from __future__ import annotations
 
@@ -42,6 +44,9 @@ __all__ = [
     "dclab_lut_path",
     "available_luts",
     "resolve_lut",
+    "BUNDLED_LUTS",
+    "LUT_ALIASES",
+    "default_lut",
 ]
 
 #: columns a LUT may have, with the unit string the file format requires
@@ -53,6 +58,12 @@ REQUIRED_META = {
     "flow_rate": ("flow_rate_unit", "uL/s"),
     "fluid_viscosity": ("fluid_viscosity_unit", "mPa s"),
 }
+
+_DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
+#: identifier -> file of the tables this package ships (made by its simulator)
+BUNDLED_LUTS = {"RA-HE-2D-FEM": _DATA / "lut_RA-HE-2D-FEM.txt"}
+#: short names accepted wherever a LUT is named
+LUT_ALIASES = {"ours": "RA-HE-2D-FEM"}
 
 _BEGIN = "# BEGIN METADATA"
 _END = "# END METADATA"
@@ -207,11 +218,12 @@ def dclab_lut_path(identifier: str) -> pathlib.Path:
     if identifier not in luts:
         if not luts:
             raise FileNotFoundError(
-                f"LUT {identifier!r} is one of dclab's tables, but dclab is not installed "
-                "(pip install dclab), or give the path of a lut_<ID>.txt file")
+                f"LUT {identifier!r} is not a file and dclab, whose tables it may name, is not "
+                "installed (pip install dclab); give the path of a lut_<ID>.txt file or "
+                "'ours' (this package's RA-HE-2D-FEM)")
         raise FileNotFoundError(
-            f"unknown LUT {identifier!r}: neither a file nor one of dclab's tables "
-            f"{sorted(luts)}")
+            f"unknown LUT {identifier!r}: neither a file nor one of the tables "
+            f"{sorted(luts) + sorted(BUNDLED_LUTS) + sorted(LUT_ALIASES)}")
     return luts[identifier]
 
 
@@ -286,15 +298,26 @@ def _read_lut_cached(path: str, mtime_ns: int, size: int) -> LookupTable:
         raise InputError(f"LUT file {file}: {exc}") from None
 
 
-def read_lut(path_or_id: str | os.PathLike) -> LookupTable:
-    """Read a LUT from a ``lut_<ID>.txt`` path or a dclab identifier.
+def default_lut() -> str:
+    """dclab's HE-2D-FEM-22 when dclab is installed, else this package's own table."""
+    return "HE-2D-FEM-22" if "HE-2D-FEM-22" in available_luts() else "RA-HE-2D-FEM"
 
-    An existing path wins over an identifier of the same name. Reads are cached
-    per path (re-read when the file changes on disk).
+
+def read_lut(path_or_id: str | os.PathLike) -> LookupTable:
+    """Read a LUT from a ``lut_<ID>.txt`` path, a bundled or a dclab identifier.
+
+    An existing path wins over an identifier of the same name; ``"ours"``
+    names the bundled ``RA-HE-2D-FEM`` and ``"auto"`` :func:`default_lut`.
+    Reads are cached per path (re-read when the file changes on disk).
     """
     name = os.fspath(path_or_id)
+    if name == "auto":
+        name = default_lut()
+    name = LUT_ALIASES.get(name, name)
     if os.path.isfile(name):
         path = os.path.realpath(name)
+    elif name in BUNDLED_LUTS:
+        path = str(BUNDLED_LUTS[name])
     else:
         path = str(dclab_lut_path(name))
     stat = os.stat(path)
