@@ -108,6 +108,14 @@ class _TableInterpolator:
         points = np.column_stack([lut.data[:, 0] / self.x_norm, lut.data[:, 1] / self.deform_norm])
         # the same triangulation scipy.interpolate.griddata(method="linear") builds
         self.triangulation = Delaunay(points)
+        # scipy computes the barycentric transforms (one tiny LAPACK solve per
+        # triangle) lazily at the first look-up; with a multi-threaded OpenBLAS on a
+        # busy machine each of those calls waits for its threads: 13-80 s instead of
+        # 0.1 s for a 13k-point table (measured on 2 loaded cores). One thread here.
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(limits=1, user_api="blas"):
+            self.triangulation.transform  # noqa: B018 - computed and cached by scipy
         self.interpolator = LinearNDInterpolator(self.triangulation, lut.data[:, 2])
         self._points = points
         self._emodulus_kpa = lut.data[:, 2]

@@ -98,8 +98,9 @@ class RecordingEmodulus:
             lines.append(f"the file's stored emodulus: ours/stored median "
                          f"{s['stored_emodulus_ratio']:.4f}"
                          + ("" if abs(s["stored_emodulus_ratio"] - 1) < 1e-3 else
-                            " (computed with other settings: files before 2022 used "
-                            "--viscosity-model herold-2017)"))
+                            " (the stored values were computed with other settings, e.g. "
+                            "another LUT or viscosity model; files before 2022 used "
+                            "herold-2017)"))
         return "\n".join(lines)
 
 

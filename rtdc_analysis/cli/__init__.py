@@ -16,6 +16,7 @@ from rtdc_analysis.errors import InputError
 #: sub-command name -> module under rtdc_analysis.cli (order = order in --help)
 SUBCOMMANDS = {
     "measure": "measure",
+    "emodulus": "emodulus",
     "fit": "fit",
     "segment": "segment",
     "track": "track",
