@@ -112,7 +112,7 @@ def _check_temperature(model: str, temperature_c, extrapolate: bool = False) -> 
     if not extrapolate:
         raise InputError(f"{text}: check the temperature (metadata 'setup:temperature', "
                          "feature 'temp', --temperature-c), give the viscosity instead "
-                         "(--viscosity-mpa-s), or extrapolate the model on purpose "
+                         "(--buffer-viscosity-mpa-s), or extrapolate the model on purpose "
                          "(extrapolate_temperature=True, --extrapolate-temperature)")
     warnings.warn(f"{text}; extrapolated as asked", TemperatureRangeWarning, stacklevel=3)
 

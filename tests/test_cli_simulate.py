@@ -8,7 +8,7 @@ from rtdc_analysis.cli import main
 
 def test_cli_refuses_a_3d_passage(tmp_path, capsys):
     out = tmp_path / "x.h5"
-    rc = main(["simulate", "inflow", "--radius", "5", "--emodulus", "1500", "--viscosity", "0.1",
+    rc = main(["simulate", "inflow", "--radius-um", "5", "--emodulus-pa", "1500", "--cell-viscosity-pa-s", "0.1",
                "--geometry", "square3d", "-o", str(out)])
     assert rc == 2
     assert "axisymmetric geometry only" in capsys.readouterr().err
@@ -22,7 +22,7 @@ def test_cli_stationary_square3d_agrees_with_dclab_he_3d_fem_22(tmp_path):
     from rtdc_analysis.sim.result import SimulationResult
 
     out = tmp_path / "s3d.h5"
-    assert main(["simulate", "stationary", "--radius", "5", "--emodulus", "1500", "--geometry", "square3d",
+    assert main(["simulate", "stationary", "--radius-um", "5", "--emodulus-pa", "1500", "--geometry", "square3d",
                  "--mesh-level", "0", "--quiet", "-o", str(out)]) == 0
     res = SimulationResult.load(out)
     m = res.measures.iloc[0]
@@ -39,7 +39,7 @@ def test_cli_saves_the_last_converged_shape_of_a_stopped_run(tmp_path, capsys, m
 
     _newton_failing_above(monkeypatch, 0.6)
     out = tmp_path / "stopped.h5"
-    rc = main(["simulate", "stationary", "--radius", "5", "--emodulus", "1500", "--mesh-level", "0",
+    rc = main(["simulate", "stationary", "--radius-um", "5", "--emodulus-pa", "1500", "--mesh-level", "0",
                "--quiet", "-o", str(out)])
     assert rc != 0
     err = capsys.readouterr().err

@@ -51,16 +51,16 @@ def _hostile_config(tmp_path):
 def test_1_a_config_cannot_run_a_shell_command(tmp_path, capsys):
     cfg, marker = _hostile_config(tmp_path)
     rc = main(["sweep", str(cfg), "-o", str(tmp_path / "out"), "--scheduler", "sync",
-               "--no-progress"])
+               "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and not marker.exists()
     assert "--allow-runner subprocess:getoutput" in err and len(err.strip().splitlines()) == 1
     # only the person running the sweep can allow it, for exactly that function
     rc = main(["sweep", str(cfg), "-o", str(tmp_path / "out2"), "--scheduler", "sync",
-               "--no-progress", "--allow-runner", "os:system"])
+               "--quiet", "--allow-runner", "os:system"])
     assert rc == 2 and not marker.exists()
     rc = main(["sweep", str(cfg), "-o", str(tmp_path / "out3"), "--scheduler", "sync",
-               "--no-progress", "--allow-runner", "subprocess:getoutput"])
+               "--quiet", "--allow-runner", "subprocess:getoutput"])
     assert rc == 0 and marker.exists()
 
 
@@ -122,7 +122,7 @@ def test_3_simulate_refuses_to_replace_a_result(tmp_path, capsys):
     out = tmp_path / "run.h5"
     out.write_bytes(b"an earlier result")
     t0 = time.perf_counter()
-    rc = main(["simulate", "stationary", "--radius", "5", "--emodulus", "1500", "--mesh-level",
+    rc = main(["simulate", "stationary", "--radius-um", "5", "--emodulus-pa", "1500", "--mesh-level",
                "0", "--quiet", "-o", str(out)])
     assert rc == 2 and out.read_bytes() == b"an earlier result"
     assert "--overwrite" in capsys.readouterr().err
@@ -139,7 +139,7 @@ def test_3_fit_refuses_to_replace_results(tmp_path, capsys):
     out = tmp_path / "results.csv"
     out.write_text("earlier results\n")
     rc = main(["fit", str(tracks), "-o", str(out), "--inlet-x-um", "120", "--no-figure",
-               "--channel-width-um", "20", "--flow-rate-ul-s", "0.04", "--viscosity-mpa-s",
+               "--channel-width-um", "20", "--flow-rate-ul-s", "0.04", "--buffer-viscosity-mpa-s",
                "6", "--pixel-size-um", "0"])
     assert rc == 2 and out.read_text() == "earlier results\n"
     assert "--overwrite" in capsys.readouterr().err
@@ -336,7 +336,7 @@ def test_6_a_word_in_a_number_column_names_file_and_column(tmp_path, capsys):
     tracks = tmp_path / "tracks.csv"
     events.to_csv(tracks, index=False)
     rc = main(["fit", str(tracks), "-o", str(tmp_path / "r.csv"), "--inlet-x-um", "120",
-               "--channel-width-um", "20", "--flow-rate-ul-s", "0.04", "--viscosity-mpa-s",
+               "--channel-width-um", "20", "--flow-rate-ul-s", "0.04", "--buffer-viscosity-mpa-s",
                "6", "--pixel-size-um", "0", "--no-figure"])
     err = capsys.readouterr().err
     assert rc == 2 and str(tracks) in err and "'area_um'" in err and "'abc'" in err

@@ -332,13 +332,13 @@ def test_fit_cli_end_to_end(tmp_path):
             rel=1e-9)
     figure = tmp_path / "results_fits.png"
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    # the fast path gives the same τ
+    # the removed --fast is accepted, ignored with a warning: the same (default) fit
     out_fast = tmp_path / "fast.csv"
     _run_fit_cli([str(tracks), "-o", str(out_fast), "--inlet-x-um", "120", "--fast",
                   "--channel-width-um", "20", "--flow-rate-ul-s", "0.04",
-                  "--viscosity-mpa-s", "6.0", "--pixel-size-um", "0", "--no-figure"])
+                  "--viscosity-mpa-s", "6.0", "--pixel-size-um", "0", "--no-figure", "--quiet"])
     fast = pd.read_csv(out_fast)
-    np.testing.assert_allclose(fast["tau_s"], res["tau_s"], rtol=1e-6)
+    np.testing.assert_allclose(fast["tau_s"], res["tau_s"], rtol=1e-12)
 
 
 def test_fit_cli_reports_missing_settings(tmp_path):
@@ -403,7 +403,7 @@ def test_unlinked_events_and_time_from_frames(tmp_path):
     frames_only.to_csv(csv, index=False)
     base = [str(csv), "-o", str(tmp_path / "r.csv"), "--inlet-x-um", "30", "--no-figure",
             "--channel-width-um", "20", "--flow-rate-ul-s", "0.04",
-            "--viscosity-mpa-s", "6", "--pixel-size-um", "0.34"]
+            "--buffer-viscosity-mpa-s", "6", "--pixel-size-um", "0.34"]
     from rtdc_analysis.cli import CLIError
 
     with pytest.raises(CLIError, match="frame-rate"):

@@ -277,9 +277,12 @@ def test_cli_segment(tmp_path, capsys):
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
     out = tmp_path / "events.csv"
-    assert cli.run(parser.parse_args([str(raw), "-o", str(out), "--quiet"])) == 0
+    assert cli.run(parser.parse_args([str(raw), "-o", str(out)])) == 0
     text = capsys.readouterr().out
     assert "frames" in text and "events" in text
+    # --quiet: nothing but warnings and errors
+    assert cli.run(parser.parse_args([str(raw), "-o", str(out), "--quiet", "--overwrite"])) == 0
+    assert capsys.readouterr().out == ""
     import pandas as pd
 
     tab = pd.read_csv(out)

@@ -225,7 +225,7 @@ def test_cli_flow_chip_writes_the_files(tmp_path, capsys):
     from rtdc_analysis.cli import main
 
     prefix = tmp_path / "chip"
-    args = ["flow", "chip", "--model", "axisymmetric", "--channel-length", "60", "--cells", "3", "-o", str(prefix)]
+    args = ["flow", "chip", "--model", "axisymmetric", "--channel-length-um", "60", "--cells", "3", "-o", str(prefix)]
     assert main(args) == 0
     for name in ("chip.vtu", "chip.xdmf", "chip_roi.npz", "chip.png"):
         assert (tmp_path / name).stat().st_size > 0

@@ -430,8 +430,8 @@ def test_cli_flow_developed(capsys):
     assert round(out["u_max_m_s"], 4) == 0.1841
     assert round(out["apparent_viscosity_pa_s"] * 1e3) == 6
     assert round(2 * out["equivalent_radius_newtonian_um"] / 20.0, 3) == 1.094
-    assert main(["flow", "developed", "--flow-rate", "-1"]) == 2
-    assert "flow_rate_ul_s" in capsys.readouterr().err
+    assert main(["flow", "developed", "--flow-rate-ul-s", "-1"]) == 2
+    assert "--flow-rate-ul-s" in capsys.readouterr().err  # the flag is the parameter's name
     assert main(["flow"]) == 2
 
 

@@ -204,11 +204,11 @@ def test_cli_simulate_writes_a_result(tmp_path):
     from rtdc_analysis.sim.result import SimulationResult
 
     out = tmp_path / "cell.h5"
-    assert main(["simulate", "stationary", "--radius", "4", "--emodulus", "5000", "--mesh-level", "0",
+    assert main(["simulate", "stationary", "--radius-um", "4", "--emodulus-pa", "5000", "--mesh-level", "0",
                  "--quiet", "-o", str(out)]) == 0
     res = SimulationResult.load(out)
     assert res.parameters["radius_um"] == 4.0 and 0 < res.deform < 0.01
-    assert main(["simulate", "inflow", "--radius", "4", "--emodulus", "5000", "-o", str(out)]) == 2
+    assert main(["simulate", "inflow", "--radius-um", "4", "--emodulus-pa", "5000", "-o", str(out)]) == 2
 
 
 def test_generated_lut_is_read_by_dclab(tmp_path):

@@ -346,12 +346,12 @@ def test_cli_simulates_a_short_inflow(tmp_path, capsys):
     from rtdc_analysis.sim.result import SimulationResult
 
     out = tmp_path / "inflow.h5"
-    assert main(["simulate", "inflow", "--radius", "5", "--emodulus", "1500", "--viscosity", "0.1",
-                 "--mesh-level", "0", "--x-end", "-97", "-o", str(out)]) == 0
+    assert main(["simulate", "inflow", "--radius-um", "5", "--emodulus-pa", "1500", "--cell-viscosity-pa-s", "0.1",
+                 "--mesh-level", "0", "--x-end-um", "-97", "-o", str(out)]) == 0
     res = SimulationResult.load(out)
     assert res.complete and res.scene == "inflow" and res.measures["x_um"].iloc[-1] >= -97.0
     assert "inflow: cell at x" in capsys.readouterr().err
-    assert main(["simulate", "inflow", "--radius", "5", "--emodulus", "1500", "-o", str(out)]) == 2
+    assert main(["simulate", "inflow", "--radius-um", "5", "--emodulus-pa", "1500", "-o", str(out)]) == 2
 
 
 # -------------------------------------------------------------------------------------

@@ -168,7 +168,7 @@ def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
     (tmp_path / "duct.toml").write_text(DUCT_CONFIG)
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "duct.toml"),
-           "-o", str(out), "--workers", "2", "--no-progress"]
+           "-o", str(out), "--workers", "2", "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             start_new_session=True)

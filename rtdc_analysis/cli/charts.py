@@ -30,6 +30,7 @@ def add_arguments(parser) -> None:
                         help="folder for the figures (created)")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the charts of a previous run in FOLDER")
+    parser.add_argument("--quiet", action="store_true", help="print only warnings and errors")
 
 
 def run(args) -> int:
@@ -47,5 +48,6 @@ def run(args) -> int:
             raise CLIError(f"{p}: no such store (run 'rtdc-analysis sweep' first)")
         paths.append(p)
     files = make_charts(paths, args.output, overwrite=args.overwrite)
-    print(f"{len(files)} files written to {args.output}/ (see index.md)")
+    if not args.quiet:
+        print(f"{len(files)} files written to {args.output}/ (see index.md)")
     return 0

@@ -1,7 +1,9 @@
 """``rtdc-analysis fit``: relaxation time, Young's modulus and viscosity of tracked cells."""
 from __future__ import annotations
 
+import argparse
 import pathlib
+import sys
 
 HELP = "relaxation time, Young's modulus and viscosity of every tracked cell"
 
@@ -29,6 +31,12 @@ fitted curves next to it (or to --figure). Rows whose relaxation time cannot be
 told from the data have identified = False and a reason in 'flags'.
 """
 
+class _RemovedFast(argparse.Action):
+    def __call__(self, parser, namespace, values, option_string=None):
+        print("rtdc-analysis fit: warning: --fast is removed (it was slower than the default); "
+              "ignored", file=sys.stderr)
+
+
 MEASURES = ("inert_ratio_sq", "deform_even", "deform_odd", "deform")
 
 
@@ -42,6 +50,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--no-figure", action="store_true", help="do not draw the figure")
     parser.add_argument("--overwrite", action="store_true",
                         help="replace existing results (table and figure)")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress bar; print only warnings and errors")
     where = parser.add_argument_group("where the channel is")
     inlet = where.add_mutually_exclusive_group(required=True)
     inlet.add_argument("--inlet-x-um", type=float, metavar="X",
@@ -63,9 +73,9 @@ def add_arguments(parser) -> None:
                          help="shape measure used as strain: inert_ratio_sq = squared "
                          "inertia ratio I² (recommended), deform_even, deform_odd, or deform "
                          "(not recommended: not monotonic after the inlet)")
-    fitting.add_argument("--fast", action="store_true",
-                         help="fit all tracks at once (variable projection; same τ as the "
-                         "default lmfit fits, much faster for thousands of tracks)")
+    # --fast (the variable-projection batch fit) was slower than the default on real
+    # track counts (58 s against 14 s): removed; the old flag is accepted and ignored
+    fitting.add_argument("--fast", action=_RemovedFast, nargs=0, help=argparse.SUPPRESS)
     fitting.add_argument("--confidence", type=float, default=0.95,
                          help="level of the confidence interval of τ (default: 0.95)")
     mech = parser.add_argument_group("Young's modulus look-up")
@@ -79,7 +89,7 @@ def add_arguments(parser) -> None:
     mech.add_argument("--temperature-c", type=float,
                       help="medium temperature [°C] (default: the per-event 'temp' column "
                       "or the file's setup:temperature)")
-    mech.add_argument("--viscosity-mpa-s", type=float,
+    mech.add_argument("--buffer-viscosity-mpa-s", type=float,
                       help="medium viscosity [mPa s], instead of --medium")
     mech.add_argument("--extrapolate-temperature", action="store_true",
                       help="use the viscosity model outside its temperature range (by default "
@@ -90,6 +100,9 @@ def add_arguments(parser) -> None:
     mech.add_argument("--pixel-size-um", type=float,
                       help="camera pixel size [µm] for the pixelation correction; 0 "
                       "disables it (simulated data)")
+    from rtdc_analysis.cli import options
+
+    options.add_aliases(parser, {"--viscosity-mpa-s": "--buffer-viscosity-mpa-s"})
 
 
 from rtdc_analysis.cli import CLIError, warn_nothing_written  # noqa: E402  (argparse only)
@@ -191,13 +204,13 @@ def _fit(args, path, out, figure) -> int:
     flow = setting("flow_rate_ul_s", "setup:flow rate", "flow rate")
 
     medium = args.medium
-    viscosity = args.viscosity_mpa_s
+    viscosity = args.buffer_viscosity_mpa_s
     temperature = args.temperature_c
     if viscosity is None and medium is None:
         medium = meta.get("setup:medium")
         if medium is None:
             raise CLIError(f"the medium is unknown ({path} has no metadata 'setup:medium'): "
-                           "give --medium (e.g. CellCarrier) or --viscosity-mpa-s")
+                           "give --medium (e.g. CellCarrier) or --buffer-viscosity-mpa-s")
     if medium is not None and temperature is None:
         if "temp" in events.columns:
             temperature = events["temp"].to_numpy(dtype=float)
@@ -212,11 +225,11 @@ def _fit(args, path, out, figure) -> int:
         results = relax.analyse_tracks(
             events, inlet_x_um=inlet_x_um, measure=args.measure,
             window_x_um=tuple(args.window_um), stationary_x_um=tuple(args.stationary_um),
-            method="batch" if args.fast else "lmfit", confidence=args.confidence,
+            method="lmfit", confidence=args.confidence,
             lut=args.lut, channel_width_um=width, flow_rate_ul_s=flow,
             viscosity_mpa_s=viscosity, medium=medium, temperature_c=temperature,
             viscosity_model=args.viscosity_model, pixel_size_um=pixel_size_um,
-            progress=True, extrapolate_temperature=args.extrapolate_temperature)
+            progress=not args.quiet, extrapolate_temperature=args.extrapolate_temperature)
     seen = set()
     for w in caught:
         text = str(w.message)
@@ -232,6 +245,11 @@ def _fit(args, path, out, figure) -> int:
     ok = table["identified"].to_numpy(dtype=bool)
     median_tau_ms = np.nanmedian(table["tau_s"][ok]) * 1e3 if ok.any() else float("nan")
     median_eta = np.nanmedian(table["eta_a_pa_s"][ok]) if ok.any() else float("nan")
+    if args.quiet:
+        if figure is not None:
+            plot_fits(events, results, figure, inlet_x_um=inlet_x_um, measure=args.measure,
+                      window_x_um=tuple(args.window_um), overwrite=args.overwrite)
+        return 0
     print(f"{len(table)} tracks, τ identified in {int(ok.sum())}; median τ = "
           f"{median_tau_ms:.3g} ms, median η_a = {median_eta:.3g} Pa s -> {out}")
     if figure is not None:

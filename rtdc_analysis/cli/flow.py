@@ -18,12 +18,12 @@ Compute how the measurement buffer flows through the RT-DC chip.
 
 The buffer is a shear-thinning (power-law) fluid: viscosity = m · (shear rate)^(n−1),
 by default m = 0.4057 Pa sⁿ and n = 0.6039 (0.49 % methyl cellulose, as in the
-paper); use --n 1 --m 0.001 for water-like (Newtonian, 1 mPa s) buffer.
+paper); use --buffer-flow-index 1 --buffer-consistency-pa-sn 0.001 for water-like (Newtonian, 1 mPa s) buffer.
 Sizes are in µm, flow rates in µl/s.
 
 Examples:
-  rtdc-analysis flow developed --width 20 --height 20 --flow-rate 0.04
-  rtdc-analysis flow developed --shape circle --radius 10.94
+  rtdc-analysis flow developed --width-um 20 --height-um 20 --flow-rate-ul-s 0.04
+  rtdc-analysis flow developed --shape circle --radius-um 10.94
   rtdc-analysis flow chip --model depth-averaged -o chip_flow
   rtdc-analysis flow chip --model 3d --cells 3 --krylov -o chip_flow_3d
 """
@@ -35,14 +35,17 @@ def add_arguments(p):
                        description="Fully developed flow in a straight rectangular channel or a round pipe.")
     d.add_argument("--shape", choices=["rectangle", "circle"], default="rectangle",
                    help="channel cross-section (default: rectangle)")
-    d.add_argument("--width", type=float, default=20.0, metavar="UM", help="channel width in µm (default 20)")
-    d.add_argument("--height", type=float, default=None, metavar="UM",
+    d.add_argument("--width-um", type=float, default=20.0, metavar="UM", help="channel width in µm (default 20)")
+    d.add_argument("--height-um", type=float, default=None, metavar="UM",
                    help="channel height in µm (default: the width)")
-    d.add_argument("--radius", type=float, default=None, metavar="UM", help="pipe radius in µm (--shape circle)")
+    d.add_argument("--radius-um", type=float, default=None, metavar="UM", help="pipe radius in µm (--shape circle)")
     _fluid_arguments(d)
-    d.add_argument("--flow-rate", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
+    d.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     d.add_argument("--cells", type=int, default=16, help="mesh elements per half-width (default 16)")
     d.add_argument("--json", action="store_true", help="print the numbers as JSON")
+    from rtdc_analysis.cli import options
+
+    options.add_aliases(d, {k: v for k, v in RENAMED.items() if v in d._option_string_actions})
 
     c = sub.add_parser("chip", help="flow through the whole chip; field, ROI inflow and picture files",
                        description="Flow through the whole RT-DC chip (sample inlet, two sheath inlets, "
@@ -50,34 +53,43 @@ def add_arguments(p):
     c.add_argument("--model", choices=["3d", "depth-averaged", "axisymmetric"], default="depth-averaged",
                    help="3d: quarter of the real chip (accurate, minutes); depth-averaged: 2D model of the "
                         "flat chip (seconds); axisymmetric: round funnel of the older simulations (seconds)")
-    c.add_argument("--sample-flow", type=float, default=0.01, metavar="UL_S", help="sample flow in µl/s (default 0.01)")
-    c.add_argument("--sheath-flow", type=float, default=0.015, metavar="UL_S",
+    c.add_argument("--sample-flow-ul-s", type=float, default=0.01, metavar="UL_S", help="sample flow in µl/s (default 0.01)")
+    c.add_argument("--sheath-flow-ul-s", type=float, default=0.015, metavar="UL_S",
                    help="flow of EACH of the two sheath inlets in µl/s (default 0.015)")
-    c.add_argument("--channel-width", type=float, default=20.0, metavar="UM", help="channel width in µm (default 20)")
-    c.add_argument("--channel-length", type=float, default=300.0, metavar="UM", help="channel length in µm (default 300)")
-    c.add_argument("--height", type=float, default=20.0, metavar="UM", help="chip depth in µm (default 20)")
+    c.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="channel width in µm (default 20)")
+    c.add_argument("--channel-length-um", type=float, default=300.0, metavar="UM", help="channel length in µm (default 300)")
+    c.add_argument("--height-um", type=float, default=20.0, metavar="UM", help="chip depth in µm (default 20)")
     _fluid_arguments(c)
     c.add_argument("--cells", type=int, default=None, help="mesh elements across the channel half-width")
     c.add_argument("--krylov", action="store_true", help="iterative solver (large 3D meshes, less memory)")
     c.add_argument("-o", "--output", default="chip_flow", metavar="PREFIX",
                    help="output prefix: PREFIX.vtu, PREFIX.xdmf, PREFIX_roi.npz, PREFIX.png (default chip_flow)")
     c.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    c.add_argument("--quiet", action="store_true", help="no progress; print only warnings and errors")
+    options.add_aliases(c, {k: v for k, v in RENAMED.items() if v in c._option_string_actions})
+
+
+#: old spellings of the flags (deprecated, hidden): units are in the names now
+RENAMED = {"--width": "--width-um", "--height": "--height-um", "--radius": "--radius-um",
+           "--flow-rate": "--flow-rate-ul-s", "--sample-flow": "--sample-flow-ul-s",
+           "--sheath-flow": "--sheath-flow-ul-s", "--channel-width": "--channel-width-um",
+           "--channel-length": "--channel-length-um", "--m": "--buffer-consistency-pa-sn",
+           "--n": "--buffer-flow-index"}
 
 
 def _fluid_arguments(p):
-    p.add_argument("--m", type=float, default=0.4057, metavar="PA_SN",
+    p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN",
                    help="buffer consistency m in Pa·sⁿ (default 0.4057)")
-    p.add_argument("--n", type=float, default=0.6039, help="flow behaviour index n (default 0.6039; 1 = Newtonian)")
+    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N", help="flow behaviour index n (default 0.6039; 1 = Newtonian)")
 
 
 def run(args) -> int:
     from rtdc_analysis.cli import CLIError, require_numbers
 
-    require_numbers(args, positive=[("width", "width_um"), ("height", "height_um"),
-                                    ("radius", "radius_um"), ("flow_rate", "flow_rate_ul_s"),
-                                    ("m", "consistency_pa_sn"), ("n", "flow_index"), "cells", "sample_flow",
-                                    "channel_width", "channel_length"],
-                    non_negative=["sheath_flow"])
+    require_numbers(args, positive=["width_um", "height_um", "radius_um", "flow_rate_ul_s",
+                                    "buffer_consistency_pa_sn", "buffer_flow_index", "cells",
+                                    "sample_flow_ul_s", "channel_width_um", "channel_length_um"],
+                    non_negative=["sheath_flow_ul_s"])
 
     if args.flow_command == "developed":
         return _run_developed(args)
@@ -91,13 +103,13 @@ def _run_developed(args) -> int:
 
     from rtdc_analysis.sim.flow import developed_flow, equivalent_channel
 
-    flow = developed_flow(width_um=args.width, height_um=args.height, flow_rate_ul_s=args.flow_rate,
-                          consistency_pa_sn=args.m, flow_index=args.n, shape=args.shape, radius_um=args.radius, cells=args.cells)
+    flow = developed_flow(width_um=args.width_um, height_um=args.height_um, flow_rate_ul_s=args.flow_rate_ul_s,
+                          consistency_pa_sn=args.buffer_consistency_pa_sn, flow_index=args.buffer_flow_index, shape=args.shape, radius_um=args.radius_um, cells=args.cells)
     out = flow.summary()
     if args.shape == "rectangle":
         eq_n = equivalent_channel(flow.width_um, flow.height_um)
-        eq_p = equivalent_channel(flow.width_um, flow.height_um, model="power-law", flow_rate_ul_s=args.flow_rate,
-                                  consistency_pa_sn=args.m, flow_index=args.n)
+        eq_p = equivalent_channel(flow.width_um, flow.height_um, model="power-law", flow_rate_ul_s=args.flow_rate_ul_s,
+                                  consistency_pa_sn=args.buffer_consistency_pa_sn, flow_index=args.buffer_flow_index)
         out["equivalent_radius_newtonian_um"] = eq_n.radius_um
         out["equivalent_radius_power_law_um"] = eq_p.radius_um
     if args.json:
@@ -138,15 +150,16 @@ def _run_chip(args) -> int:
     if not prefix.parent.exists():
         raise CLIError(f"output folder {prefix.parent} does not exist")
     try:
-        geometry = ChipGeometry(channel_width_um=args.channel_width, channel_length_um=args.channel_length,
-                                height_um=args.height, roi_x_um=(-100.0, args.channel_length + 100.0))
+        geometry = ChipGeometry(channel_width_um=args.channel_width_um, channel_length_um=args.channel_length_um,
+                                height_um=args.height_um, roi_x_um=(-100.0, args.channel_length_um + 100.0))
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     with atomic.claim_all(outputs, overwrite=True):  # a second run writing them stops now
-        flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow,
-                               sheath_flow_ul_s=args.sheath_flow, consistency_pa_sn=args.m,
-                               flow_index=args.n,
-                               channel_cells=args.cells, krylov=args.krylov, progress=True)
+        flow = solve_chip_flow(geometry, args.model, sample_flow_ul_s=args.sample_flow_ul_s,
+                               sheath_flow_ul_s=args.sheath_flow_ul_s, consistency_pa_sn=args.buffer_consistency_pa_sn,
+                               flow_index=args.buffer_flow_index,
+                               channel_cells=args.cells, krylov=args.krylov,
+                               progress=not args.quiet)
 
         def atomically(path, write):
             # the writers choose the format by the suffix: the temporary name keeps it
@@ -158,6 +171,8 @@ def _run_chip(args) -> int:
         roi = flow.roi_boundary()
         atomically(outputs[3], roi.save)
         atomically(outputs[4], lambda tmp: plot_chip_flow(flow, tmp))
+    if args.quiet:
+        return 0
     L = geometry.channel_length_um
     print(f"chip flow ({args.model}): {flow.n_dofs} unknowns, {flow.solve_time_s:.1f} s, peak memory "
           f"{flow.peak_rss_mb:.0f} MB")

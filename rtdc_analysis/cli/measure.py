@@ -10,7 +10,7 @@ INPUT is one of
                   stored contours when it has no masks); the pixel size comes
                   from the file
   a contour file  .csv (columns contour, x_um, y_um — or x_px, y_px with
-                  --pixel-size), .h5 or .npz with points/offsets
+                  --pixel-size-um), .h5 or .npz with points/offsets
 Use --example instead of INPUT for a small bundled example recording.
 
 Output (-o): a table with one row per cell — .csv, or .rtdc (the input's
@@ -30,7 +30,7 @@ def add_arguments(p):
     p.add_argument("input", nargs="?", help=".rtdc recording or contour file (.csv/.h5/.npz)")
     p.add_argument("--example", action="store_true", help="use the bundled example recording")
     p.add_argument("-o", "--output", help="output table (.csv or .rtdc); default: INPUT_measures.csv")
-    p.add_argument("--pixel-size", type=float, metavar="UM",
+    p.add_argument("--pixel-size-um", type=float, metavar="UM",
                    help="pixel size in µm (for contour files in pixels, or to override the file's)")
     p.add_argument("--columns", choices=["all", "seed", "dclab"], default="all",
                    help="all features (default), the paper's polygon set only, or the "
@@ -39,7 +39,10 @@ def add_arguments(p):
                    help="Fourier modes for deform_even/deform_odd (default 10, as the paper)")
     p.add_argument("--chunk-size", type=int, default=5000, metavar="N",
                    help="events read and measured at a time (memory use; default 5000)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    from rtdc_analysis.cli import options
+
+    options.add_output(p, quiet_help="print only warnings and errors (no summary, no progress)")
+    options.add_aliases(p, {"--pixel-size": "--pixel-size-um"})
 
 
 def run(args) -> int:
@@ -66,8 +69,8 @@ def run(args) -> int:
         raise CLIError(f"{out}: output must end in .csv or .rtdc")
     if args.chunk_size < 1:
         raise CLIError("--chunk-size must be at least 1")
-    if args.pixel_size is not None and not args.pixel_size > 0:
-        raise CLIError(f"--pixel-size must be a positive number of µm, got {args.pixel_size:g}")
+    if args.pixel_size_um is not None and not args.pixel_size_um > 0:
+        raise CLIError(f"--pixel-size-um must be a positive number of µm, got {args.pixel_size_um:g}")
     if src.suffix.lower() != ".rtdc" and out.suffix.lower() == ".rtdc":
         raise CLIError("contour files are measured into .csv; .rtdc output needs a recording")
     with atomic.claim(out, overwrite=args.overwrite, inputs=[src]):
@@ -86,11 +89,11 @@ def _measure(args, src, out) -> int:
     kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
     if src.suffix.lower() == ".rtdc":
         with io.read_rtdc(src) as f:
-            px = args.pixel_size
+            px = args.pixel_size_um
             if px is None:
                 if not f._meta_number("imaging:pixel size", "pixel size", required=False):
                     raise CLIError(f"{src}: metadata 'imaging:pixel size' is missing: give "
-                                   "--pixel-size (µm per pixel)")
+                                   "--pixel-size-um (µm per pixel)")
                 px = f.pixel_size_um
             parts = []
             n = len(f)
@@ -106,7 +109,7 @@ def _measure(args, src, out) -> int:
                                    "(-o NAME.csv)")
             if n == 0:
                 return warn_nothing_written("measure", f"{src} holds no events")
-            with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000) as bar:
+            with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000 or args.quiet) as bar:
                 if has_masks:
                     for start, chunk in f.iter_chunks("mask", args.chunk_size):
                         parts.append(contour.measure_masks(chunk, px, **kw))
@@ -129,12 +132,14 @@ def _measure(args, src, out) -> int:
                         table.insert(0, keep, f[keep])
                 atomic.write_csv(out, table, overwrite=args.overwrite)
     else:
-        cs = io.read_contours(src, pixel_size_um=args.pixel_size)
+        cs = io.read_contours(src, pixel_size_um=args.pixel_size_um)
         if len(cs) == 0:
             return warn_nothing_written("measure", f"{src} holds no contours")
         table = cs.measure(**kw)
         atomic.write_csv(out, table, overwrite=args.overwrite)
 
+    if args.quiet:
+        return 0
     bad = (table["error"] != "").sum()
     ok = table[table["error"] == ""]
     print(f"measured {len(table)} contours from {src.name} -> {out}")

@@ -86,3 +86,27 @@ def conditions_kwargs(args) -> dict:
     return dict(channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
                 medium=args.medium, temperature_c=args.temperature_c,
                 viscosity_mpa_s=args.buffer_viscosity_mpa_s, pixel_size_um=args.pixel_size_um)
+
+
+def add_aliases(parser, renamed: dict) -> None:
+    """Old spellings ``{old: new}`` of flags already on ``parser``, hidden and deprecated."""
+    for old, new in renamed.items():
+        action = parser._option_string_actions[new]  # noqa: SLF001 - argparse's own table
+        kw = {"type": action.type} if action.type is not None else {}
+        if action.nargs is not None:
+            kw["nargs"] = action.nargs
+        if action.nargs == 0:  # a switch (store_true)
+            parser.add_argument(old, dest=action.dest, action=_DeprecatedSwitch, new_flag=new)
+        else:
+            add_alias(parser, old, new, action.dest, **kw)
+
+
+class _DeprecatedSwitch(argparse.Action):
+    def __init__(self, option_strings, dest, new_flag: str = "", **kw):
+        self.new_flag = new_flag
+        super().__init__(option_strings, dest, nargs=0, help=argparse.SUPPRESS)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(f"rtdc-analysis: warning: {option_string} is deprecated, use {self.new_flag}",
+              file=sys.stderr)
+        setattr(namespace, self.dest, True)

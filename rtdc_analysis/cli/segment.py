@@ -150,17 +150,19 @@ def run(args) -> int:
             raise CLIError(f"{src}: no such file")
     # before any work: a busy or existing output stops us now
     with atomic.claim_all(outputs, overwrite=args.overwrite, inputs=args.inputs):
+        # every input and its metadata are checked before the first frame is segmented
+        checked = [_check_one(args, pathlib.Path(src), dst)
+                   for src, dst in zip(args.inputs, outputs)]
         rc = 0
-        for src, dst in zip(args.inputs, outputs):
-            rc = max(rc, _segment_one(args, params, pathlib.Path(src), dst))
+        for (src, dst), (stack, method, bg_kw) in zip(zip(args.inputs, outputs), checked):
+            rc = max(rc, _segment_one(args, params, pathlib.Path(src), dst, stack, method, bg_kw))
     return rc
 
 
-def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
-    from rtdc_analysis.cli import CLIError, warn_nothing_written
-    from rtdc_analysis.io import write_table
+def _check_one(args, src: pathlib.Path, dst: pathlib.Path):
+    """Open an input and check what its segmentation and output need: (stack, method, kwargs)."""
+    from rtdc_analysis.cli import CLIError
     from rtdc_analysis.io.stacks import open_stack
-    from rtdc_analysis.segment import segment_stack
 
     stack = open_stack(src, frame_rate_hz=args.frame_rate_hz, pixel_size_um=args.pixel_size_um)
     if not stack.pixel_size_um:
@@ -188,12 +190,23 @@ def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
             raise CLIError(f"{src}: does not record " + ", ".join(f"'{k}'" for k, _ in lacking)
                            + ", which the .rtdc output needs: give "
                            + ", ".join(flag for _, flag in lacking) + " (or write a .csv)")
+    return stack, method, bg_kw
+
+
+def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path, stack, method,
+                 bg_kw) -> int:
+    from rtdc_analysis.cli import warn_nothing_written
+    from rtdc_analysis.io import write_table
+    from rtdc_analysis.segment import segment_stack
+
+    suffix = dst.suffix.lower()
     result = segment_stack(stack, background=method, params=params,
                            chunk_size=args.chunk_size, workers=args.workers,
                            scheduler=args.scheduler, keep_masks=args.save_masks,
                            brightness=args.brightness, background_kwargs=bg_kw,
                            progress=not args.quiet)
-    print(f"{src.name}: " + result.summary().replace("\n", f"\n{src.name}: "))
+    if not args.quiet:
+        print(f"{src.name}: " + result.summary().replace("\n", f"\n{src.name}: "))
     if len(result.events) == 0:
         return warn_nothing_written(
             "segment", f"{src}: no cells found in {result.report['frames']} frames (check the "
@@ -207,5 +220,6 @@ def _segment_one(args, params, src: pathlib.Path, dst: pathlib.Path) -> int:
                        carry_from=src if src.suffix.lower() == ".rtdc" else None)
     else:
         write_table(dst, result.events, overwrite=args.overwrite)
-    print(f"wrote {len(result.events)} events to {dst}")
+    if not args.quiet:
+        print(f"wrote {len(result.events)} events to {dst}")
     return 0

@@ -11,10 +11,10 @@ Simulate one cell carried by the measurement buffer through the narrow RT-DC cha
   rtdc-analysis simulate inflow       the passage from the wide inlet region through the
                                       channel inlet to the end of the channel: a round
                                       cell at rest at x = -100 µm carried to x = 300 µm
-                                      (x = 0 is the channel inlet); needs --viscosity
+                                      (x = 0 is the channel inlet); needs --cell-viscosity-pa-s
   rtdc-analysis simulate outflow      the stationary cell leaving the channel into the
                                       wide outlet region (x = 250 to 400 µm); needs
-                                      --viscosity
+                                      --cell-viscosity-pa-s
 
 The cell is an incompressible neo-Hookean (rubber-like) sphere of the given radius
 and Young's modulus; for the passage it also has a viscosity (a Kelvin-Voigt cell:
@@ -29,10 +29,10 @@ a soft large cell that touches the channel wall) stops with the reason; the stat
 up to that point are still written, flagged as incomplete.
 
 Examples:
-  rtdc-analysis simulate stationary --radius 5 --emodulus 1500 -o run.h5
-  rtdc-analysis simulate stationary --radius 6 --emodulus 3000 --flow-rate 0.08 --mesh-level 3 -o fine.h5
-  rtdc-analysis simulate inflow --radius 5 --emodulus 1500 --viscosity 0.125 -o passage.h5
-  rtdc-analysis simulate outflow --radius 5 --emodulus 1000 --viscosity 2 --x-end 450 -o outflow.h5
+  rtdc-analysis simulate stationary --radius-um 5 --emodulus-pa 1500 -o run.h5
+  rtdc-analysis simulate stationary --radius-um 6 --emodulus-pa 3000 --flow-rate-ul-s 0.08 --mesh-level 3 -o fine.h5
+  rtdc-analysis simulate inflow --radius-um 5 --emodulus-pa 1500 --cell-viscosity-pa-s 0.125 -o passage.h5
+  rtdc-analysis simulate outflow --radius-um 5 --emodulus-pa 1000 --cell-viscosity-pa-s 2 --x-end-um 450 -o outflow.h5
 """
 
 
@@ -40,23 +40,23 @@ def add_arguments(p):
     p.add_argument("scene", choices=["stationary", "inflow", "outflow"],
                    help="stationary: steady shape in the channel; inflow / outflow: the passage through "
                         "the channel inlet / outlet over time")
-    p.add_argument("--radius", type=float, required=True, metavar="UM", help="radius of the undeformed cell in µm")
-    p.add_argument("--emodulus", type=float, required=True, metavar="PA", help="Young's modulus of the cell in Pa")
-    p.add_argument("--viscosity", type=float, default=None, metavar="PA_S",
+    p.add_argument("--radius-um", type=float, metavar="UM", help="radius of the undeformed cell in µm")
+    p.add_argument("--emodulus-pa", type=float, metavar="PA", help="Young's modulus of the cell in Pa")
+    p.add_argument("--cell-viscosity-pa-s", type=float, default=None, metavar="PA_S",
                    help="cell viscosity in Pa s (needed for inflow/outflow; does not change the stationary shape)")
-    p.add_argument("--channel-width", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
-    p.add_argument("--flow-rate", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
-    p.add_argument("--m", type=float, default=0.4057, metavar="PA_SN", help="buffer consistency m in Pa sⁿ (default 0.4057)")
-    p.add_argument("--n", type=float, default=0.6039, help="buffer flow index n (default 0.6039; 1 = Newtonian)")
-    p.add_argument("--bulk-modulus", type=float, default=None, metavar="PA",
+    p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
+    p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
+    p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN", help="buffer consistency m in Pa sⁿ (default 0.4057)")
+    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N", help="buffer flow index n (default 0.6039; 1 = Newtonian)")
+    p.add_argument("--bulk-modulus-pa", type=float, default=None, metavar="PA",
                    help="cell bulk modulus in Pa (default: exactly incompressible; the paper used 2.15e9)")
     p.add_argument("--navier-stokes", action="store_true",
                    help="include fluid inertia (slower; changes the deformation by about 0.1 %%)")
     p.add_argument("--mesh-level", type=int, default=1,
                    help="mesh refinement, 0 (coarse) to 3 (fine); default 1 (deformation within 0.2 %%)")
-    p.add_argument("--x-start", type=float, default=None, metavar="UM",
+    p.add_argument("--x-start-um", type=float, default=None, metavar="UM",
                    help="inflow/outflow: start position of the cell centre in µm (default -100 / 250)")
-    p.add_argument("--x-end", type=float, default=None, metavar="UM",
+    p.add_argument("--x-end-um", type=float, default=None, metavar="UM",
                    help="inflow/outflow: end position of the cell centre in µm (default 300 / 400)")
     p.add_argument("--time-tol", type=float, default=None, metavar="REL",
                    help="inflow/outflow: allowed error of the cell outline per time step, as a fraction of "
@@ -72,6 +72,17 @@ def add_arguments(p):
     p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    from rtdc_analysis.cli import options
+
+    options.add_aliases(p, RENAMED)
+
+
+#: old spellings of the flags (deprecated, hidden): units are in the names now
+RENAMED = {"--radius": "--radius-um", "--emodulus": "--emodulus-pa",
+           "--viscosity": "--cell-viscosity-pa-s", "--channel-width": "--channel-width-um",
+           "--flow-rate": "--flow-rate-ul-s", "--bulk-modulus": "--bulk-modulus-pa",
+           "--x-start": "--x-start-um", "--x-end": "--x-end-um",
+           "--m": "--buffer-consistency-pa-sn", "--n": "--buffer-flow-index"}
 
 
 def run(args) -> int:
@@ -80,9 +91,18 @@ def run(args) -> int:
     from rtdc_analysis.cli import require_numbers
     from rtdc_analysis.io import atomic
 
-    require_numbers(args, positive=["radius", "emodulus", "channel_width", "flow_rate", "m", "n",
-                                    "bulk_modulus", "time_tol"],
-                    non_negative=["viscosity", "mesh_level"])
+    from rtdc_analysis.cli import CLIError
+
+    # required, checked here so that the deprecated spellings also count
+    missing = [flag for flag, value in (("--radius-um", args.radius_um),
+                                        ("--emodulus-pa", args.emodulus_pa)) if value is None]
+    if missing:
+        raise CLIError(f"give {' and '.join(missing)} (the cell's radius [µm] and Young's "
+                       "modulus [Pa])")
+    require_numbers(args, positive=["radius_um", "emodulus_pa", "channel_width_um", "flow_rate_ul_s",
+                                    "buffer_consistency_pa_sn", "buffer_flow_index",
+                                    "bulk_modulus_pa", "time_tol"],
+                    non_negative=["cell_viscosity_pa_s", "mesh_level"])
 
     out = pathlib.Path(args.output)
     # claimed before the simulation: an existing or busy output stops us now, not after it
@@ -111,9 +131,9 @@ def _run(args, out) -> int:
 
     try:
         res = simulate(
-            "stationary", args.radius, args.emodulus, args.viscosity,
-            channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate,
-            fluid_consistency_pa_sn=args.m, fluid_index=args.n, bulk_modulus_pa=args.bulk_modulus,
+            "stationary", args.radius_um, args.emodulus_pa, args.cell_viscosity_pa_s,
+            channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
+            fluid_consistency_pa_sn=args.buffer_consistency_pa_sn, fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
             inertia=args.navier_stokes, mesh_level=args.mesh_level, progress=not args.quiet,
             geometry=args.geometry,
         )
@@ -126,7 +146,7 @@ def _run(args, out) -> int:
                        "(parameters: complete = False)") from None
     _save(res, out, args.overwrite)
     m = res.measures.iloc[0]
-    print(f"radius {args.radius:g} µm, E {args.emodulus:g} Pa: area_um {m['area_um']:.3f} µm², "
+    print(f"radius {args.radius_um:g} µm, E {args.emodulus_pa:g} Pa: area_um {m['area_um']:.3f} µm², "
           f"deform {m['deform']:.5f}, velocity {m['velocity_m_s']:.4f} m/s, "
           f"volume change {m['volume_change']:.2e}; {res.parameters['wall_time_s']:.1f} s -> {out}")
     return 0
@@ -136,8 +156,8 @@ def _run_passage(args, out) -> int:
     """inflow / outflow with a progress bar of the cell's position; a stopped run is saved, flagged."""
     from rtdc_analysis.cli import CLIError
 
-    if args.viscosity is None:
-        raise CLIError(f"the {args.scene} passage needs the cell viscosity: add --viscosity PA_S "
+    if args.cell_viscosity_pa_s is None:
+        raise CLIError(f"the {args.scene} passage needs the cell viscosity: add --cell-viscosity-pa-s PA_S "
                        "(e.g. 0.125; 0 for a purely elastic cell)")
     from tqdm import tqdm
 
@@ -145,8 +165,8 @@ def _run_passage(args, out) -> int:
     from rtdc_analysis.sim.inputs import DEFAULT_POSITIONS_UM
 
     x0, x1 = DEFAULT_POSITIONS_UM[args.scene]
-    x0 = x0 if args.x_start is None else args.x_start
-    x1 = x1 if args.x_end is None else args.x_end
+    x0 = x0 if args.x_start_um is None else args.x_start_um
+    x1 = x1 if args.x_end_um is None else args.x_end_um
     bar = None if args.quiet else tqdm(total=round(x1 - x0, 1), unit="µm",
                                        bar_format="{desc} |{bar}| {n:.0f}/{total:.0f} µm [{elapsed}<{remaining}]")
 
@@ -158,8 +178,8 @@ def _run_passage(args, out) -> int:
                                 f"step {info['steps']}", refresh=False)
         bar.refresh()
 
-    kwargs = dict(channel_width_um=args.channel_width, flow_rate_ul_s=args.flow_rate,
-                  fluid_consistency_pa_sn=args.m, fluid_index=args.n, bulk_modulus_pa=args.bulk_modulus,
+    kwargs = dict(channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
+                  fluid_consistency_pa_sn=args.buffer_consistency_pa_sn, fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
                   inertia=args.navier_stokes, mesh_level=args.mesh_level, x_start_um=x0, x_end_um=x1,
                   progress=progress, on_failure="return")
     if args.time_tol is not None:
@@ -169,7 +189,7 @@ def _run_passage(args, out) -> int:
     from rtdc_analysis.sim.errors import SimulationError
 
     try:
-        res = simulate(args.scene, args.radius, args.emodulus, args.viscosity, **kwargs)
+        res = simulate(args.scene, args.radius_um, args.emodulus_pa, args.cell_viscosity_pa_s, **kwargs)
     except SimulationError as exc:
         # the outflow's starting shape could not be found (the passage itself returns partial results)
         raise CLIError(f"the {args.scene} start failed ({exc.reason}): {exc}") from None
@@ -183,7 +203,7 @@ def _run_passage(args, out) -> int:
                        f"({res.parameters.get('failure_reason')}): {res.parameters.get('failure_message')}; "
                        f"the {len(m)} states up to there are in {out}, flagged incomplete")
     p = res.parameters
-    print(f"{args.scene}: radius {args.radius:g} µm, E {args.emodulus:g} Pa, viscosity {args.viscosity:g} Pa s: "
+    print(f"{args.scene}: radius {args.radius_um:g} µm, E {args.emodulus_pa:g} Pa, viscosity {args.cell_viscosity_pa_s:g} Pa s: "
           f"{len(m)} states from x = {m['x_um'].iloc[0]:.1f} to {m['x_um'].iloc[-1]:.1f} µm in "
           f"{m['time_s'].iloc[-1] * 1e3:.3f} ms; deform max {m['deform'].max():.5f}, end {m['deform'].iloc[-1]:.5f}; "
           f"volume change max {m['volume_change'].abs().max():.1e}; {p['wall_time_s']:.0f} s -> {out}")

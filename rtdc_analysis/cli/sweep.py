@@ -49,7 +49,10 @@ def add_arguments(parser) -> None:
                         help="run again the runs recorded as failed")
     parser.add_argument("--dry-run", action="store_true",
                         help="list the runs and what is already done; compute nothing")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    from rtdc_analysis.cli import options
+
+    options.add_aliases(parser, {"--no-progress": "--quiet"})
     parser.add_argument("--allow-runner", action="append", default=[], metavar="MODULE:FUNCTION",
                         help="allow a config to run this function (imported and called with "
                         "the config's parameters: arbitrary code, so only for code you trust); "
@@ -102,7 +105,7 @@ def run(args) -> int:
                            "'rtdc-analysis[sweep]'), or use --scheduler sync") from None
     try:
         report = sweep.run_sweep(config, out, scheduler=args.scheduler, workers=args.workers,
-                                 retry_failed=args.retry_failed, progress=not args.no_progress,
+                                 retry_failed=args.retry_failed, progress=not args.quiet,
                                  allowed_runners=args.allow_runner)
     except RuntimeError as exc:
         raise CLIError(str(exc)) from None
