@@ -378,6 +378,45 @@ class SyntheticStack:
         out[hit] = vis.index.to_numpy()[j[hit]]
         return out
 
+    def touching(self, gap_um: float = 0.5) -> np.ndarray:
+        """Truth rows whose outline comes within ``gap_um`` of another visible cell's.
+
+        Such a cell is merged with its neighbour into one blob in the image
+        (bounding boxes of the true contours, per frame): it is not a sighting
+        of either cell. Boolean, one per truth row.
+        """
+        truth = self.truth
+        out = np.zeros(len(truth), bool)
+        if len(truth) < 2:
+            return out
+        lens = np.array([len(c) for c in self.contours])
+        off = np.r_[0, np.cumsum(lens)[:-1]]
+        pts = np.concatenate(self.contours)
+        box = pd.DataFrame({"frame": truth["frame"].to_numpy(), "row": np.arange(len(truth)),
+                            "x0": np.minimum.reduceat(pts[:, 0], off),
+                            "x1": np.maximum.reduceat(pts[:, 0], off),
+                            "y0": np.minimum.reduceat(pts[:, 1], off),
+                            "y1": np.maximum.reduceat(pts[:, 1], off)})
+        box = box[truth["visible"].to_numpy()]
+        pair = box.merge(box, on="frame")
+        pair = pair[pair["row_x"] != pair["row_y"]]
+        hit = ((pair["x0_x"] < pair["x1_y"] + gap_um) & (pair["x0_y"] < pair["x1_x"] + gap_um)
+               & (pair["y0_x"] < pair["y1_y"] + gap_um) & (pair["y0_y"] < pair["y1_x"] + gap_um))
+        out[np.unique(pair["row_x"][hit].to_numpy())] = True
+        return out
+
+    def identities(self, events: pd.DataFrame, max_distance_um: float = 3.0) -> np.ndarray:
+        """True cell (``truth.track_id``) of every event; −1 for a blob, debris or a miss.
+
+        An event is a sighting of a cell when its centre is within
+        ``max_distance_um`` of that cell's (:meth:`match`) and the cell does not
+        touch another one in that frame (:meth:`touching`).
+        """
+        row = self.match(events, max_distance_um)
+        ok = row >= 0
+        ok[ok] = ~self.touching()[row[ok]]
+        return np.where(ok, self.truth["track_id"].to_numpy()[np.maximum(row, 0)], -1)
+
     def as_stack(self):
         """The frames as an :class:`~rtdc_analysis.io.stacks.ArrayStack`."""
         from rtdc_analysis.io.stacks import ArrayStack
@@ -422,6 +461,7 @@ def flow_scene(n_frames: int = 500, *, frame_rate_hz: float = 10_000.0,
                asymmetry: float = 0.05, missed_fraction: float = 0.0,
                optics: Optics | None = None, channel_width_um: float = 20.0,
                avoid_overlap: bool = True, min_gap_um: float = 1.0,
+               velocity_range_m_s: tuple | None = None,
                render: bool = True, seed=0) -> SyntheticStack:
     """A recording of cells flowing through the imaged region, with ground truth.
 
@@ -438,7 +478,10 @@ def flow_scene(n_frames: int = 500, *, frame_rate_hz: float = 10_000.0,
     cannot pass each other in a 20 µm channel; with ``False`` faster cells
     overtake slower ones — crossings — which only makes sense without
     images). ``render=False`` skips the images (truth only, for tracking
-    tests).
+    tests). ``velocity_range_m_s = (lo, hi)`` draws the velocities uniformly
+    from that range instead (e.g. (0.1, 0.2): speeds differing by up to 2×);
+    with ``avoid_overlap=False`` fast cells then overtake slow ones and, where
+    their outlines touch, the camera sees one merged blob (a wide channel).
     """
     rng = np.random.default_rng(seed)
     optics = optics or Optics(pixel_size_um=pixel_size_um)
@@ -460,8 +503,11 @@ def flow_scene(n_frames: int = 500, *, frame_rate_hz: float = 10_000.0,
             break
         arrivals.append(t)
     n_cells = len(arrivals)
-    v = velocity_m_s * (1 + velocity_spread * rng.standard_normal(n_cells))
-    v = np.clip(v, 0.3 * velocity_m_s, None)
+    if velocity_range_m_s is not None:
+        v = rng.uniform(*velocity_range_m_s, n_cells)
+    else:
+        v = velocity_m_s * (1 + velocity_spread * rng.standard_normal(n_cells))
+        v = np.clip(v, 0.3 * velocity_m_s, None)
     yc = channel.centre_y(pixel_size_um)
     y = yc + rng.uniform(-y_spread_um, y_spread_um, n_cells)
     rad = rng.uniform(*radius_um, n_cells)

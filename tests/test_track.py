@@ -126,8 +126,12 @@ def test_missed_frame_gap_and_track_ends():
     ev = _line([0, 1, 2, 4, 5, 6])  # frame 3 missed
     assert link(ev)["track_id"].nunique() == 1
     assert tracks_table(link(ev))["n_missed"].tolist() == [1]
-    split = link(ev, params=TrackParams(max_gap_frames=0))
+    split = link(ev, params=TrackParams(max_gap_frames=0, max_close_gap_frames=0))
     assert split["track_id"].nunique() == 2
+    # the frame-by-frame step alone splits it; gap closing joins the two pieces again
+    joined = link(ev, params=TrackParams(max_gap_frames=0))
+    assert joined["track_id"].nunique() == 1 and joined.attrs["gaps_closed"] == 1
+    assert joined["track_index"].tolist() == list(range(6))
     # two cells at different heights in the same frames stay apart
     two = pd.concat([_line(range(8)), _line(range(8), x0=14, y=16)], ignore_index=True)
     out = link(two)

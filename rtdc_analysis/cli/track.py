@@ -47,7 +47,11 @@ def add_arguments(parser) -> None:
                    "(1 sigma, default 1)")
     g.add_argument("--sigma-x-um", type=float, default=2.0,
                    help="position uncertainty along the channel [µm] (1 sigma, default 2)")
-    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    g.add_argument("--max-close-gap-frames", type=int, default=40,
+                   help="frames over which pieces of one cell's track are joined after it "
+                   "was merged with a neighbour or missed (default 40; 0: off)")
+    g.add_argument("--quiet", action="store_true",
+                   help="no progress bar; print only warnings and errors")
 
 
 def run(args) -> int:
@@ -74,7 +78,7 @@ def _track(args, src, out, tracks_path) -> int:
     from rtdc_analysis.cli import CLIError, warn_nothing_written
     from rtdc_analysis.errors import InputError
     from rtdc_analysis.io import read_table, write_table
-    from rtdc_analysis.track import TrackParams, link, tracks_table
+    from rtdc_analysis.track import TrackParams, link, tracks_table, typical_velocity_m_s
 
     suffix = src.suffix.lower()
     events = read_table(src)
@@ -88,18 +92,29 @@ def _track(args, src, out, tracks_path) -> int:
         return warn_nothing_written("track", f"{src} holds no events")
     frame_rate = args.frame_rate_hz or meta.get("imaging:frame rate")
     params = TrackParams(max_gap_frames=args.max_gap_frames, sigma_y_um=args.sigma_y_um,
-                         sigma_x_um=args.sigma_x_um)
+                         sigma_x_um=args.sigma_x_um,
+                         max_close_gap_frames=args.max_close_gap_frames)
     try:
         tracked = link(events, params=params, frame_rate_hz=frame_rate,
                        velocity_um_s=None if args.velocity_m_s is None
                        else args.velocity_m_s * 1e6, progress=not args.quiet)
     except InputError as exc:
         raise CLIError(f"{src}: {exc}") from None
+    if not tracked.attrs.get("linked", True):
+        return warn_nothing_written("track", f"{src}: {tracked.attrs['not_linked_reason']}")
     table = tracks_table(tracked)
     v0 = tracked.attrs.get("velocity_prior_um_s", float("nan"))
     n_multi = int((table["n_events"] >= 2).sum()) if len(table) else 0
-    print(f"{src.name}: {len(tracked)} events in {len(table)} tracks "
-          f"({n_multi} with two or more sightings); typical velocity {v0 * 1e-6:.4f} m/s")
+    flagged = table.loc[table["flags"] != "", "flags"] if "flags" in table else []
+    if not args.quiet:
+        print(f"{src.name}: {len(tracked)} events in {len(table)} tracks "
+              f"({n_multi} with two or more sightings, {tracked.attrs.get('gaps_closed', 0)} "
+              f"gaps closed); typical velocity {typical_velocity_m_s(table):.4f} m/s (median "
+              "of the unflagged tracks with three or more sightings)")
+    if len(flagged):
+        counts = flagged.str.split(";").explode().value_counts()
+        print(f"rtdc-analysis track: warning: {len(flagged)} track(s) flagged (column "
+              "'flags'): " + ", ".join(f"{k} ({v})" for k, v in counts.items()))
     if out.suffix.lower() == ".rtdc":
         from rtdc_analysis.io import write_rtdc
 
@@ -111,5 +126,6 @@ def _track(args, src, out, tracks_path) -> int:
     else:
         write_table(out, tracked, overwrite=args.overwrite)
     write_table(tracks_path, table, overwrite=args.overwrite)
-    print(f"wrote {out} and {tracks_path}")
+    if not args.quiet:
+        print(f"wrote {out} and {tracks_path}")
     return 0
