@@ -72,7 +72,7 @@ class TrackParams:
     sigma_deform: float = 0.03
     velocity_tolerance_new: float = 0.3
     velocity_tolerance: float = 0.08
-    gate: float = 4.0
+    gate: float = 3.0
     gap_cost: float = 4.0
     velocity_smoothing: float = 0.5
     max_close_gap_frames: int = 40

@@ -169,8 +169,10 @@ def test_cli_track(tmp_path, capsys):
     ev.to_csv(src, index=False)
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
-    assert cli.run(parser.parse_args([str(src), "--quiet"])) == 0
+    assert cli.run(parser.parse_args([str(src)])) == 0
     assert "tracks" in capsys.readouterr().out
+    assert cli.run(parser.parse_args([str(src), "--quiet", "--overwrite"])) == 0
+    assert capsys.readouterr().out == ""  # --quiet: only warnings and errors
     tracked = pd.read_csv(tmp_path / "ev_tracked.csv")
     tab = pd.read_csv(tmp_path / "ev_tracks.csv")
     sc = link_scores(tracked["track_id"].to_numpy(), tr["track_id"].to_numpy(),
