@@ -18,7 +18,7 @@ sightings that have an event.
 
 Linkers compared on the same events:
 
-* ``main`` — the linker before issue 16 (``sigma_x_um=2``, ``sigma_log_area=0.1``,
+* ``main`` — the linker before issue 16 (``sigma_x_um=2``, ``sigma_log_area=0.1``, ``gate=4``,
   no gap closing, no multi-frame check): the same frame loop with its old defaults;
 * ``no gap closing`` — the new defaults with ``max_close_gap_frames=0``;
 * ``new`` — the defaults (frame-by-frame step + gap closing).
@@ -68,7 +68,8 @@ def score_scene(scene) -> dict:
            "touching_fraction": float(touching[tr["visible"].to_numpy()].mean()),
            "recall": float(found[isolated].mean()), "linkers": {}}
     linkers = {
-        "main": track.TrackParams(sigma_x_um=2.0, sigma_log_area=0.1, max_close_gap_frames=0,
+        "main": track.TrackParams(sigma_x_um=2.0, sigma_log_area=0.1, gate=4.0,
+                                  max_close_gap_frames=0,
                                   min_multi_frame_fraction=0.0),
         "no gap closing": track.TrackParams(max_close_gap_frames=0),
         "new": track.TrackParams(),
