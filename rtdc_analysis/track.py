@@ -411,9 +411,8 @@ def _renumber(track, frame):
     _, first = np.unique(track[o], return_index=True)
     rank = np.empty(first.size, np.int64)
     rank[np.argsort(first, kind="stable")] = np.arange(first.size)
-    new_of_old = dict(zip(np.unique(track[o]).tolist(), rank.tolist()))
-    ids = np.fromiter((new_of_old[v] for v in track[sel].tolist()), np.int64, sel.size)
-    out_id[sel] = ids
+    _, inverse = np.unique(track[sel], return_inverse=True)  # the same sorted ids
+    out_id[sel] = rank[inverse]
     o = sel[np.lexsort((frame[sel], out_id[sel]))]
     tk = out_id[o]
     starts = np.r_[0, np.flatnonzero(tk[1:] != tk[:-1]) + 1]
