@@ -43,7 +43,8 @@ UNIT_PATTERNS = [
 
 def test_every_command_is_walked():
     names = {name for name, _ in COMMANDS}
-    assert {"measure", "emodulus", "fit", "segment", "track", "simulate", "lut",
+    assert {"measure", "emodulus", "fit", "segment", "track", "simulate stationary",
+            "simulate inflow", "simulate outflow", "lut",
             "flow developed", "flow chip", "sweep", "charts", "demo"} <= names
 
 
@@ -63,7 +64,7 @@ def test_units_in_the_flag_names(name, parser):
 @pytest.mark.parametrize("name, parser", COMMANDS, ids=[n for n, _ in COMMANDS])
 def test_writers_have_overwrite_and_quiet(name, parser):
     flags = _visible_flags(parser)
-    if "--output" in flags or name in ("lut", "sweep", "simulate"):
+    if "--output" in flags or name in ("lut", "sweep") or name.startswith("simulate"):
         assert "--overwrite" in flags or name == "sweep", name  # a sweep resumes its folder
         assert "--quiet" in flags, name
     assert "--processes" not in flags
@@ -95,3 +96,15 @@ def test_removed_fit_fast_is_hidden():
     parser = dict(COMMANDS)["fit"]
     assert "--fast" not in _visible_flags(parser)
     assert "--fast" not in parser.format_help()
+
+
+def test_simulate_stationary_help_shows_only_its_options():
+    parsers = dict(COMMANDS)
+    stationary = set(_visible_flags(parsers["simulate stationary"]))
+    inflow = set(_visible_flags(parsers["simulate inflow"]))
+    outflow = set(_visible_flags(parsers["simulate outflow"]))
+    assert not stationary & {"--x-start-um", "--x-end-um", "--time-tol", "--outflow-start",
+                             "--cell-viscosity-pa-s"}
+    assert "--geometry" in stationary and "--geometry" not in inflow
+    assert {"--cell-viscosity-pa-s", "--x-end-um", "--time-tol"} <= inflow
+    assert "--outflow-start" in outflow and "--outflow-start" not in inflow

@@ -1,6 +1,8 @@
 """``rtdc-analysis simulate``: the shape of a cell in the channel, from the bundled simulator."""
 from __future__ import annotations
 
+import argparse
+
 HELP = "simulate a cell in the channel (stationary shape, or its passage through the inlet or outlet)"
 DESCRIPTION = """\
 Simulate one cell carried by the measurement buffer through the narrow RT-DC channel.
@@ -37,13 +39,50 @@ Examples:
 
 
 def add_arguments(p):
-    p.add_argument("scene", choices=["stationary", "inflow", "outflow"],
-                   help="stationary: steady shape in the channel; inflow / outflow: the passage through "
-                        "the channel inlet / outlet over time")
+    sub = p.add_subparsers(dest="scene", metavar="<scene>")
+    helps = {"stationary": "the steady shape deep inside the channel",
+             "inflow": "the passage through the channel inlet over time",
+             "outflow": "the stationary cell leaving the channel over time"}
+    for scene, text in helps.items():
+        q = sub.add_parser(scene, help=text, description=f"rtdc-analysis simulate {scene}: {text}.")
+        _cell_and_buffer(q, passage=scene != "stationary")
+        if scene != "stationary":
+            q.add_argument("--x-start-um", type=float, default=None, metavar="UM",
+                           help="start position of the cell centre in µm (default "
+                           f"{'-100' if scene == 'inflow' else '250'})")
+            q.add_argument("--x-end-um", type=float, default=None, metavar="UM",
+                           help="end position of the cell centre in µm (default "
+                           f"{'300' if scene == 'inflow' else '400'})")
+            q.add_argument("--time-tol", type=float, default=None, metavar="REL",
+                           help="allowed error of the cell outline per time step, as a fraction "
+                           "of the cell radius (default 2e-4; smaller is slower and more accurate)")
+        if scene == "outflow":
+            q.add_argument("--outflow-start", choices=["auto", "stationary", "settle"], default="auto",
+                           help="how the starting (stationary) shape is found: 'stationary' solves for "
+                           "it directly, 'settle' lets a purely elastic cell settle in the channel first "
+                           "(works for large soft cells where the direct solver fails), 'auto' tries the "
+                           "first, then the second (default)")
+        # passages are axisymmetric only: --geometry is accepted there (and refused with
+        # the reason if not axisymmetric) but not shown
+        q.add_argument("--geometry", choices=["axisymmetric", "square3d"], default="axisymmetric",
+                       help="axisymmetric: the channel as a round pipe of equal pressure drop (fast, "
+                       "default); square3d: the real square channel in 3D (minutes and GBs, see "
+                       "benchmarks/README.md)" if scene == "stationary" else argparse.SUPPRESS)
+        q.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
+        q.add_argument("--overwrite", action="store_true", help="replace an existing result file")
+        q.add_argument("--quiet", action="store_true", help="no progress lines")
+        from rtdc_analysis.cli import options
+
+        options.add_aliases(q, {k: v for k, v in RENAMED.items() if v in q._option_string_actions})
+
+
+def _cell_and_buffer(p, passage: bool):
     p.add_argument("--radius-um", type=float, metavar="UM", help="radius of the undeformed cell in µm")
     p.add_argument("--emodulus-pa", type=float, metavar="PA", help="Young's modulus of the cell in Pa")
+    # the stationary shape does not depend on the cell viscosity: accepted there, not shown
     p.add_argument("--cell-viscosity-pa-s", type=float, default=None, metavar="PA_S",
-                   help="cell viscosity in Pa s (needed for inflow/outflow; does not change the stationary shape)")
+                   help="cell viscosity in Pa s (required; 0 for a purely elastic cell)"
+                   if passage else argparse.SUPPRESS)
     p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
     p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN", help="buffer consistency m in Pa sⁿ (default 0.4057)")
@@ -54,27 +93,6 @@ def add_arguments(p):
                    help="include fluid inertia (slower; changes the deformation by about 0.1 %%)")
     p.add_argument("--mesh-level", type=int, default=1,
                    help="mesh refinement, 0 (coarse) to 3 (fine); default 1 (deformation within 0.2 %%)")
-    p.add_argument("--x-start-um", type=float, default=None, metavar="UM",
-                   help="inflow/outflow: start position of the cell centre in µm (default -100 / 250)")
-    p.add_argument("--x-end-um", type=float, default=None, metavar="UM",
-                   help="inflow/outflow: end position of the cell centre in µm (default 300 / 400)")
-    p.add_argument("--time-tol", type=float, default=None, metavar="REL",
-                   help="inflow/outflow: allowed error of the cell outline per time step, as a fraction of "
-                        "the cell radius (default 2e-4; smaller is slower and more accurate)")
-    p.add_argument("--outflow-start", choices=["auto", "stationary", "settle"], default="auto",
-                   help="outflow: how the starting (stationary) shape is found: 'stationary' solves for it directly, "
-                        "'settle' lets a purely elastic cell settle in the channel first (works for large soft "
-                        "cells where the direct solver fails), 'auto' tries the first, then the second (default)")
-    p.add_argument("--geometry", choices=["axisymmetric", "square3d"], default="axisymmetric",
-                   help="axisymmetric: the channel as a round pipe of equal pressure drop (fast, default); "
-                        "square3d: the real square channel in 3D (stationary scene only; minutes and GBs, "
-                        "see benchmarks/README.md)")
-    p.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing result file")
-    p.add_argument("--quiet", action="store_true", help="no progress lines")
-    from rtdc_analysis.cli import options
-
-    options.add_aliases(p, RENAMED)
 
 
 #: old spellings of the flags (deprecated, hidden): units are in the names now
@@ -93,6 +111,14 @@ def run(args) -> int:
 
     from rtdc_analysis.cli import CLIError
 
+    if args.scene is None:
+        raise CLIError("say which scene: 'rtdc-analysis simulate stationary|inflow|outflow' "
+                       "(see --help)")
+    for name, default in (("cell_viscosity_pa_s", None), ("geometry", "axisymmetric"),
+                          ("x_start_um", None), ("x_end_um", None), ("time_tol", None),
+                          ("outflow_start", "auto")):
+        if not hasattr(args, name):  # options of the other scenes
+            setattr(args, name, default)
     # required, checked here so that the deprecated spellings also count
     missing = [flag for flag, value in (("--radius-um", args.radius_um),
                                         ("--emodulus-pa", args.emodulus_pa)) if value is None]
