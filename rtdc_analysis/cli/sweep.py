@@ -90,6 +90,9 @@ def run(args) -> int:
               + ", ".join(f"{v} {k}" for k, v in sorted(counts.items())))
         for _, row in status.iterrows():
             print(f"  {row['run_id']}  {row['status']:8s} {row['label']}")
+        from rtdc_analysis.sweep_estimate import estimate_sweep_time
+
+        print(estimate_sweep_time(config, status, args.workers))
         return 0
     if args.scheduler not in (None, "sync"):
         try:
