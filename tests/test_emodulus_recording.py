@@ -227,3 +227,33 @@ def test_deprecated_viscosity_spelling(tmp_path, capsys):
     with io.read_rtdc(real_file("2020-10_image_bg.rtdc")) as f:
         ref = recording_emodulus(f, lut="auto", viscosity_mpa_s=5.0).emodulus_pa
     np.testing.assert_allclose(pd.read_csv(out)["emodulus_pa"], ref, rtol=1e-12)
+
+
+def test_features_measured_from_masks_when_not_stored(tmp_path):
+    """A recording with masks but no area_um/deform: measured by us; the reference measures
+    the same masks with dcnum and looks them up with dclab."""
+    from dclab.features.emodulus import get_emodulus
+    from dcnum.feat.feat_contour.moments import moments_based_features
+
+    src = real_file("blood_rbc_leukocytes.rtdc")
+    bare = tmp_path / "masks_only.rtdc"
+    with io.read_rtdc(src) as f:
+        meta = dict(f.meta)
+        masks = f["mask"][:] > 0
+        io.write_rtdc(bare, {"frame": f["frame"], "time": f["time"]}, meta, masks=masks,
+                      images=f["image"][:])
+    with io.read_rtdc(bare) as f:
+        assert "deform" not in f.features
+        ours = recording_emodulus(f, lut="LE-2D-FEM-19", temperature_c=23.0)
+    assert ours.settings["sources"]["area_um, deform"] == "measured from the masks"
+    px = float(meta["imaging:pixel size"])
+    feat = moments_based_features(masks, px)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = 1e3 * get_emodulus(area_um=feat["area_um"], deform=feat["deform"],
+                                 medium="CellCarrier", channel_width=20.0,
+                                 flow_rate=float(meta["setup:flow rate"]), px_um=px,
+                                 temperature=23.0, lut_data="LE-2D-FEM-19",
+                                 visc_model="buyukurganci-2022")
+    assert np.isfinite(ref).sum() >= 10
+    np.testing.assert_allclose(ours.emodulus_pa, ref, rtol=1e-9)
