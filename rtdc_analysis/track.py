@@ -66,7 +66,7 @@ class TrackParams:
     """Gates and costs of :func:`link` (µm, frames, relative tolerances)."""
 
     max_gap_frames: int = 2
-    sigma_x_um: float = 1.0
+    sigma_x_um: float = 2.0
     sigma_y_um: float = 1.0
     sigma_log_area: float = 0.05
     sigma_deform: float = 0.03
