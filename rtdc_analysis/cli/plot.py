@@ -37,6 +37,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--inlet-x-um", type=float, default=None,
                         help="channel inlet in the image [µm] (default: from the settings)")
     parser.add_argument("--overwrite", action="store_true", help="replace existing figures")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but warnings")
 
 
 def is_simulation(path) -> bool:
@@ -121,7 +122,8 @@ def run(args) -> int:
             fig = resultplots.simulation_figure(SimulationResult.load(path),
                                                 at_x_um=args.at_x_um)
             atomic.save_figure(fig, out, overwrite=args.overwrite, dpi=120)
-        print(f"figure of {path} -> {out}")
+        if not args.quiet:
+            print(f"figure of {path} -> {out}")
         return 0
     events, results, settings = load_recording(path, events=args.events,
                                                inlet_x_um=args.inlet_x_um)
@@ -131,5 +133,6 @@ def run(args) -> int:
     with atomic.claim_all(outs, overwrite=args.overwrite, inputs=[path]):
         for (name, fig), out in zip(recording_figures(events, results, settings), outs):
             atomic.save_figure(fig, out, overwrite=args.overwrite, dpi=120)
-    print(f"figures of {path} -> {', '.join(str(o) for o in outs)}")
+    if not args.quiet:
+        print(f"figures of {path} -> {', '.join(str(o) for o in outs)}")
     return 0

@@ -28,6 +28,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--inlet-x-um", type=float, default=None,
                         help="channel inlet [µm] for a results table (default: its settings)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing report")
+    parser.add_argument("--quiet", action="store_true", help="print nothing but warnings")
 
 
 def run(args) -> int:
@@ -46,5 +47,6 @@ def run(args) -> int:
         title, sections = report_of(src, events=args.events, inlet_x_um=args.inlet_x_um,
                                     command=provenance.command_line(args._argv))
         atomic.write_text(out, render(title, sections), overwrite=args.overwrite)
-    print(f"report of {src} -> {out}")
+    if not args.quiet:
+        print(f"report of {src} -> {out}")
     return 0
