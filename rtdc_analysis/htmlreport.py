@@ -190,7 +190,8 @@ def _sweep_sections(store: pathlib.Path):
                         "(lut_RA-HE-2D-FEM) or dclab's, as each run's parameters say (see the "
                         "tables); simulations take the buffer's power-law viscosity (seed: "
                         "m = 0.4057 Pa sⁿ, n = 0.6039)."]
-    return "Sweep", [meta, model, figs, tables], "rtdc-analysis sweep (the charts and their commands: the index above)", None
+    return ("Sweep", [meta, model, figs, tables],
+            "rtdc-analysis sweep (the charts and their commands: the index above)", None)
 
 
 def _simulation_sections(path: pathlib.Path):

@@ -484,8 +484,9 @@ def _finite(v) -> bool:
 
 
 def plot_chip_flow(flow, path=None, *, roi_x_um: tuple | None = None, grid: int = 400):
-    """Fig. 3.3-like figure of a :class:`~rtdc_analysis.sim.chip.ChipFlow`: top, the chip mid-plane speed with streamlines; bottom, the ROI
-    close-up with speed and streamlines above y = 0 and the pressure with isobars below.
+    """Fig. 3.3-like figure of a :class:`~rtdc_analysis.sim.chip.ChipFlow`: top, the chip mid-plane speed
+    with streamlines; bottom, the ROI close-up with speed and streamlines above y = 0 and the pressure
+    with isobars below.
     Returns the matplotlib figure (saved to ``path`` if given)."""
     import matplotlib.tri as mtri
 
