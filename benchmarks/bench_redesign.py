@@ -205,6 +205,11 @@ def _chart(points):
             for p in sel:
                 ax.annotate(p[1].split("/")[1], (p[2], max(p[col], 1e-5)), fontsize=8, xytext=(3, 3),
                             textcoords="offset points")
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xticks([20, 50, 100, 200])
         ax.set_xlabel("CPU time per passage [s]")
         ax.set_ylabel(label)
         ax.legend()
