@@ -221,8 +221,7 @@ def link(events, *, params: TrackParams | None = None,
     of :func:`~rtdc_analysis.segment.segment_stack` (its ``events``; its
     frame rate unless ``frame_rate_hz`` is given). The table needs ``frame``,
     ``pos_x``, ``pos_y`` [µm] and ``time`` [s] (or ``frame_rate_hz``);
-    ``area_um`` and ``deform`` are used for gating when present. Added columns:
-    ``track_id`` (0, 1, …; −1 for events that
+    ``area_um`` and ``deform`` are used for gating when present. Added columns: ``track_id`` (0, 1, …; −1 for events that
     cannot be linked because a position is NaN), ``track_index`` (sighting
     number within the track) and ``velocity_um_s`` (along x, from the
     neighbouring sightings of the track; NaN for single sightings).

@@ -40,8 +40,7 @@ def add_arguments(p):
                    help="channel height in µm (default: the width)")
     d.add_argument("--radius-um", type=float, default=None, metavar="UM", help="pipe radius in µm (--shape circle)")
     _fluid_arguments(d)
-    d.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S",
-                   help="total flow rate in µl/s (default 0.04)")
+    d.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     d.add_argument("--cells", type=int, default=16, help="mesh elements per half-width (default 16)")
     d.add_argument("--json", action="store_true", help="print the numbers as JSON")
     from rtdc_analysis.cli import options
@@ -54,14 +53,11 @@ def add_arguments(p):
     c.add_argument("--model", choices=["3d", "depth-averaged", "axisymmetric"], default="depth-averaged",
                    help="3d: quarter of the real chip (accurate, minutes); depth-averaged: 2D model of the "
                         "flat chip (seconds); axisymmetric: round funnel of the older simulations (seconds)")
-    c.add_argument("--sample-flow-ul-s", type=float, default=0.01, metavar="UL_S",
-                   help="sample flow in µl/s (default 0.01)")
+    c.add_argument("--sample-flow-ul-s", type=float, default=0.01, metavar="UL_S", help="sample flow in µl/s (default 0.01)")
     c.add_argument("--sheath-flow-ul-s", type=float, default=0.015, metavar="UL_S",
                    help="flow of EACH of the two sheath inlets in µl/s (default 0.015)")
-    c.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM",
-                   help="channel width in µm (default 20)")
-    c.add_argument("--channel-length-um", type=float, default=300.0, metavar="UM",
-                   help="channel length in µm (default 300)")
+    c.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="channel width in µm (default 20)")
+    c.add_argument("--channel-length-um", type=float, default=300.0, metavar="UM", help="channel length in µm (default 300)")
     c.add_argument("--height-um", type=float, default=20.0, metavar="UM", help="chip depth in µm (default 20)")
     _fluid_arguments(c)
     c.add_argument("--cells", type=int, default=None, help="mesh elements across the channel half-width")
@@ -84,8 +80,7 @@ RENAMED = {"--width": "--width-um", "--height": "--height-um", "--radius": "--ra
 def _fluid_arguments(p):
     p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN",
                    help="buffer consistency m in Pa·sⁿ (default 0.4057)")
-    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N",
-                   help="flow behaviour index n (default 0.6039; 1 = Newtonian)")
+    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N", help="flow behaviour index n (default 0.6039; 1 = Newtonian)")
 
 
 def run(args) -> int:
@@ -109,8 +104,7 @@ def _run_developed(args) -> int:
     from rtdc_analysis.sim.flow import developed_flow, equivalent_channel
 
     flow = developed_flow(width_um=args.width_um, height_um=args.height_um, flow_rate_ul_s=args.flow_rate_ul_s,
-                          consistency_pa_sn=args.buffer_consistency_pa_sn, flow_index=args.buffer_flow_index,
-                          shape=args.shape, radius_um=args.radius_um, cells=args.cells)
+                          consistency_pa_sn=args.buffer_consistency_pa_sn, flow_index=args.buffer_flow_index, shape=args.shape, radius_um=args.radius_um, cells=args.cells)
     out = flow.summary()
     if args.shape == "rectangle":
         eq_n = equivalent_channel(flow.width_um, flow.height_um)
@@ -128,8 +122,7 @@ def _run_developed(args) -> int:
     print(f"  pressure drop per length   {flow.dp_dx_pa_m:.4e} Pa/m ({flow.dp_dx_pa_m * 1e-7:.2f} kPa per 100 µm)")
     print(f"  mean wall shear rate       {flow.wall_shear_rate_s:.4e} 1/s")
     print(f"  apparent viscosity         {flow.apparent_viscosity_pa_s * 1e3:.2f} mPa s (at the mean wall shear rate)")
-    print(f"  Newtonian-equivalent       {flow.equivalent_newtonian_viscosity_pa_s * 1e3:.2f} mPa s "
-          "(same pressure drop)")
+    print(f"  Newtonian-equivalent       {flow.equivalent_newtonian_viscosity_pa_s * 1e3:.2f} mPa s (same pressure drop)")
     print(f"  Reynolds number            {flow.reynolds_number:.3f}")
     if "equivalent_radius_newtonian_um" in out:
         print(f"  equivalent pipe radius     {out['equivalent_radius_newtonian_um']:.3f} µm (Newtonian, "

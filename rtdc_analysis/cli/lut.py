@@ -27,14 +27,11 @@ def add_arguments(p):
     h.add_argument("--emodulus-pa", type=float, nargs="+", metavar="PA", help="Young's moduli in Pa")
     h.add_argument("--emodulus-range-pa", type=float, nargs=3, metavar=("MIN", "MAX", "N"),
                    help="N moduli spaced logarithmically from MIN to MAX Pa")
-    p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM",
-                   help="square channel width in µm (default 20)")
-    p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S",
-                   help="total flow rate in µl/s (default 0.04)")
+    p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
+    p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
     p.add_argument("--buffer-viscosity-mpa-s", type=float, default=6.0, metavar="MPA_S",
                    help="apparent buffer viscosity recorded in the table for rescaling (default 6.0 mPa s)")
-    p.add_argument("--mesh-level", type=int, default=1,
-                   help="mesh refinement (default 1; 2 is ~4× slower, 0.02 %% in D)")
+    p.add_argument("--mesh-level", type=int, default=1, help="mesh refinement (default 1; 2 is ~4× slower, 0.02 %% in D)")
     p.add_argument("--identifier", default="RA-HE-2D-FEM", help="table identifier (default RA-HE-2D-FEM)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
     p.add_argument("-o", "--output", required=True, metavar="lut_ID.txt", help="look-up table file to write")
@@ -70,16 +67,10 @@ def run(args) -> int:
                                     "buffer_viscosity_mpa_s"],
                     non_negative=["mesh_level"])
 
-    if args.radius_um:
-        radii = args.radius_um
-    else:
-        r0, r1, nr = args.radius_range_um
-        radii = list(np.linspace(r0, r1, int(nr)))
-    if args.emodulus_pa:
-        moduli = args.emodulus_pa
-    else:
-        e0, e1, ne = args.emodulus_range_pa
-        moduli = list(np.geomspace(e0, e1, int(ne)))
+    radii = args.radius_um if args.radius_um else list(np.linspace(args.radius_range_um[0], args.radius_range_um[1],
+                                                             int(args.radius_range_um[2])))
+    moduli = args.emodulus_pa if args.emodulus_pa else list(np.geomspace(args.emodulus_range_pa[0], args.emodulus_range_pa[1],
+                                                                   int(args.emodulus_range_pa[2])))
     out = pathlib.Path(args.output)
     if args.workers < 1:
         raise CLIError("--workers must be at least 1")
@@ -89,15 +80,13 @@ def run(args) -> int:
 
     csv = out.with_suffix(".points.csv")
     with atomic.claim_all([out, csv], overwrite=args.overwrite):  # before the simulations
-        kw = dict(channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
-                  mesh_level=args.mesh_level)
+        kw = dict(channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s, mesh_level=args.mesh_level)
         points = generate_lut(radii, moduli, processes=args.workers, **kw)
         atomic.write_csv(csv, points, overwrite=args.overwrite)
         n_ok = int((points["status"] == "ok").sum())
         if n_ok == 0:
             raise CLIError(f"no point converged; see {csv}")
-        lut = lut_from_points(points, identifier=args.identifier,
-                              fluid_viscosity_mpa_s=args.buffer_viscosity_mpa_s, sim_kwargs=kw)
+        lut = lut_from_points(points, identifier=args.identifier, fluid_viscosity_mpa_s=args.buffer_viscosity_mpa_s, sim_kwargs=kw)
         write_lut(out, lut, overwrite=args.overwrite,
                   comment="Young's-modulus look-up table simulated with rtdc-analysis "
                           "(stationary axisymmetric scene).")

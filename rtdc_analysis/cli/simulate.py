@@ -21,8 +21,7 @@ Simulate one cell carried by the measurement buffer through the narrow RT-DC cha
 The cell is an incompressible neo-Hookean (rubber-like) sphere of the given radius
 and Young's modulus; for the passage it also has a viscosity (a Kelvin-Voigt cell:
 it takes about viscosity/modulus seconds to follow a change of stress). The buffer
-is shear-thinning (power law, m = 0.4057 Pa sⁿ, n = 0.6039 by default). The square channel
-is modelled as a round pipe with the
+is shear-thinning (power law, m = 0.4057 Pa sⁿ, n = 0.6039 by default). The square channel is modelled as a round pipe with the
 same pressure drop (diameter 1.094 × the channel width). The result file (HDF5)
 holds the camera-view contour, its shape measures (area_um, deform, inertia ratio,
 Fourier deformations, volume), the cell's velocity and true volume, the pressure
@@ -84,14 +83,10 @@ def _cell_and_buffer(p, passage: bool):
     p.add_argument("--cell-viscosity-pa-s", type=float, default=None, metavar="PA_S",
                    help="cell viscosity in Pa s (required; 0 for a purely elastic cell)"
                    if passage else argparse.SUPPRESS)
-    p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM",
-                   help="square channel width in µm (default 20)")
-    p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S",
-                   help="total flow rate in µl/s (default 0.04)")
-    p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN",
-                   help="buffer consistency m in Pa sⁿ (default 0.4057)")
-    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N",
-                   help="buffer flow index n (default 0.6039; 1 = Newtonian)")
+    p.add_argument("--channel-width-um", type=float, default=20.0, metavar="UM", help="square channel width in µm (default 20)")
+    p.add_argument("--flow-rate-ul-s", type=float, default=0.04, metavar="UL_S", help="total flow rate in µl/s (default 0.04)")
+    p.add_argument("--buffer-consistency-pa-sn", type=float, default=0.4057, metavar="PA_SN", help="buffer consistency m in Pa sⁿ (default 0.4057)")
+    p.add_argument("--buffer-flow-index", type=float, default=0.6039, metavar="N", help="buffer flow index n (default 0.6039; 1 = Newtonian)")
     p.add_argument("--bulk-modulus-pa", type=float, default=None, metavar="PA",
                    help="cell bulk modulus in Pa (default: exactly incompressible; the paper used 2.15e9)")
     p.add_argument("--navier-stokes", action="store_true",
@@ -164,8 +159,7 @@ def _run(args, out) -> int:
         res = simulate(
             "stationary", args.radius_um, args.emodulus_pa, args.cell_viscosity_pa_s,
             channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
-            fluid_consistency_pa_sn=args.buffer_consistency_pa_sn,
-            fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
+            fluid_consistency_pa_sn=args.buffer_consistency_pa_sn, fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
             inertia=args.navier_stokes, mesh_level=args.mesh_level, progress=not args.quiet,
             geometry=args.geometry,
         )
@@ -211,8 +205,7 @@ def _run_passage(args, out) -> int:
         bar.refresh()
 
     kwargs = dict(channel_width_um=args.channel_width_um, flow_rate_ul_s=args.flow_rate_ul_s,
-                  fluid_consistency_pa_sn=args.buffer_consistency_pa_sn,
-                  fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
+                  fluid_consistency_pa_sn=args.buffer_consistency_pa_sn, fluid_index=args.buffer_flow_index, bulk_modulus_pa=args.bulk_modulus_pa,
                   inertia=args.navier_stokes, mesh_level=args.mesh_level, x_start_um=x0, x_end_um=x1,
                   progress=progress, on_failure="return")
     if args.time_tol is not None:
@@ -236,8 +229,7 @@ def _run_passage(args, out) -> int:
                        f"({res.parameters.get('failure_reason')}): {res.parameters.get('failure_message')}; "
                        f"the {len(m)} states up to there are in {out}, flagged incomplete")
     p = res.parameters
-    print(f"{args.scene}: radius {args.radius_um:g} µm, E {args.emodulus_pa:g} Pa, "
-          f"viscosity {args.cell_viscosity_pa_s:g} Pa s: "
+    print(f"{args.scene}: radius {args.radius_um:g} µm, E {args.emodulus_pa:g} Pa, viscosity {args.cell_viscosity_pa_s:g} Pa s: "
           f"{len(m)} states from x = {m['x_um'].iloc[0]:.1f} to {m['x_um'].iloc[-1]:.1f} µm in "
           f"{m['time_s'].iloc[-1] * 1e3:.3f} ms; deform max {m['deform'].max():.5f}, end {m['deform'].iloc[-1]:.5f}; "
           f"volume change max {m['volume_change'].abs().max():.1e}; {p['wall_time_s']:.0f} s -> {out}")
