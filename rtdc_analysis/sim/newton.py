@@ -120,7 +120,7 @@ def in_fixed_pattern(A, owner) -> sp.csr_matrix:
             and seen[3] is getattr(owner, "_jacobian_keys", None)):
         # the same stored pattern as last time (the usual case): its place in the fixed pattern is known
         pos, known = seen[2], seen[3]
-        return _on_pattern(A, pos, known)
+        return _on_pattern(A, pos, known, owner)
     keys = _keys(A)
     known = getattr(owner, "_jacobian_keys", None)
     if known is None and hasattr(owner, "structural_pattern"):
@@ -142,29 +142,28 @@ def in_fixed_pattern(A, owner) -> sp.csr_matrix:
         owner._jacobian_seen = (A.indptr.copy(), A.indices.copy(), pos, known)
     except AttributeError:  # pragma: no cover
         pass
-    return _on_pattern(A, pos, known)
+    return _on_pattern(A, pos, known, owner)
 
 
-def _on_pattern(A, pos, known) -> sp.csr_matrix:
-    """A's entries placed at ``pos`` of the sorted key pattern ``known`` (row·n + col)."""
+def _on_pattern(A, pos, known, owner=None) -> sp.csr_matrix:
+    """A's entries placed at ``pos`` of the sorted key pattern ``known`` (row·n + col); the
+    pattern's CSR index arrays are kept on ``owner`` until the pattern changes."""
     n = A.shape[1]
-    cached = _PATTERN_CSR.get(id(known))
+    cached = getattr(owner, "_pattern_csr", None)
     if cached is None or cached[0] is not known:
         indptr = np.zeros(A.shape[0] + 1, dtype=np.int64)
         np.cumsum(np.bincount(known // n, minlength=A.shape[0]), out=indptr[1:])
         cached = (known, indptr, (known % n).astype(np.int32 if n < 2**31 else np.int64))
-        _PATTERN_CSR.clear()  # one system topology at a time
-        _PATTERN_CSR[id(known)] = cached
+        try:
+            owner._pattern_csr = cached
+        except AttributeError:  # pragma: no cover - no owner: recomputed each time
+            pass
     data = np.zeros(known.size)
     data[pos] = A.data
     # copies: a caller may sort or prune its matrix in place
     out = sp.csr_matrix((data, cached[2].copy(), cached[1].copy()), shape=A.shape)
     out.has_sorted_indices = True
     return out
-
-
-#: the CSR index arrays of the last fixed pattern (its keys, indptr, indices)
-_PATTERN_CSR: dict = {}
 
 
 @dataclass
@@ -393,6 +392,7 @@ class _FreeDofSystem:
         self._blocks, self._floors = blocks, floors
         self.dim = dim
         self.first_norm = None
+        self._last = None  # (Y, R) of the last residual evaluated
 
     def full(self, Y):
         x = self.x0.copy()
@@ -407,9 +407,8 @@ class _FreeDofSystem:
 
     def evaluate(self, Y, jacobian=True):
         x = self.full(Y)
-        last = getattr(self, "_last", None)
-        if last is not None and np.array_equal(last[0], Y):
-            R = last[1]  # the accepted trial point again, now for its Jacobian
+        if self._last is not None and np.array_equal(self._last[0], Y):
+            R = self._last[1]  # the accepted trial point again, now for its Jacobian
         else:
             R = np.asarray(self.residual(x), dtype=float)[self.free]
             self._last = (np.array(Y, copy=True), R)
