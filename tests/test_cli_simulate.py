@@ -6,12 +6,12 @@ import pytest
 from rtdc_analysis.cli import main
 
 
-def test_cli_refuses_a_3d_passage(tmp_path, capsys):
+def test_cli_3d_passage_checks_its_input_before_meshing(tmp_path, capsys):
     out = tmp_path / "x.h5"
-    rc = main(["simulate", "inflow", "--radius-um", "5", "--emodulus-pa", "1500", "--cell-viscosity-pa-s", "0.1",
+    rc = main(["simulate", "inflow", "--radius-um", "9.7", "--emodulus-pa", "1500", "--cell-viscosity-pa-s", "0.1",
                "--geometry", "square3d", "-o", str(out)])
     assert rc == 2
-    assert "axisymmetric geometry only" in capsys.readouterr().err
+    assert "does not fit" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -85,7 +85,7 @@ def test_inflow_ramp_is_smooth_and_monotone():
 def cell_level0():
     from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
     from rtdc_analysis.sim.coupled import CellSpace
-    from rtdc_analysis.sim.passage import ordered_interface_nodes
+    from rtdc_analysis.sim.passage_geometry import ordered_interface_nodes
     from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
     mesh = build_cell_channel_mesh(5.0, 10.939, level=0)
@@ -146,7 +146,7 @@ def test_roi_mesh_refuses_a_cell_outside_the_roi(cell_level0):
 def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell_level0):
     from rtdc_analysis.sim.coupled import FluidSpace
     from rtdc_analysis.sim.fluid import SEED_BUFFER, NavierStokesForms
-    from rtdc_analysis.sim.passage import FieldTransfer
+    from rtdc_analysis.sim.passage_geometry import FieldTransfer
 
     cell = cell_level0
     state = cell.translated(50e-6)
@@ -338,8 +338,8 @@ def test_bad_input_is_refused():
         simulate("inflow", 5.0, 1000.0, 0.1, inflow_profile="uniform")
     with pytest.raises(ValueError, match="unknown geometry"):
         simulate("outflow", 5.0, 1000.0, 0.1, geometry="3d")
-    with pytest.raises(NotImplementedError, match="axisymmetric"):
-        simulate("outflow", 5.0, 1000.0, 0.1, geometry="square3d")
+    with pytest.raises(ValueError, match="developed inflow"):
+        simulate("inflow", 5.0, 1000.0, 0.1, geometry="square3d", inflow_profile="chip")
 
 
 def test_cli_simulates_a_short_inflow(tmp_path, capsys):

@@ -62,12 +62,11 @@ def add_arguments(p):
                            "it directly, 'settle' lets a purely elastic cell settle in the channel first "
                            "(works for large soft cells where the direct solver fails), 'auto' tries the "
                            "first, then the second (default)")
-        # passages are axisymmetric only: --geometry is accepted there (and refused with
-        # the reason if not axisymmetric) but not shown
         q.add_argument("--geometry", choices=["axisymmetric", "square3d"], default="axisymmetric",
                        help="axisymmetric: the channel as a round pipe of equal pressure drop (fast, "
-                       "default); square3d: the real square channel in 3D (minutes and GBs, see "
-                       "benchmarks/README.md)" if scene == "stationary" else argparse.SUPPRESS)
+                       "default); square3d: the real square channel in 3D, quarter domain ("
+                       + ("minutes and ~1 GB" if scene == "stationary" else "about an hour and 2–3 GB at level 0")
+                       + ", see benchmarks/README.md)")
         q.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
         q.add_argument("--overwrite", action="store_true", help="replace an existing result file")
         q.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -152,9 +151,6 @@ def _run(args, out) -> int:
     from rtdc_analysis.cli import CLIError
 
     if args.scene != "stationary":
-        if args.geometry != "axisymmetric":
-            raise CLIError(f"the {args.scene} passage is available in the axisymmetric geometry only "
-                           f"(a 3D passage needs a larger machine; see benchmarks/README.md)")
         return _run_passage(args, out)
     from rtdc_analysis.sim import simulate
     from rtdc_analysis.sim.errors import SimulationError
@@ -213,7 +209,7 @@ def _run_passage(args, out) -> int:
                   fluid_consistency_pa_sn=args.buffer_consistency_pa_sn, fluid_index=args.buffer_flow_index,
                   bulk_modulus_pa=args.bulk_modulus_pa,
                   inertia=args.navier_stokes, mesh_level=args.mesh_level, x_start_um=x0, x_end_um=x1,
-                  progress=progress, on_failure="return")
+                  geometry=args.geometry, progress=progress, on_failure="return")
     if args.time_tol is not None:
         kwargs["time_tol"] = args.time_tol
     if args.scene == "outflow":

@@ -263,75 +263,111 @@ def remesh_duct_fluid_around(mesh: CellChannelMesh, moved_fluid) -> CellChannelM
     """Fresh fluid tetrahedra inside the boundary of the ALE-moved fluid mesh; the cell mesh stays.
 
     ``moved_fluid`` is ``mesh.fluid`` with the current mesh displacement
-    applied (its interface runs through the deformed cell's P2 nodes). Its
-    triangles on Γ_c are kept exactly (a gmsh discrete surface); the flat
-    faces — symmetry planes, walls, inlet and outlet — are triangulated
-    afresh through Γ_c's outline on the symmetry planes, and the volume is
-    tetrahedralised again (graded from Γ_c and refined near the walls as in
-    :func:`build_cell_duct_mesh`). The midside nodes of Γ_c are put back on
-    the moved mesh's (the deformed cell's) curved ones, so fluid and cell
-    still share every interface node. The 3D counterpart of
-    :func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`: the stationary
-    fluid has no history, so a well-shaped mesh may replace a distorted one.
+    applied (its interface runs through the deformed cell's P2 nodes). The
+    fluid is meshed afresh around its Γ_c by :func:`fluid_around_surface`.
+    The 3D counterpart of :func:`rtdc_analysis.sim.cellmesh.remesh_fluid_around`:
+    the stationary fluid has no history, so a well-shaped mesh may replace a
+    distorted one.
 
     Returns a :class:`CellChannelMesh` whose ``fluid`` is the new mesh (the
     deformed state is its reference) and whose ``cell`` is ``mesh.cell``.
     """
     from dataclasses import replace
 
-    from scipy.spatial import cKDTree
-
     fl = moved_fluid
     nv = fl.nvertices
-    x_um = fl.doflocs[:, :nv] * 1e6
-    sizes_um = {k: v * 1e6 for k, v in mesh.sizes_m.items()}
+    facets = fl.facets[:, fl.boundaries["interface"]]
     hw, hh = mesh.channel_half_width_m * 1e6, mesh.channel_half_height_m * 1e6
     up, down = mesh.upstream_m * 1e6, mesh.downstream_m * 1e6
-    p, tets, new_tris = _gmsh_fill_boundary(x_um, fl.facets[:, fl.boundaries["interface"]], sizes_um,
-                                            mesh.radius_m * 1e6, hw, hh, up, down)
-    # gmsh meshes a flat face in its parametrisation: put its nodes back onto the exact plane
-    for name, k, value in (("symmetry_y", 1, 0.0), ("symmetry_z", 2, 0.0), ("inlet", 0, -up), ("outlet", 0, down)):
-        p[k, np.unique(new_tris[name])] = value
-    wall = np.unique(new_tris["wall"])
-    for k, value in ((1, hw), (2, hh)):
-        on = wall[np.abs(p[k, wall] - value) < 1e-6 * value]
-        p[k, on] = value
-    fluid = _submesh(p * 1e-6, tets, new_tris, FLUID_BOUNDARIES_3D)
-    # midside nodes of Γ_c: onto the moved mesh's, matched by the edge's end points
-    old_key = {}
-    if_edges_old = np.unique(fl.f2e[:, fl.boundaries["interface"]])
-    for e in if_edges_old:
+    midside = {}
+    for e in np.unique(fl.f2e[:, fl.boundaries["interface"]]):
         a, b = sorted(int(v) for v in fl.edges[:, e])
-        old_key[(a, b)] = nv + int(e)
-    tree = cKDTree(x_um.T)
-    dist, old_of_new = tree.query(fluid.doflocs[:, :fluid.nvertices].T * 1e6)
-    # the tets were built on Γ_c's straight triangles; curving only Γ_c's midside nodes can turn a thin
-    # neighbour inside out, so the curving is spread into the fluid by the ALE extension (its
-    # stiffening keeps the small elements at Γ_c nearly rigid)
+        midside[(a, b)] = fl.doflocs[:, nv + int(e)]
+    fluid, f_if = fluid_around_surface(fl.doflocs[:, :nv], facets, midside, np.array([[-up, hw], [down, hw]]), hh,
+                                       {k: v * 1e6 for k, v in mesh.sizes_m.items()}, mesh.radius_m * 1e6,
+                                       fl.doflocs[:, mesh.fluid_interface_nodes])
+    return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if)
+
+
+def fluid_around_surface(vertices_m, triangles, midside_m: dict, wall_um, half_height_um: float, sizes_um: dict,
+                         radius_um: float, interface_points_m):
+    """The quadratic quarter-duct fluid mesh around a closed-by-symmetry cell surface, sharing its nodes.
+
+    ``vertices_m`` (3, n) [m] with ``triangles`` (3, m) (indices into them):
+    the cell surface Γ_c, kept exactly (a gmsh discrete surface);
+    ``midside_m`` {(i, j) sorted vertex pair: (3,) [m]}: the curved midside
+    nodes of Γ_c's edges. ``wall_um`` (K, 2) [µm]: the side wall's polyline
+    (x, y) from the inflow plane to the outflow plane (a straight duct: two
+    points), ``half_height_um``: the top wall z = H/2. The flat faces —
+    symmetry planes, walls, inflow and outflow planes — are triangulated
+    afresh through Γ_c's outline on the symmetry planes and the volume is
+    tetrahedralised, graded from Γ_c and refined at the walls near the cell
+    (the sizes of :func:`duct_mesh_sizes_for_level`).
+
+    Returns the fluid :class:`skfem.MeshTet2` [m] (boundaries
+    :data:`FLUID_BOUNDARIES_3D`) and its P2 node indices at
+    ``interface_points_m`` (3, n_if) [m], in that order.
+    """
+    from dataclasses import replace
+
+    from scipy.spatial import cKDTree
+
     from rtdc_analysis.sim.meshtools import MeshMotion
 
+    x_um = np.asarray(vertices_m, float) * 1e6
+    wall = np.asarray(wall_um, float)
+    hh = float(half_height_um)
+    p, tets, new_tris = _gmsh_fill_boundary(x_um, triangles, sizes_um, radius_um, wall, hh)
+    # gmsh meshes a flat face in its parametrisation: put its nodes back onto the exact plane
+    for name, k, value in (("symmetry_y", 1, 0.0), ("symmetry_z", 2, 0.0), ("inlet", 0, wall[0, 0]),
+                           ("outlet", 0, wall[-1, 0])):
+        p[k, np.unique(new_tris[name])] = value
+    on_wall = np.unique(new_tris["wall"])
+    top = on_wall[np.abs(p[2, on_wall] - hh) < 1e-6 * hh]
+    p[2, top] = hh
+    _snap_to_side_wall(p, on_wall, wall)
+    fluid = _submesh(p * 1e-6, tets, new_tris, FLUID_BOUNDARIES_3D)
+    # midside nodes of Γ_c onto the curved surface's, matched by the edge's end points; the tets were built
+    # on Γ_c's straight triangles, and curving only Γ_c's midside nodes can turn a thin neighbour inside out,
+    # so the curving is spread into the fluid by the ALE extension (its stiffening keeps the small elements
+    # at Γ_c nearly rigid)
+    _, old_of_new = cKDTree(x_um.T).query(fluid.doflocs[:, :fluid.nvertices].T * 1e6)
     f_if = boundary_nodes(fluid, "interface")
     curving = np.zeros((3, fluid.doflocs.shape[1]))
-    if_edges_new = np.unique(fluid.f2e[:, fluid.boundaries["interface"]])
-    for e in if_edges_new:
+    for e in np.unique(fluid.f2e[:, fluid.boundaries["interface"]]):
         a, b = sorted(int(old_of_new[v]) for v in fluid.edges[:, e])
         node = fluid.nvertices + e
-        curving[:, node] = fl.doflocs[:, old_key[(a, b)]] - fluid.doflocs[:, node]
+        curving[:, node] = midside_m[(a, b)] - fluid.doflocs[:, node]
     spread = MeshMotion(fluid, f_if).extend(curving[:, f_if])
     fluid = replace(fluid, doflocs=fluid.doflocs + spread)
     f_if = boundary_nodes(fluid, "interface")
-    target = fl.doflocs[:, mesh.fluid_interface_nodes]
+    target = np.asarray(interface_points_m, float)
     dist, idx = cKDTree(fluid.doflocs[:, f_if].T).query(target.T)
-    if np.max(dist) > 1e-9 * mesh.radius_m or np.unique(idx).size != idx.size:
+    if np.max(dist) > 1e-9 * radius_um * 1e-6 or np.unique(idx).size != idx.size:
         raise RuntimeError("the remeshed fluid does not share the cell's interface nodes")
-    return replace(mesh, fluid=fluid, fluid_interface_nodes=f_if[idx])
+    return fluid, f_if[idx]
 
 
-def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
+def _snap_to_side_wall(p, nodes, wall):
+    """Project the nodes (columns of p [µm]) lying on a segment of the side-wall polyline onto its plane."""
+    for (x0, y0), (x1, y1) in zip(wall[:-1], wall[1:]):
+        t = np.array([x1 - x0, y1 - y0])
+        length = float(np.hypot(*t))
+        t /= length
+        d = p[:2, nodes] - np.array([[x0], [y0]])
+        s = t @ d
+        off = t[0] * d[1] - t[1] * d[0]
+        on = (np.abs(off) < 1e-6 * length) & (s > -1e-6 * length) & (s < length * (1 + 1e-6))
+        p[0, nodes[on]] = x0 + s[on] * t[0]
+        p[1, nodes[on]] = y0 + s[on] * t[1]
+
+
+def _gmsh_fill_boundary(x_um, tri_if, sizes, a, wall, hh):
     """Fluid tetrahedra of the quarter duct around the cell surface ``tri_if`` (3, n) (vertex indices
-    into ``x_um`` [µm]), which is kept as it is. The flat faces (symmetry planes, walls, inlet, outlet)
-    are triangulated afresh, their edges on Γ_c running through Γ_c's vertices. Returns vertices
-    (3, N) [µm], tets (4, M) and the named boundary triangles in the new numbering."""
+    into ``x_um`` [µm]), which is kept as it is. The duct: the side wall's polyline ``wall`` (K, 2)
+    (x, y) [µm] from the inflow to the outflow plane, the top z = ``hh``, the symmetry planes y = 0 and
+    z = 0. The flat faces are triangulated afresh, their edges on Γ_c running through Γ_c's vertices.
+    Returns vertices (3, N) [µm], tets (4, M) and the named boundary triangles in the new numbering."""
     import gmsh
 
     with gmsh_model("fluid_refill"):
@@ -342,12 +378,12 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
         if on_axis.size != 2:
             raise RuntimeError(f"the cell surface meets the channel axis in {on_axis.size} vertices, not 2")
         rear, front = sorted(on_axis.tolist(), key=lambda v: x[0, v])
+        centre_x = 0.5 * (x[0, rear] + x[0, front])
 
         def outline(k):  # Γ_c's vertices in the plane x_k = 0, rear → front (by the angle from the rear)
             v = nodes[np.abs(x[k, nodes]) < tol]
             other = 2 if k == 1 else 1
-            centre = 0.5 * (x[0, rear] + x[0, front])
-            ang = np.arctan2(np.abs(x[other, v]), -(x[0, v] - centre))
+            ang = np.arctan2(np.abs(x[other, v]), -(x[0, v] - centre_x))
             return v[np.argsort(ang)]
 
         geo = gmsh.model.geo
@@ -365,24 +401,30 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
         if out_y[0] != rear or out_y[-1] != front or out_z[0] != rear or out_z[-1] != front:
             raise RuntimeError("the cell outline on a symmetry plane does not run from the rear to the front")
         c_y, c_z = chain(out_y), chain(out_z)
-        P = {key: geo.addPoint(*xyz) for key, xyz in {
-            "i0": (-up, 0, 0), "iy": (-up, hw, 0), "iz": (-up, 0, hh), "iyz": (-up, hw, hh),
-            "o0": (down, 0, 0), "oy": (down, hw, 0), "oz": (down, 0, hh), "oyz": (down, hw, hh)}.items()}
-        L = lambda p, q: geo.addLine(P[p] if isinstance(p, str) else p, P[q] if isinstance(q, str) else q)
-        axis_up, axis_down = L("i0", point(rear)), L(point(front), "o0")
-        i_y, i_z, i_yz, i_zy = L("i0", "iy"), L("i0", "iz"), L("iy", "iyz"), L("iz", "iyz")
-        o_y, o_z, o_yz, o_zy = L("o0", "oy"), L("o0", "oz"), L("oy", "oyz"), L("oz", "oyz")
-        x_y, x_z, x_yz = L("iy", "oy"), L("iz", "oz"), L("iyz", "oyz")
+        x_in, x_out = float(wall[0, 0]), float(wall[-1, 0])
+        bottom = [geo.addPoint(float(xk), float(yk), 0.0) for xk, yk in wall]  # side wall at z = 0
+        top = [geo.addPoint(float(xk), float(yk), hh) for xk, yk in wall]  # side wall at z = hh
+        i0, iz = geo.addPoint(x_in, 0.0, 0.0), geo.addPoint(x_in, 0.0, hh)
+        o0, oz = geo.addPoint(x_out, 0.0, 0.0), geo.addPoint(x_out, 0.0, hh)
+        line = geo.addLine
+        axis_up, axis_down = line(i0, point(rear)), line(point(front), o0)
+        i_y, i_z, i_zy = line(i0, bottom[0]), line(i0, iz), line(iz, top[0])
+        o_y, o_z, o_zy = line(o0, bottom[-1]), line(o0, oz), line(oz, top[-1])
+        x_z = line(iz, oz)
+        b_k = [line(p, q) for p, q in zip(bottom[:-1], bottom[1:])]
+        t_k = [line(p, q) for p, q in zip(top[:-1], top[1:])]
+        v_k = [line(p, q) for p, q in zip(bottom, top)]
         plane = lambda curves: geo.addPlaneSurface([geo.addCurveLoop(curves)])
         flat = {
-            # z = 0 (x–y plane): axis, Γ_c outline, axis, outlet edge, wall edge, inlet edge
-            "symmetry_z": plane([axis_up] + c_z + [axis_down, o_y, -x_y, -i_y]),
+            # z = 0 (x–y plane): axis, Γ_c outline, axis, outflow edge, side wall back, inflow edge
+            "symmetry_z": plane([axis_up] + c_z + [axis_down, o_y] + [-c for c in b_k[::-1]] + [-i_y]),
             "symmetry_y": plane([axis_up] + c_y + [axis_down, o_z, -x_z, -i_z]),
-            "inlet": plane([i_y, i_yz, -i_zy, -i_z]),
-            "outlet": plane([o_y, o_yz, -o_zy, -o_z]),
-            "wall_y": plane([x_y, o_yz, -x_yz, -i_yz]),
-            "wall_z": plane([x_z, o_zy, -x_yz, -i_zy]),
+            "inlet": plane([i_y, v_k[0], -i_zy, -i_z]),
+            "outlet": plane([o_y, v_k[-1], -o_zy, -o_z]),
+            "wall_top": plane([i_zy] + t_k + [-o_zy, -x_z]),
         }
+        for k, (b, t) in enumerate(zip(b_k, t_k)):
+            flat[f"wall_side{k}"] = plane([b, v_k[k + 1], -t, -v_k[k]])
         geo.synchronize()
         for c in c_y + c_z:
             gmsh.model.mesh.setTransfiniteCurve(c, 2)
@@ -391,7 +433,9 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
         gmsh.model.mesh.addNodes(2, s_if, (nodes + tag0).tolist(), x[:, nodes].T.ravel().tolist())
         gmsh.model.mesh.addElementsByType(s_if, 2, [], (tri_if.T.ravel() + tag0).tolist())
         surfaces = dict(flat, interface=s_if)
-        _size_field(s_if, sizes, a, hw, hh)
+        frame = (centre_x, float(np.max(wall[:, 1])))
+        half = min(float(np.min(wall[:, 1])), hh)
+        _size_field(s_if, sizes, a, half, frame)
         gmsh.model.mesh.generate(2)
         # the flat faces' nodes on Γ_c's outline coincide with the discrete surface's: merge them
         gmsh.model.mesh.removeDuplicateNodes()
@@ -399,7 +443,7 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
         gmsh.model.remove()
         if faces["interface"].shape[1] != tri_if.shape[1]:
             raise RuntimeError("gmsh changed the cell surface's triangulation while remeshing the fluid")
-        faces["wall"] = np.hstack([faces.pop("wall_y"), faces.pop("wall_z")])
+        faces["wall"] = np.hstack([faces.pop(k) for k in list(faces) if k.startswith("wall_")])
         # a volume bounded by discrete surfaces keeps their triangles exactly
         gmsh.model.add("fluid_refill_volume")
         used = np.unique(np.concatenate([f.ravel() for f in faces.values()]))
@@ -412,7 +456,7 @@ def _gmsh_fill_boundary(x_um, tri_if, sizes, a, hw, hh, up, down):
             discrete[name] = s
         vol = gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(list(discrete.values()))])
         gmsh.model.geo.synchronize()
-        _size_field(discrete["interface"], sizes, a, hw, hh)
+        _size_field(discrete["interface"], sizes, a, half, frame)
         gmsh.model.mesh.generate(3)
         p, new_tris = _read_triangles(discrete)
         etypes, _, enodes = gmsh.model.mesh.getElements(3, vol)
@@ -440,14 +484,18 @@ def _read_triangles(surfaces: dict):
     return coords.reshape(-1, 3).T.copy(), faces
 
 
-def _size_field(interface_surface: int, sizes: dict, a: float, hw: float, hh: float) -> None:
-    """Background size [µm] of the refilled fluid: graded from Γ_c, refined at the walls near the cell."""
+def _size_field(interface_surface: int, sizes: dict, a: float, half: float, frame: tuple) -> None:
+    """Background size [µm] of the refilled fluid: graded from Γ_c, refined at the walls near the cell.
+
+    ``half``: the narrowest half-side of the channel [µm]; ``frame`` = (x of the cell centre, largest y
+    of the side wall) [µm]."""
     th = _distance_threshold("SurfacesList", [interface_surface], sizes["interface"], sizes["far"],
-                             2.5 * min(hw, hh) + 0.5 * a)
-    _background_size([th], sizes, a, hw, hh)
+                             2.5 * half + 0.5 * a)
+    _background_size([th], sizes, a, half, half, centre_x=frame[0], y_max=frame[1])
 
 
-def _background_size(fields: list, sizes: dict, a: float, hw: float, hh: float) -> None:
+def _background_size(fields: list, sizes: dict, a: float, hw: float, hh: float, *, centre_x: float = 0.0,
+                     y_max: float = None) -> None:
     """The minimum of ``fields`` and the wall refinement near the cell as gmsh's background size, and
     the tetrahedral meshing options (sizes from the field only)."""
     import gmsh
@@ -457,10 +505,10 @@ def _background_size(fields: list, sizes: dict, a: float, hw: float, hh: float) 
     wall_near = field.add("Box")
     field.setNumber(wall_near, "VIn", sizes["wall"])
     field.setNumber(wall_near, "VOut", sizes["far"])
-    field.setNumber(wall_near, "XMin", -(a + min(hw, hh)))
-    field.setNumber(wall_near, "XMax", a + min(hw, hh))
+    field.setNumber(wall_near, "XMin", centre_x - (a + min(hw, hh)))
+    field.setNumber(wall_near, "XMax", centre_x + a + min(hw, hh))
     field.setNumber(wall_near, "YMin", -1.0)
-    field.setNumber(wall_near, "YMax", 2.0 * hw)
+    field.setNumber(wall_near, "YMax", 2.0 * (hw if y_max is None else y_max))
     field.setNumber(wall_near, "ZMin", -1.0)
     field.setNumber(wall_near, "ZMax", 2.0 * hh)
     field.setNumber(wall_near, "Thickness", min(hw, hh))

@@ -86,30 +86,34 @@ def surface_stresses(fluid_space, deformed_mesh, z: np.ndarray, centroid_x_m: fl
     """
     from skfem import FacetBasis
 
-    from rtdc_analysis.sim.fluid import shear_rate_squared_s2
-
-    d = deformed_mesh.doflocs.shape[0]
     fb = FacetBasis(deformed_mesh, fluid_space.basis.elem, facets=deformed_mesh.boundaries["interface"],
                     intorder=fluid_space.intorder)
     u, p = fb.interpolate(z)
-    X = np.asarray(fb.global_coordinates())
+    return _stress_table(fluid_space.forms, np.asarray(fb.global_coordinates()), np.asarray(u), u.grad,
+                         np.asarray(p), -fb.normals, fb.dx, centroid_x_m)
+
+
+def _stress_table(forms, X, u, grad, p, n_cell, ds, centroid_x_m: float) -> pd.DataFrame:
+    """The surface-stress table of :func:`surface_stresses` from the fluid at Γ_c's quadrature points
+    (X, u, ∇u, p; the cell's outward normal ``n_cell``; the facet measure ``ds``, 2D without the 2πr)."""
+    from rtdc_analysis.sim.fluid import shear_rate_squared_s2
+
+    d = X.shape[0]
     axi = d == 2
-    g = shear_rate_squared_s2(u.grad, np.asarray(u)[1] / X[1] if axi else None)
-    eta = fluid_space.forms.fluid.viscosity_pa_s(g)
-    S = 0.5 * (u.grad + np.swapaxes(u.grad, 0, 1))
-    n_cell = -fb.normals  # the fluid's outward normal points into the cell
-    sigma = -np.asarray(p)[None, None] * np.eye(d)[:, :, None, None] + 2.0 * eta * S
+    eta = forms.fluid.viscosity_pa_s(shear_rate_squared_s2(grad, u[1] / X[1] if axi else None))
+    S = 0.5 * (grad + np.swapaxes(grad, 0, 1))
+    sigma = -p[None, None] * np.eye(d)[:, :, None, None] + 2.0 * eta * S
     traction = np.einsum("ij...,j...->i...", sigma, n_cell)
     normal = np.einsum("i...,i...->...", traction, n_cell)
     if axi:
         shear = np.einsum("i...,i...->...", traction, np.stack([n_cell[1], -n_cell[0]]))
-        dA = 2.0 * np.pi * X[1] * fb.dx
+        dA = 2.0 * np.pi * X[1] * ds
         transverse = X[1]
     else:
         shear = np.linalg.norm(traction - normal[None] * n_cell, axis=0)
-        dA = fb.dx
+        dA = ds
         transverse = np.hypot(X[1], X[2])
-    p_avg = float(np.sum(np.asarray(p) * dA) / np.sum(dA))
+    p_avg = float(np.sum(p * dA) / np.sum(dA))
     theta = np.arctan2(transverse, X[0] - centroid_x_m)
     order = np.argsort(theta.ravel())
     columns = {"theta_rad": theta.ravel()[order]}
@@ -121,7 +125,7 @@ def surface_stresses(fluid_space, deformed_mesh, z: np.ndarray, centroid_x_m: fl
     else:
         columns["y_um"] = X[1].ravel()[order] * 1e6
         columns["z_um"] = X[2].ravel()[order] * 1e6
-    columns["pressure_pa"] = (np.asarray(p) - p_avg).ravel()[order]
+    columns["pressure_pa"] = (p - p_avg).ravel()[order]
     columns["shear_stress_pa"] = shear.ravel()[order]
     columns["normal_stress_pa"] = normal.ravel()[order]
     return pd.DataFrame(columns)
@@ -138,69 +142,73 @@ def surface_summary(surface: pd.DataFrame) -> dict:
 class InterfaceSampler:
     """The fluid's velocity, gradient and pressure at the quadrature points of Γ_c, on any moved mesh.
 
-    For one fluid mesh topology (axisymmetric, MeshTri2): each interface facet's
+    For one fluid mesh topology (MeshTri2 or MeshTet2): each interface facet's
     quadrature points have fixed coordinates in its fluid element's reference
-    triangle, so the shape functions there are tabulated once and a moved mesh
+    simplex, so the shape functions there are tabulated once and a moved mesh
     only needs its element maps — what scikit-fem's ``FacetBasis`` recomputes
     by inverting the map numerically on every mesh.
     """
 
     def __init__(self, fluid_space, intorder: int = 4):
         from skfem.quadrature import get_quadrature
-        from skfem.refdom import RefLine
+        from skfem.refdom import RefLine, RefTri
 
         mesh = fluid_space.mesh
-        if mesh.doflocs.shape[0] != 2:
-            raise NotImplementedError("InterfaceSampler is written for the axisymmetric meridian plane")
+        d = mesh.doflocs.shape[0]
+        self.dim = d
         self.space = fluid_space
         facets = mesh.boundaries["interface"]
         elem = mesh.f2t[0, facets]
         other = mesh.f2t[1, facets]
         elem = np.where(elem >= 0, elem, other)
-        s_q, w_q = get_quadrature(RefLine, intorder)
-        corners = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # reference triangle vertices
+        s_q, w_q = get_quadrature(RefLine if d == 2 else RefTri, intorder)
+        corners = np.vstack([np.zeros(d), np.eye(d)]).T  # reference simplex vertices (d, d + 1)
         t = mesh.t[:, elem]
-        v0 = np.argmax(t == mesh.facets[0, facets], axis=0)
-        v1 = np.argmax(t == mesh.facets[1, facets], axis=0)
-        Y0, Y1 = corners[:, v0], corners[:, v1]  # (2, nf)
-        Y = Y0[:, :, None] + (Y1 - Y0)[:, :, None] * s_q[0][None, None, :]  # (2, nf, nq)
+        local = [np.argmax(t == mesh.facets[k, facets], axis=0) for k in range(d)]
+        Y0 = corners[:, local[0]]
+        self.tangent_ref = [corners[:, local[k]] - Y0 for k in range(1, d)]  # (d, nf) each
+        Y = Y0[:, :, None] + sum(T[:, :, None] * s_q[k][None, None, :] for k, T in enumerate(self.tangent_ref))
         scalar, pressure = p2_scalar_and_pressure(fluid_space)
-        pts = Y.reshape(2, -1)
+        pts = Y.reshape(d, -1)
         ns = scalar.doflocs.shape[0]
         self.phi = np.array([scalar.lbasis(pts, a)[0] for a in range(ns)]).reshape(ns, *Y.shape[1:])
-        self.dphi = np.array([scalar.lbasis(pts, a)[1] for a in range(ns)]).reshape(ns, 2, *Y.shape[1:])
+        self.dphi = np.array([scalar.lbasis(pts, a)[1] for a in range(ns)]).reshape(ns, d, *Y.shape[1:])
         npr = pressure.doflocs.shape[0]
         self.psi = np.array([pressure.lbasis(pts, c)[0] for c in range(npr)]).reshape(npr, *Y.shape[1:])
-        self.tangent_ref = Y1 - Y0  # (2, nf)
         self.weights = w_q
         self.elements = elem
         A = fluid_space.space
         self.nodes = A.nodes[:, elem]  # (ns, nf)
-        self.udofs = A.udofs[:, elem]  # (ns·2, nf)
+        self.udofs = A.udofs[:, elem]  # (ns·d, nf)
         self.pdofs = A.pdofs[:, elem]
         # the fluid element's other vertex: the outward normal points away from it
-        self.opposite = t[3 - v0 - v1, np.arange(elem.size)]
+        self.opposite = t[d * (d + 1) // 2 - sum(local), np.arange(elem.size)]
 
     def sample(self, positions: np.ndarray, z: np.ndarray) -> dict:
         """x, u, ∇u, p, the fluid's outward unit normal n and the weight ds at the facet quadrature points."""
         from rtdc_analysis.sim import tensors as tn
 
-        Xe = positions[:, self.nodes]  # (2, ns, nf)
+        d = self.dim
+        Xe = positions[:, self.nodes]  # (d, ns, nf)
         x = np.einsum("ian,anq->inq", Xe, self.phi)
         Jm = np.einsum("ian,ajnq->ijnq", Xe, self.dphi)
         inv, _ = tn.inverse_and_det(Jm)
         G = np.einsum("ajnq,jinq->ainq", self.dphi, inv)  # ∂φ_a/∂x_i
         nf = self.nodes.shape[1]
-        U = z[self.udofs].reshape(self.nodes.shape[0], 2, nf)  # [a, k, n]
+        U = z[self.udofs].reshape(self.nodes.shape[0], d, nf)  # [a, k, n]
         u = np.einsum("akn,anq->knq", U, self.phi)
         grad = np.einsum("akn,ainq->kinq", U, G)
         p = np.einsum("cn,cnq->nq", z[self.pdofs], self.psi)
-        tangent = np.einsum("ijnq,jn->inq", Jm, self.tangent_ref)
-        length = np.hypot(tangent[0], tangent[1])
-        normal = np.stack([tangent[1], -tangent[0]]) / length
+        tangents = [np.einsum("ijnq,jn->inq", Jm, T) for T in self.tangent_ref]
+        if d == 2:
+            normal = np.stack([tangents[0][1], -tangents[0][0]])
+        else:
+            normal = np.cross(tangents[0], tangents[1], axis=0)
+        size = np.linalg.norm(normal, axis=0)
+        normal = normal / size
         away = x - positions[:, self.opposite][:, :, None]
         normal *= np.sign(np.einsum("inq,inq->nq", normal, away))[None]
-        return {"x": x, "u": u, "grad": grad, "p": p, "normal": normal, "ds": length * self.weights[None, :]}
+        return {"x": x, "u": u, "grad": grad, "p": p, "normal": normal, "ds": size * self.weights[None, :]}
 
 
 def p2_scalar_and_pressure(fluid_space):
@@ -211,23 +219,7 @@ def p2_scalar_and_pressure(fluid_space):
 
 
 def interface_stresses(sampler: InterfaceSampler, positions, z, centroid_x_m: float) -> pd.DataFrame:
-    """:func:`surface_stresses` of an axisymmetric state from an :class:`InterfaceSampler` (no scikit-fem basis)."""
-    from rtdc_analysis.sim.fluid import shear_rate_squared_s2
-
+    """:func:`surface_stresses` from an :class:`InterfaceSampler` (no scikit-fem basis on the moved mesh)."""
     v = sampler.sample(positions, z)
-    X, grad, p = v["x"], v["grad"], v["p"]
-    eta = sampler.space.forms.fluid.viscosity_pa_s(shear_rate_squared_s2(grad, v["u"][1] / X[1]))
-    S = 0.5 * (grad + np.swapaxes(grad, 0, 1))
-    n_cell = -v["normal"]
-    sigma = -p[None, None] * np.eye(2)[:, :, None, None] + 2.0 * eta * S
-    traction = np.einsum("ij...,j...->i...", sigma, n_cell)
-    normal = np.einsum("i...,i...->...", traction, n_cell)
-    shear = np.einsum("i...,i...->...", traction, np.stack([n_cell[1], -n_cell[0]]))
-    dA = 2.0 * np.pi * X[1] * v["ds"]
-    p_avg = float(np.sum(p * dA) / np.sum(dA))
-    theta = np.arctan2(X[1], X[0] - centroid_x_m)
-    order = np.argsort(theta.ravel())
-    return pd.DataFrame({
-        "theta_rad": theta.ravel()[order], "x_um": X[0].ravel()[order] * 1e6, "r_um": X[1].ravel()[order] * 1e6,
-        "pressure_pa": (p - p_avg).ravel()[order], "shear_stress_pa": shear.ravel()[order],
-        "normal_stress_pa": normal.ravel()[order]})
+    return _stress_table(sampler.space.forms, v["x"], v["u"], v["grad"], v["p"], -v["normal"], v["ds"],
+                         centroid_x_m)

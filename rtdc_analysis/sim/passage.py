@@ -47,7 +47,6 @@ that partial result instead.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, replace
 from typing import Optional
@@ -61,82 +60,7 @@ from rtdc_analysis.sim.meshtools import MeshMotion
 from rtdc_analysis.sim.newton import newton
 from rtdc_analysis.sim.timestepping import bdf2_coefficients, bdf2_error_factor, extrapolation_weights, inflow_ramp
 
-__all__ = ["Passage", "simulate_passage", "ordered_interface_nodes", "FieldTransfer"]
-
-
-def ordered_interface_nodes(cell_mesh):
-    """(vertices rear → front, midside nodes of the edges between them) of an axisymmetric cell's Γ_c."""
-    X = cell_mesh.doflocs
-    facets = cell_mesh.boundaries["interface"]
-    ends = cell_mesh.facets[:, facets]
-    ang = np.arctan2(X[1], X[0])
-    verts = np.unique(ends)
-    verts = verts[np.argsort(-ang[verts])]
-    facet_of = {tuple(sorted(map(int, e))): f for e, f in zip(ends.T, facets)}
-    mids = np.array([cell_mesh.dofs.facet_dofs[0, facet_of[tuple(sorted((int(verts[k]), int(verts[k + 1]))))]]
-                     for k in range(verts.size - 1)], dtype=np.int64)
-    return verts, mids
-
-
-class FieldTransfer:
-    """A fluid state of one mesh evaluated at arbitrary points (exact P2 on straight elements).
-
-    Points are located in the straight-sided vertex triangulation; the P2
-    velocity is evaluated with the quadratic shape functions of the
-    barycentric coordinates of the parent triangle (the few curved elements
-    on Γ_c are treated as straight), the P1 pressure linearly. Points outside
-    the old mesh take the value of the nearest old node.
-    """
-
-    def __init__(self, fluid: FluidSpace, doflocs, z):
-        import matplotlib.tri as mtri
-
-        mesh = fluid.mesh
-        nv = mesh.nvertices
-        self._t = mesh.t
-        self._nodes6 = np.vstack([mesh.t, mesh.dofs.facet_dofs[0][mesh.t2f]])  # v0 v1 v2 m01 m12 m02
-        self._X = doflocs
-        self._finder = mtri.Triangulation(doflocs[0, :nv], doflocs[1, :nv], mesh.t.T).get_trifinder()
-        self._nv = nv
-        self._velocity = fluid.node_velocity(z)
-        self._pressure = fluid.vertex_pressure(z)
-
-    def _locate(self, points):
-        e = self._finder(points[0], points[1])
-        inside = e >= 0
-        ei = np.where(inside, e, 0)
-        t = self._t[:, ei]
-        x0, x1, x2 = self._X[:, t[0]], self._X[:, t[1]], self._X[:, t[2]]
-        d1, d2, dp = x1 - x0, x2 - x0, points - x0
-        det = d1[0] * d2[1] - d1[1] * d2[0]
-        l1 = (dp[0] * d2[1] - dp[1] * d2[0]) / det
-        l2 = (d1[0] * dp[1] - d1[1] * dp[0]) / det
-        return ei, inside, np.vstack([1.0 - l1 - l2, l1, l2])
-
-    def _nearest(self, points, n):
-        from scipy.spatial import cKDTree
-
-        return cKDTree(self._X[:, :n].T).query(points.T)[1]
-
-    def velocity(self, points):
-        """(2, n) velocity [m/s] at points (2, n) [m]."""
-        points = np.asarray(points, float)
-        e, inside, (l0, l1, l2) = self._locate(points)
-        shape = np.vstack([l0 * (2 * l0 - 1), l1 * (2 * l1 - 1), l2 * (2 * l2 - 1), 4 * l0 * l1, 4 * l1 * l2,
-                           4 * l0 * l2])
-        out = np.einsum("an,kan->kn", shape, self._velocity[:, self._nodes6[:, e]])
-        if not inside.all():
-            out[:, ~inside] = self._velocity[:, self._nearest(points[:, ~inside], self._X.shape[1])]
-        return out
-
-    def pressure(self, points):
-        """Pressure [Pa] at points (2, n) [m]."""
-        points = np.asarray(points, float)
-        e, inside, lam = self._locate(points)
-        out = np.einsum("an,an->n", lam, self._pressure[self._t[:, e]])
-        if not inside.all():
-            out[~inside] = self._pressure[self._nearest(points[:, ~inside], self._nv)]
-        return out
+__all__ = ["Passage", "simulate_passage"]
 
 
 @dataclass
@@ -158,46 +82,6 @@ class _Mesh:
     sampler: object  #: the surface-stress sampler of Γ_c on this mesh
 
 
-def _inflow_profile(domain, flow_rate_m3_s, buffer, source: str):
-    """Inflow velocity X (2, n) -> (u_x, u_r) (2, n) [m/s] on the ROI inflow plane."""
-    from rtdc_analysis.sim.flow import power_law_pipe_profile
-
-    R_in = float(domain.radius_um(domain.x_in_um)) * 1e-6
-    if source == "developed":
-        prof, _, _ = power_law_pipe_profile(flow_rate_m3_s, R_in, buffer.flow_index)
-        return lambda X: np.vstack([prof(np.asarray(X[1])), np.zeros(np.shape(X)[1])])
-    flow = _chip_flow(domain.chip, flow_rate_m3_s, buffer)
-    r_s = np.linspace(0.0, R_in, 201)
-    P = np.vstack([np.full(r_s.size, domain.x_in_um * 1e-6), r_s * (1 - 1e-9), np.zeros(r_s.size)])
-    V = flow.velocity_at_m(P)
-    ux, ur = V[0], V[1]
-    ux[-1] = ur[-1] = 0.0
-    def profile(X):
-        r = np.asarray(X[1], float)
-        return np.vstack([np.interp(r, r_s, ux), np.interp(r, r_s, ur)])
-
-    return profile
-
-
-_CHIP_CACHE: dict = {}
-
-
-def _chip_flow(chip, flow_rate_m3_s, buffer):
-    """The chip's axisymmetric funnel flow, cached per process."""
-    key = (chip, round(flow_rate_m3_s * 1e18), buffer)
-    if key not in _CHIP_CACHE:
-        from rtdc_analysis.sim.chip import solve_chip_flow
-
-        q_ul_s = flow_rate_m3_s * 1e9
-        # the funnel model merges the three inlets; their split does not matter in it
-        _CHIP_CACHE[key] = solve_chip_flow(chip, "axisymmetric", sample_flow_ul_s=q_ul_s / 4,
-                                           sheath_flow_ul_s=3 * q_ul_s / 8,
-                                           consistency_pa_sn=buffer.consistency_pa_sn, flow_index=buffer.flow_index,
-                                           density_kg_m3=buffer.density_kg_m3,
-                                           inertia=buffer.density_kg_m3 > 0)
-    return _CHIP_CACHE[key]
-
-
 class Passage:
     """A passage being simulated: state, one step at a time, accept/reject, the partial result.
 
@@ -208,57 +92,35 @@ class Passage:
     """
 
     def __init__(self, scene, *, progress=None):
-        from rtdc_analysis.sim.cellmesh import build_cell_channel_mesh
         from rtdc_analysis.sim.fluid import NavierStokesForms
-        from rtdc_analysis.sim.funnel import PassageDomain, mesh_sizes_um
-        from rtdc_analysis.sim.geometry import ChipGeometry
+        from rtdc_analysis.sim.passage_geometry import passage_geometry
         from rtdc_analysis.sim.solid import NeoHookeanKelvinVoigt
 
-        if scene.channel.geometry != "axisymmetric":
-            raise NotImplementedError(f"the passage is axisymmetric; geometry {scene.channel.geometry!r} is not "
-                                      "available for it")
         self.t_wall0 = time.perf_counter()
         self.scene = scene
         n = scene.numerics
         self.numerics = n
-        chip = scene.channel.chip
-        if chip is None:
-            chip = ChipGeometry(channel_width_um=scene.channel.width_um)
-        self.domain = PassageDomain(chip, *scene.channel.roi_um)
-        R_c_um = self.domain.channel_radius_um
-        r_um = scene.cell.radius_um
-        if r_um >= 0.95 * R_c_um:
-            from rtdc_analysis.errors import InputError
-
-            raise InputError(f"a cell of radius {r_um} µm does not fit into the channel of equivalent radius "
-                             f"{R_c_um:.3f} µm")
+        self.geometry = geometry = passage_geometry(scene)
         self.buffer = scene.buffer
-        self.forms = NavierStokesForms(scene.buffer, "axisymmetric", inertia=n.inertia)
-        Q = scene.channel.flow_rate_m3_s
-        self.inflow = _inflow_profile(self.domain, Q, scene.buffer, scene.channel.inflow_profile)
+        self.forms = NavierStokesForms(scene.buffer, geometry.coordinate, inertia=n.inertia)
+        self.inflow = geometry.inflow()
         self.material = NeoHookeanKelvinVoigt(scene.cell.emodulus_pa, scene.cell.bulk_modulus_pa,
-                                              scene.cell.viscosity_pa_s, "axisymmetric")
-        self.cell_mesh = build_cell_channel_mesh(r_um, R_c_um, level=n.mesh_level)
-        verts, mids = ordered_interface_nodes(self.cell_mesh.cell)
-        self.n_vertices_if = verts.size
-        self.cell = CellSpace(self.cell_mesh.cell, self.material, interface_nodes=np.concatenate([verts, mids]))
-        self.a = float(np.max(np.hypot(*self.cell_mesh.cell.doflocs[:, verts])))
-        self.sizes = mesh_sizes_um(n.mesh_level, r_um, R_c_um)
-        u_mean = Q / (math.pi * (R_c_um * 1e-6) ** 2)
-        self.apparent_viscosity = float(scene.buffer.viscosity_at_shear_rate_pa_s(4.0 * u_mean / (R_c_um * 1e-6)))
+                                              scene.cell.viscosity_pa_s, geometry.coordinate)
+        self.cell_mesh = geometry.cell_mesh
+        self.cell = CellSpace(self.cell_mesh.cell, self.material, interface_nodes=geometry.interface_nodes)
+        self.a = float(np.max(np.linalg.norm(self.cell_mesh.cell.doflocs[:, geometry.interface_nodes], axis=0)))
+        self.sizes = geometry.sizes
+        self.apparent_viscosity = geometry.apparent_viscosity
         self.kv_on = scene.cell.viscosity_pa_s > 0.0
         self.log = (lambda s: print(s, flush=True)) if progress is True else None
         self.callback = progress if callable(progress) else None
         self.x0_um, self.x1_um = scene.x_start_um, scene.x_end_um
         self.parameters = scene.parameters()
+        L = geometry.channel_length_um
         self.parameters.update({
-            "channel_radius_um": R_c_um, "channel_length_um": chip.channel_length_um,
-            "element_sizes_um": self.sizes, "roi_um": [self.domain.x_in_um, self.domain.x_out_um],
-            "inlet_x_um": 0.0, "outlet_x_um": chip.channel_length_um, "n_cell_dofs": int(self.cell.basis.N),
-            "time_scheme": "BDF2 (variable step), Newton per step",
-            "elements": "Taylor-Hood P2/P1 fluid on an ALE mesh remeshed when distorted, mixed P2/P1 neo-Hookean "
-                        "cell (Lagrangian)",
-        })
+            "channel_length_um": L, "element_sizes_um": self.sizes, "inlet_x_um": 0.0, "outlet_x_um": L,
+            "n_cell_dofs": int(self.cell.basis.N), "time_scheme": "BDF2 (variable step), Newton per step",
+            **geometry.parameters})
         self.rows, self.contours, self.meridians, self.surfaces, self.history = [], [], [], [], []
         self.steps = self.rejected = self.remeshes = 0
         self.chord = None
@@ -278,7 +140,7 @@ class Passage:
             self.ramp_time = self.numerics.ramp_steps * self.numerics.dt_initial_s
         self.parameters["ramp_time_s"] = self.ramp_time
         S0 = cell.isochoric_stress(solid0) if self.kv_on else None
-        self.reference_volume = cell.volume_m3(cell.translated(0.0))
+        self.reference_volume = self.geometry.volume_factor * cell.volume_m3(cell.translated(0.0))
         # virtual history: at rest (inflow) or steady translation at the stationary velocity (outflow)
         dt0 = self.numerics.dt_initial_s
         drift = cell.translated(velocity0)
@@ -308,7 +170,7 @@ class Passage:
         from rtdc_analysis.sim.fluid import NavierStokesForms, PowerLawFluid
 
         newtonian = NavierStokesForms(PowerLawFluid.newtonian(self.apparent_viscosity, self.buffer.density_kg_m3),
-                                      "axisymmetric", inertia=False)
+                                      self.geometry.coordinate, inertia=False)
         y = np.zeros(start.fluid.n_y)
         y = newton(FluidOnly(start.fluid, newtonian, interface_velocity=start.v_if, ramp=start.ramp), y,
                    tol=1e-10, max_iter=3, reuse_below=0.0, memory_check=False, label="fluid start").Y
@@ -316,25 +178,16 @@ class Passage:
 
     def _fresh_mesh(self, solid_state) -> _Mesh:
         """A gmsh fluid mesh around the cell in ``solid_state`` and its coupled system."""
-        from rtdc_analysis.sim.funnel import mesh_fluid_around_cell
-
         cell = self.cell
-        pos = cell.interface_positions(solid_state)
-        nv = self.n_vertices_if
-        V, M = pos[:, :nv].copy(), pos[:, nv:]
-        V[1, 0] = V[1, -1] = 0.0
-        fm = mesh_fluid_around_cell(self.domain, V, M, sizes_um=self.sizes)
-        fluid = FluidSpace(fm.mesh, self.forms, cell, interface_nodes=fm.interface_nodes, frame="lab",
-                           inflow=self.inflow)
-        motion = MeshMotion(fm.mesh, fm.interface_nodes, sliding_walls=True)
+        mesh, f_if = self.geometry.fresh_fluid(cell, solid_state)
+        fluid = FluidSpace(mesh, self.forms, cell, interface_nodes=f_if, frame="lab", inflow=self.inflow)
+        motion = MeshMotion(mesh, f_if, sliding_walls=True)
         system = CoupledSystem(fluid, cell, motion, solid_reference=solid_state[cell.free].copy(),
                                mesh_unknowns=self.numerics.exact_mesh_jacobian)
         if self.chord is not None:
             self.chord.free()
             self.chord = None
-        from rtdc_analysis.sim.observe import InterfaceSampler
-
-        return _Mesh(fluid, system, pos, [], InterfaceSampler(fluid))
+        return _Mesh(fluid, system, cell.interface_positions(solid_state), [], self.geometry.surface_sampler(fluid))
 
     def _outflow_start(self):
         if self.scene.outflow_start in ("auto", "stationary"):
@@ -355,17 +208,14 @@ class Passage:
 
     def _stationary_start(self):
         """The stationary scene's state on the same cell mesh, translated to x₀."""
-        from rtdc_analysis.sim.flow import power_law_pipe_profile
         from rtdc_analysis.sim.fluid import NavierStokesForms
-        from rtdc_analysis.sim.stationary import CHANNEL_MODELS, ChannelFlow, solve_stationary
+        from rtdc_analysis.sim.stationary import CHANNEL_MODELS, solve_stationary
 
         t0 = time.perf_counter()
-        R = self.domain.channel_radius_um * 1e-6
-        profile, u_mean, u_max = power_law_pipe_profile(self.scene.channel.flow_rate_m3_s, R, self.buffer.flow_index)
-        flow = ChannelFlow(profile, u_mean, u_max, self.apparent_viscosity)
-        forms = NavierStokesForms(self.buffer, "axisymmetric", inertia=self.numerics.inertia)
+        flow, model = self.geometry.stationary_flow()
+        forms = NavierStokesForms(self.buffer, self.geometry.coordinate, inertia=self.numerics.inertia)
         state = solve_stationary(self.cell_mesh, forms, replace(self.material, viscosity_pa_s=0.0), flow,
-                                 CHANNEL_MODELS["axisymmetric"], solver=self.numerics.linear_solver)
+                                 CHANNEL_MODELS[model], solver=self.numerics.linear_solver)
         solid = self.cell.translated(self.x0_um * 1e-6, state.solid_state)
         return solid, float(state.velocity_m_s), {
             "stationary_velocity_m_s": float(state.velocity_m_s),
@@ -375,7 +225,7 @@ class Passage:
     def _settled_start(self):
         """An elastic cell released at rest at 0.3 L and carried 60 µm: the stationary shape of this solver."""
         t0 = time.perf_counter()
-        x_s = 0.3 * self.domain.channel_length_um
+        x_s = 0.3 * self.geometry.channel_length_um
         settle = replace(self.scene, kind="inflow", cell=replace(self.scene.cell, viscosity_pa_s=0.0),
                          x_start_um=x_s, x_end_um=x_s + _SETTLE_DISTANCE_UM)
         run = Passage(settle)
@@ -400,21 +250,20 @@ class Passage:
 
     # -- recording ---------------------------------------------------------------------
     def _record(self, state: _Accepted, mesh: _Mesh, positions, z, velocity_m_s: float, info: dict):
-        from rtdc_analysis.sim.funnel import wall_gap_um
-        from rtdc_analysis.sim.observe import camera_contour_um, interface_stresses, meridian_m, surface_summary
+        from rtdc_analysis.sim.observe import surface_summary
 
-        cell = self.cell
-        meridian = meridian_m(cell.mesh, cell.node_displacement(state.solid)) * 1e6
+        cell, geometry = self.cell, self.geometry
         cx = cell.centroid_x_m(state.solid)
-        surf = interface_stresses(mesh.sampler, positions, z, cx)
-        vol = cell.volume_m3(state.solid)
-        gap = wall_gap_um(self.domain, cell.interface_positions(state.solid) * 1e6)
+        contour, outline = geometry.observe(cell, state.solid, cx)
+        surf = mesh.sampler(positions, z, cx)
+        vol = geometry.volume_factor * cell.volume_m3(state.solid)
+        gap = geometry.wall_gap_um(cell.interface_positions(state.solid) * 1e6)
         self.rows.append({"time_s": state.t, "x_um": cx * 1e6, "velocity_m_s": velocity_m_s,
                           "volume_um3": vol * 1e18, "volume_change": vol / self.reference_volume - 1.0,
-                          "wall_gap_um": gap, "local_radius_um": float(self.domain.radius_um(cx * 1e6)),
+                          "wall_gap_um": gap, "local_radius_um": geometry.local_size_um(cx * 1e6),
                           **surface_summary(surf), **info})
-        self.contours.append(camera_contour_um(meridian))
-        self.meridians.append(meridian)
+        self.contours.append(contour)
+        self.meridians.append(outline)
         self.surfaces.append(surf)
 
     def _notify(self, x_um, t_s, dt_s):
@@ -478,7 +327,7 @@ class Passage:
             return y, D, disp
         # a fresh mesh: the old field shifted with the cell, scaled to the new inflow ramp
         old = self._previous_mesh
-        transfer = FieldTransfer(old.fluid, old.states[-1][2], self._z_last)
+        transfer = self.geometry.transfer(old.fluid, old.states[-1][2], self._z_last)
         back = motion.extend(pos_pred - self.cell.interface_positions(self.states[-1].solid))
         X = fluid.mesh.doflocs
         scale = ramp_new / self.transfer_ramp if self.transfer_ramp > 0 else 1.0
@@ -521,8 +370,6 @@ class Passage:
 
     def step(self) -> bool:
         """Advance by one accepted step; False once the cell has reached ``x_end_um``."""
-        from rtdc_analysis.sim.funnel import wall_gap_um
-
         n = self.numerics
         a = self.a
         if self.rows[-1]["x_um"] >= self.x1_um:
@@ -548,8 +395,8 @@ class Passage:
             step_info = {"t_s": t_new, "dt_s": dt}
             t_step0 = time.perf_counter()
             if_pred = self.cell.interface_positions(solid_pred)
-            gap = wall_gap_um(self.domain, if_pred * 1e6)
-            if gap < n.min_wall_gap_fraction * float(self.domain.radius_um(if_pred[0].mean() * 1e6)):
+            gap = self.geometry.wall_gap_um(if_pred * 1e6)
+            if gap < n.min_wall_gap_fraction * self.geometry.local_size_um(if_pred[0].mean() * 1e6):
                 self.fail("cell touches wall", f"the predicted cell surface comes within {gap:.3f} µm of the wall")
             try:
                 out, mesh = self._solve_step(solid_pred, a0, a1 * s_n.solid + a2 * s_p.solid, ramp_new, kv, dt)
