@@ -27,12 +27,26 @@ WORK = ROOT / "benchmarks" / "_work" / "passage3d"
 JSON = ROOT / "benchmarks" / "bench_passage3d.json"
 
 CHILD = r'''
-import json, resource, sys
-from rtdc_analysis.sim import simulate
+import json, resource, sys, time
+from rtdc_analysis.sim.errors import PassageError
+from rtdc_analysis.sim.inputs import scene_from_keywords
+from rtdc_analysis.sim.passage import Passage
 out, kind, r, E, eta, geometry, level, extra = sys.argv[1:9]
 extra = json.loads(extra)
-res = simulate(kind, float(r), float(E), float(eta), geometry=geometry, mesh_level=int(level), on_failure="return",
-               progress=True, **extra)
+scene = scene_from_keywords(kind, float(r), float(E), float(eta), geometry=geometry, mesh_level=int(level), **extra)
+# the passage stepped here, not by simulate(): the states so far are saved every few minutes (flagged
+# incomplete), so a run stopped from outside keeps them
+run = Passage(scene, progress=True)
+saved = time.perf_counter()
+try:
+    while run.step():
+        if time.perf_counter() - saved > 300:
+            run.result(complete=False, failure=("running", "saved while running")).save(out)
+            saved = time.perf_counter()
+    res = run.result()
+    run.free()
+except PassageError as exc:
+    res = exc.partial
 res.save(out)
 print(json.dumps({"peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6}))
 '''

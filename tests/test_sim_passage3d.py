@@ -182,3 +182,39 @@ def test_nodal_transfer_is_exact_for_quadratic_fields():
     outside = np.array([[1.3e-5], [0.2e-5], [0.7e-5]])
     nearest = np.argmin(np.linalg.norm(X - outside, axis=0))
     np.testing.assert_allclose(transfer.velocity(outside)[:, 0], u_exact(X[:, [nearest]])[:, 0])
+
+
+@pytest.mark.slow
+def test_3d_inflow_passage_ends_in_the_3d_stationary_shape():
+    """Level 0, r = 5 µm, E = 1.5 kPa, η = 0.125 Pa s from x = −80 µm (the seed's start) to 150 µm (~1 h
+    CPU): the volume is conserved, the end state is the stationary 3D scene's shape, it is as wide across
+    z as across y, and it is more deformed than the axisymmetric model's (seed Fig. 3.6b: the square
+    channel squeezes a 5 µm cell more than the round pipe of equal pressure drop)."""
+    from rtdc_analysis.sim import simulate
+
+    res = simulate("inflow", 5.0, 1500.0, 0.125, geometry="square3d", mesh_level=0, x_start_um=-80.0,
+                   x_end_um=150.0)
+    m = res.measures
+    assert res.complete
+    assert np.max(np.abs(m["volume_change"])) < 1e-3
+    stationary = simulate("stationary", 5.0, 1500.0, geometry="square3d", mesh_level=0)
+    assert m["deform"].iloc[-1] == pytest.approx(stationary.deform, rel=0.01)
+    end = m.iloc[-1]
+    assert 5.0 - end["extent_z_um"] == pytest.approx(5.0 - end["extent_y_um"], rel=0.1)
+    axi = simulate("stationary", 5.0, 1500.0, mesh_level=1)
+    assert 1.02 < m["deform"].iloc[-1] / axi.deform < 1.15
+
+
+@pytest.mark.slow
+def test_3d_outflow_passage_relaxes_from_the_stationary_shape():
+    from rtdc_analysis.sim import simulate
+
+    res = simulate("outflow", 5.0, 1500.0, 0.125, geometry="square3d", mesh_level=0, x_start_um=250.0,
+                   x_end_um=340.0)
+    m = res.measures
+    assert res.complete and res.parameters["outflow_start"] == "stationary scene"
+    assert np.max(np.abs(m["volume_change"])) < 1e-3
+    inside = m[m["x_um"] < 290.0]
+    assert np.ptp(inside["deform"]) < 0.05 * inside["deform"].mean()  # stationary until the outlet
+    # elongated along the flow in the channel, across it in the widening outlet (seed §3.4.1)
+    assert np.all(inside["inert_ratio_raw"] > 1.0) and m["inert_ratio_raw"].iloc[-1] < 1.0

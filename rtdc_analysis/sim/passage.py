@@ -257,10 +257,11 @@ class Passage:
         contour, outline = geometry.observe(cell, state.solid, cx)
         surf = mesh.sampler(positions, z, cx)
         vol = geometry.volume_factor * cell.volume_m3(state.solid)
-        gap = geometry.wall_gap_um(cell.interface_positions(state.solid) * 1e6)
+        surface_um = cell.interface_positions(state.solid) * 1e6
         self.rows.append({"time_s": state.t, "x_um": cx * 1e6, "velocity_m_s": velocity_m_s,
                           "volume_um3": vol * 1e18, "volume_change": vol / self.reference_volume - 1.0,
-                          "wall_gap_um": gap, "local_radius_um": geometry.local_size_um(cx * 1e6),
+                          "wall_gap_um": geometry.wall_gap_um(surface_um),
+                          "local_radius_um": geometry.local_size_um(cx * 1e6), **geometry.extents_um(surface_um),
                           **surface_summary(surf), **info})
         self.contours.append(contour)
         self.meridians.append(outline)

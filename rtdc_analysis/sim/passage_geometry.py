@@ -92,6 +92,11 @@ class FunnelGeometry:
     def local_size_um(self, x_um) -> float:
         return float(self.domain.radius_um(x_um))
 
+    @staticmethod
+    def extents_um(surface_um) -> dict:
+        """The cell's largest radial extent [µm] from its surface nodes (d, n) [µm]."""
+        return {"extent_r_um": float(np.max(surface_um[1]))}
+
     def observe(self, cell, solid, centroid_x_m):
         """(camera contour (n, 2) [µm], meridian (n, 2) [µm]) of the cell in ``solid``."""
         from rtdc_analysis.sim.observe import camera_contour_um, meridian_m
@@ -208,6 +213,11 @@ class DuctGeometry:
 
     def local_size_um(self, x_um) -> float:
         return float(self.domain.local_half_side_um(x_um))
+
+    @staticmethod
+    def extents_um(surface_um) -> dict:
+        """The cell's half-extents across y and z [µm] (equal in the square channel by symmetry)."""
+        return {"extent_y_um": float(np.max(surface_um[1])), "extent_z_um": float(np.max(surface_um[2]))}
 
     def observe(self, cell, solid, centroid_x_m):
         """(camera contour (n, 2) [µm], projected along z; outline on the mid-plane z = 0 (n, 2) (x, y) [µm])."""
