@@ -101,3 +101,49 @@ def test_default_map_reproduces_the_seed_finding_and_its_axisymmetric_points_mat
     for e in (1500.0, 3000.0):
         sel = m[(m["emodulus_pa"] == e) & (m["reference"] == "ours-3d")].sort_values("radius_um")
         assert abs(sel["deform_error"].iloc[-1]) > abs(sel["deform_error"].iloc[0])
+
+
+def _passage(x_um, deform, tau_s, velocity_m_s=0.16):
+    from rtdc_analysis.sim.result import SimulationResult
+
+    t = (x_um * 1e-6) / velocity_m_s
+    i2 = 1.0 + 0.1 * (1.0 - np.exp(-np.clip(t, 0.0, None) / tau_s))
+    m = pd.DataFrame({"x_um": x_um, "time_s": t, "deform": deform, "inert_ratio_raw": np.sqrt(i2)})
+    return SimulationResult("inflow", {}, m, [])
+
+
+def test_passage_model_error_finds_where_the_models_agree_and_the_tau_error():
+    """Analytic curves: the axisymmetric D is 5 % low before x = 60 µm and 0.5 % low after; its τ 10 % long."""
+    from rtdc_analysis.sim.model_selection import passage_model_error
+
+    def d3(x):
+        return 0.01 * (1.0 + np.tanh(x / 15.0)) / 2.0 + 1e-4
+
+    x, x_axi = np.linspace(-80.0, 200.0, 561), np.linspace(-80.0, 200.0, 1403)  # off each other's grid
+    axi = _passage(x_axi, d3(x_axi) * np.where(x_axi < 60.0, 0.95, 0.995), 1.1e-4)
+    sq = _passage(x, d3(x), 1.0e-4)
+    err = passage_model_error(axi, sq)
+    assert err["deform_error_max"] == pytest.approx(0.05, abs=2e-3)
+    assert err["deform_error_end"] == pytest.approx(-0.005, abs=1e-3)
+    lo, hi, frac = err["within"][0.01]
+    assert lo == pytest.approx(60.0, abs=1.0) and hi == pytest.approx(err["x_to_um"], abs=0.5)
+    assert err["within"][0.03][0] == pytest.approx(60.0, abs=1.0)  # 5 % fails 3 % too
+    assert err["tau_error"] == pytest.approx(0.1, abs=0.02)
+
+
+def test_choose_model_for_passages_uses_the_measured_comparisons():
+    from rtdc_analysis.sim.model_selection import choose_model, default_error_map
+
+    stationary = default_error_map()
+    passages = pd.DataFrame({"scene": ["inflow"], "radius_um": [5.0], "emodulus_pa": [1500.0],
+                             "viscosity_pa_s": [0.125], "deform_error": [0.08], "tau_error": [-0.02]})
+    assert choose_model(5.0, 1500.0, 0.05, stationary, scene="inflow", passage_map=passages).model == "square3d"
+    ok = choose_model(5.0, 1500.0, 0.1, stationary, scene="inflow", passage_map=passages)
+    assert ok.model == "axisymmetric" and ok.expected_error == pytest.approx(0.08)
+    assert choose_model(5.2, 1400.0, 0.03, stationary, scene="inflow", passage_map=passages,
+                        metric="tau_error").model == "axisymmetric"
+    far = choose_model(7.0, 1000.0, 0.5, stationary, scene="inflow", passage_map=passages)
+    assert far.model == "square3d" and "no inflow passage compared" in far.reason
+    assert choose_model(5.0, 1500.0, 0.5, stationary, scene="outflow", passage_map=passages).model == "square3d"
+    with pytest.raises(ValueError, match="scene"):
+        choose_model(5.0, 1500.0, 0.5, stationary, scene="sideways", passage_map=passages)

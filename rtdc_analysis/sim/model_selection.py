@@ -21,6 +21,11 @@ soft ones. This module turns that into numbers and a decision:
     The axisymmetric result plus a correction: D_3d ≈ D_axi·(1 + c₀ + c₁·(r/h)² + c₂·D_axi)
     (h = half the channel width) fitted by least squares on the map, with
     its residual stated (max and RMS of the relative D error).
+:func:`passage_model_error`
+    For a passage simulated in both models: the relative D error of the
+    axisymmetric passage against the 3D one along x, the stretches of x where
+    it is within 1 % and 3 %, and the error in the relaxation time τ of the
+    inertia-ratio fit (§3.5).
 :func:`choose_model`
     The cheapest model whose expected error at (r, E) meets a tolerance:
     ``"axisymmetric"`` (seconds), ``"axisymmetric+correction"`` (same cost,
@@ -46,6 +51,8 @@ __all__ = [
     "choose_model",
     "table_deform",
     "default_error_map",
+    "passage_model_error",
+    "default_passage_map",
 ]
 
 #: typical wall time [s] of one stationary point on the 2-core machine, 1 thread, at each model's
@@ -213,16 +220,82 @@ def _interpolated_abs_error(error_map, radius_um, emodulus_pa, metric):
     return float(griddata(pts, np.abs(m[metric].to_numpy()), q, method="linear")[0])
 
 
+def passage_model_error(axisymmetric, square3d, *, tolerances=(0.01, 0.03), deform_floor_fraction: float = 0.2,
+                        tau_window_um=(10.0, 150.0)) -> dict:
+    """The axisymmetric passage against the 3D one (two :class:`~.result.SimulationResult` of one scene).
+
+    On the common stretch of x (800 points), where the 3D D exceeds
+    ``deform_floor_fraction`` of its maximum (the relative error of a near
+    sphere means nothing): ``deform_error_max`` = max |D_axi/D_3d − 1|,
+    ``deform_error_end`` at the last common x, ``within`` {tolerance: (x_from,
+    x_to) [µm] of the first and last x where the error is within it, and the
+    fraction of the stretch it covers}; ``tau_error`` = τ_axi/τ_3d − 1 of the
+    Kelvin–Voigt fit of the inertia ratio over ``tau_window_um`` (NaN when a
+    fit fails).
+    """
+    from rtdc_analysis.closedloop import fit_passage_curves
+
+    a, b = axisymmetric.measures, square3d.measures
+    lo, hi = max(a["x_um"].iloc[0], b["x_um"].iloc[0]), min(a["x_um"].iloc[-1], b["x_um"].iloc[-1])
+    if not hi > lo:
+        raise ValueError("the two passages have no stretch of x in common")
+    xs = np.linspace(lo, hi, 800)
+    da, db = np.interp(xs, a["x_um"], a["deform"]), np.interp(xs, b["x_um"], b["deform"])
+    big = db > deform_floor_fraction * db.max()
+    rel = np.abs(da / db - 1.0)
+    within = {}
+    for tol in tolerances:
+        ok = xs[big & (rel <= tol)]
+        within[tol] = (float(ok.min()) if ok.size else np.nan, float(ok.max()) if ok.size else np.nan,
+                       float(ok.size / max(int(big.sum()), 1)))
+
+    def tau(m):
+        fit = fit_passage_curves(m[["time_s", "x_um", "inert_ratio_raw"]], measures=("inert_ratio_sq",),
+                                 window_x_um=tau_window_um)
+        return float(fit["tau_s"].iloc[0]) if len(fit) else np.nan
+
+    return {"x_from_um": float(lo), "x_to_um": float(hi), "deform_error_max": float(np.max(rel[big])),
+            "deform_error_end": float(da[-1] / db[-1] - 1.0), "within": within,
+            "tau_error": tau(a) / tau(b) - 1.0}
+
+
+def default_passage_map() -> pd.DataFrame:
+    """The measured passage comparisons (benchmarks/bench_passage3d.py, "3D passage" in benchmarks/README.md):
+    per (scene, r, E, η) the axisymmetric passage's D error over the channel and its τ error."""
+    return pd.DataFrame(_OUR_PASSAGES, columns=["scene", "radius_um", "emodulus_pa", "viscosity_pa_s",
+                                                "deform_error", "tau_error"])
+
+
+def _passage_error(passage_map, scene, radius_um, emodulus_pa, metric):
+    """The measured error of the nearest compared passage within 0.5 µm and a factor 1.25 in E (else NaN)."""
+    m = passage_map[passage_map["scene"] == scene]
+    near = m[(np.abs(m["radius_um"] - radius_um) <= 0.5) & (np.abs(np.log(m["emodulus_pa"] / emodulus_pa))
+                                                              <= np.log(1.25))]
+    column = {"deform_error": "deform_error", "emodulus_error": "deform_error", "tau_error": "tau_error"}[metric]
+    values = np.abs(near[column].to_numpy(dtype=float))
+    return float(values.max()) if values.size and np.all(np.isfinite(values)) else np.nan
+
+
 def choose_model(radius_um: float, emodulus_pa: float, tolerance: float, error_map: pd.DataFrame, *,
-                 metric: str = "emodulus_error", correction: Optional[DeformCorrection] = None) -> ModelChoice:
-    """The cheapest stationary model whose expected error at (r, E) is within ``tolerance``.
+                 metric: str = "emodulus_error", correction: Optional[DeformCorrection] = None,
+                 scene: str = "stationary", passage_map: Optional[pd.DataFrame] = None) -> ModelChoice:
+    """The cheapest model whose expected error at (r, E) is within ``tolerance``.
 
     ``tolerance`` is relative (0.02 = 2 %) in ``metric`` (``"emodulus_error"``,
-    the default, or ``"deform_error"``). With a ``correction``, the corrected
-    axisymmetric model is offered when its stated residual (``max_error``, a
-    D error; in E it is about half of that as D ∝ E⁻², so the D residual is
-    used as a conservative bound for both metrics) is within the tolerance.
+    the default, or ``"deform_error"``; passages also ``"tau_error"``). With a
+    ``correction``, the corrected axisymmetric model is offered when its
+    stated residual (``max_error``, a D error; in E it is about half of that
+    as D ∝ E⁻², so the D residual is used as a conservative bound for both
+    metrics) is within the tolerance. ``scene`` "inflow"/"outflow": the
+    passage's error along the channel from ``passage_map`` (default
+    :func:`default_passage_map`), which must have a compared passage within
+    0.5 µm and a factor 1.25 in E, and be no smaller than the stationary
+    error of ``error_map`` (the passage ends in the stationary state); with
+    none, the 3D passage.
     """
+    if scene != "stationary":
+        return _choose_passage_model(radius_um, emodulus_pa, tolerance, error_map, metric, scene,
+                                     default_passage_map() if passage_map is None else passage_map)
     if metric not in _METRICS:
         raise ValueError(f"metric must be one of {_METRICS}, got {metric!r}")
     if not (np.isfinite(tolerance) and tolerance > 0):
@@ -245,6 +318,34 @@ def choose_model(radius_um: float, emodulus_pa: float, tolerance: float, error_m
                        + ("" if correction is None else
                           f" and the correction's residual {100 * correction.max_error:.3g} % too"),
                        MODEL_COST_S["square3d"])
+
+
+def _choose_passage_model(radius_um, emodulus_pa, tolerance, error_map, metric, scene, passage_map):
+    if scene not in ("inflow", "outflow"):
+        raise ValueError(f"scene must be 'stationary', 'inflow' or 'outflow', got {scene!r}")
+    if metric not in _METRICS + ("tau_error",):
+        raise ValueError(f"metric must be one of {_METRICS + ('tau_error',)}, got {metric!r}")
+    if not (np.isfinite(tolerance) and tolerance > 0):
+        raise ValueError(f"tolerance must be a positive fraction (0.02 = 2 %), got {tolerance!r}")
+    cost = 3600.0
+    err = _passage_error(passage_map, scene, radius_um, emodulus_pa, metric)
+    if not np.isfinite(err):
+        return ModelChoice("square3d", np.nan, f"no {scene} passage compared with 3D near (r, E) = ({radius_um:g} µm, "
+                           f"{emodulus_pa:g} Pa): no error estimate, so the 3D passage", cost)
+    if metric != "tau_error":
+        stationary = _interpolated_abs_error(error_map, radius_um, emodulus_pa, "deform_error")
+        if np.isfinite(stationary):
+            err = max(err, stationary)
+    if err <= tolerance:
+        return ModelChoice("axisymmetric", err, f"axisymmetric {scene} error {100 * err:.3g} % ≤ "
+                           f"{100 * tolerance:.3g} % (measured against the 3D passage)", 60.0)
+    return ModelChoice("square3d", 0.0, f"axisymmetric {scene} error {100 * err:.3g} % > {100 * tolerance:.3g} % "
+                       "(measured against the 3D passage)", cost)
+
+
+#: (scene, r µm, E Pa, η Pa s, max |D_axi/D_3d − 1| over the channel, τ_axi/τ_3d − 1) of
+#: `python benchmarks/bench_passage3d.py --report` (axisymmetric level 1 against 3D level 0)
+_OUR_PASSAGES: tuple = ()
 
 
 def default_error_map() -> pd.DataFrame:

@@ -1,15 +1,20 @@
 """The transient passage of a Kelvin–Voigt cell through the channel inlet or outlet (seed §3.2.3, §3.3.2, §3.4).
 
 ``"inflow"``: the undeformed sphere at rest at x = −100 µm in the wide inlet
-region of the axisymmetric funnel (:mod:`.funnel`), carried through the
-taper into the equivalent-radius channel and on to x = 300 µm (x = 0 at the
-channel inlet); the inflow is ramped up over the first steps (§3.2.3).
-``"outflow"``: the stationary shape (:mod:`.stationary`, the same cell mesh)
-at x = 250 µm with its Kelvin–Voigt state at rest, carried through the outlet
-taper into the wide outlet region (§3.4.1); where the stationary solver stops
-(large soft cells) the start is the shape an elastic cell settles into in the
-channel under this solver (``outflow_start``; the stationary shape does not
-depend on η_c).
+region, carried through the taper into the channel and on to x = 300 µm
+(x = 0 at the channel inlet); the inflow is ramped up over the first steps
+(§3.2.3). ``"outflow"``: the stationary shape (:mod:`.stationary`, the same
+cell mesh) at x = 250 µm with its Kelvin–Voigt state at rest, carried
+through the outlet taper into the wide outlet region (§3.4.1); where the
+stationary solver stops (large soft cells) the start is the shape an
+elastic cell settles into in the channel under this solver
+(``outflow_start``; the stationary shape does not depend on η_c).
+
+The geometry (:mod:`.passage_geometry`): ``"axisymmetric"``, the funnel of
+:mod:`.funnel` with the channel's equivalent radius; ``"square3d"``, the
+quarter of the real chip (square channel, tapers, the 20 µm depth) with the
+symmetry planes (3.16)–(3.17), cut to the stretch the cell passes
+(:mod:`.duct_domain`). Everything else is one stepper.
 
 What is modelled, and why no more (benchmarks/README.md, "Transient passage"):
 the fluid is quasi-static power-law Stokes (at Re ≈ 0.3 its own time scale
@@ -31,7 +36,7 @@ extension of :class:`~.meshtools.MeshMotion`, with the nodes on the walls
 parallel to the flow sliding along them (the channel section travels with
 the cell); when the moved mesh degrades below ``remesh_below`` (its smallest
 element Jacobian ratio), or a step inverts an element, gmsh meshes the fluid
-afresh around the cell (:func:`~.funnel.mesh_fluid_around_cell`) and the
+afresh around the cell (the geometry's ``fresh_fluid``) and the
 fluid field is carried over as the Newton start. On one mesh the
 factorisation of the last Jacobian is carried from step to step while it
 contracts (:func:`~.newton.newton`'s chord).
