@@ -91,6 +91,31 @@ class SegmentParams:
         Skip a frame that repeats the previous one (same camera frame number
         and identical pixels: .rtdc files store one image per event, so two
         cells in one frame give two identical images).
+    segmenter, watershed_bg_level
+        ``"thresh"``: the pixels below ``threshold`` (dcnum, Shape-In).
+        ``"watershed"`` (dcevent, older CytoShot files): a watershed of the
+        Sobel gradient of the corrected image between cell seeds (below
+        ``threshold``) and background seeds (within ±``watershed_bg_level``
+        grey levels of the background); it grows faint rims onto the seeds.
+    min_polygon_area_px
+        Objects need a pixel-centre polygon area above this [px²] (Shape-In's
+        "bin area min"; 0: no gate).
+    fill_outlines, outline_radius_px, outline_loss
+        Repair cells that the noise-removing opening cuts into fragments or
+        trims (granular cells with a thin dark rim and a background-bright
+        interior): the thresholded mask is also closed with an elliptic
+        kernel of radius ``outline_radius_px`` [px], hole-filled and opened
+        like the rest; where such an outline has lost more than
+        ``outline_loss`` of its area in the ordinary mask, the outline
+        replaces what lies inside it (its fragments become one event).
+        Counted as ``outlines_filled`` (``fragments_merged``: those made of
+        several objects).
+    split_touching, split_neck_ratio, split_min_radius_px
+        Split touching cells by a watershed of the distance transform where
+        the neck between two parts is narrower than ``split_neck_ratio`` times
+        the inscribed radius of the smaller part (two equal discs overlap by
+        less than ~1.6 radii apart); parts need an inscribed radius above
+        ``split_min_radius_px`` [px]. Counted as ``touching_split``.
     """
 
     threshold: float = -6.0
@@ -106,6 +131,15 @@ class SegmentParams:
     saturated_fraction: float = 0.2
     corrupt_level: float = 25.0
     skip_duplicates: bool = True
+    segmenter: str = "thresh"
+    watershed_bg_level: float = 3.0
+    min_polygon_area_px: float = 0.0
+    fill_outlines: bool = False
+    outline_radius_px: int = 2
+    outline_loss: float = 0.1
+    split_touching: bool = False
+    split_neck_ratio: float = 0.6
+    split_min_radius_px: float = 3.0
 
     def __post_init__(self):
         if not np.isfinite(self.threshold) or self.threshold >= 0:
@@ -120,6 +154,16 @@ class SegmentParams:
             raise InputError("kernel_radius_px, min_size_px and min_area_um must be >= 0")
         if not 0 < self.max_foreground_fraction <= 1:
             raise InputError("max_foreground_fraction must lie in (0, 1]")
+        if self.segmenter not in ("thresh", "watershed"):
+            raise InputError(f"segmenter must be 'thresh' or 'watershed', got {self.segmenter!r}")
+        if self.watershed_bg_level <= 0 or self.watershed_bg_level >= -self.threshold:
+            raise InputError("watershed_bg_level must lie in (0, -threshold)")
+        if self.outline_radius_px < 1 or not 0 < self.outline_loss < 1:
+            raise InputError("outline_radius_px must be >= 1 and outline_loss in (0, 1)")
+        if not 0 < self.split_neck_ratio < 1 or self.split_min_radius_px <= 0:
+            raise InputError("split_neck_ratio must lie in (0, 1) and split_min_radius_px > 0")
+        if self.min_polygon_area_px < 0:
+            raise InputError("min_polygon_area_px must be >= 0")
 
     def describe(self) -> dict:
         return dataclasses.asdict(self)
@@ -128,16 +172,18 @@ class SegmentParams:
         return dataclasses.replace(self, **changes)
 
 
-#: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate,
-#: ``"dcnum"`` = exactly dcnum (no debris gate), ``"shapein"`` = Shape-In's online
-#: segmentation (closing with a 5 × 5 ellipse), ``"dcevent"`` = the mask
-#: post-processing of dcevent's watershed segmenter (closing with a disk of radius 5;
-#: its watershed split of touching cells is not reproduced)
+#: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate +
+#: outline repair of fragmented cells, ``"dcnum"`` = exactly dcnum (no debris gate),
+#: ``"shapein"`` = Shape-In's online segmentation (closing with a 5 × 5 ellipse, polygon
+#: area > 10 px²), ``"dcevent"`` = dcevent's watershed segmenter (Sobel watershed
+#: between seeds, closing with a disk of radius 5), as in CytoShot files of 2023
 PRESETS = {
-    "default": SegmentParams(),
+    "default": SegmentParams(fill_outlines=True),
     "dcnum": SegmentParams(min_area_um=0.0),
-    "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0),
-    "dcevent": SegmentParams(morphology="close", kernel_radius_px=5, min_area_um=0.0),
+    "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0,
+                             min_polygon_area_px=10.0),
+    "dcevent": SegmentParams(segmenter="watershed", morphology="close", kernel_radius_px=5,
+                             min_area_um=0.0),
 }
 
 
@@ -164,7 +210,7 @@ COUNTERS = (
     "frames_corrupt", "frames_too_much_foreground", "frames_duplicate", "frames_segmented",
     "frames_empty",
     "frames_with_border_cut", "objects_too_small", "debris_dropped", "contour_errors",
-    "suspect_merged", "events",
+    "suspect_merged", "outlines_filled", "fragments_merged", "touching_split", "events",
 )
 
 
@@ -280,7 +326,7 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     frames = np.asarray(frames)
     n, h, w = frames.shape
     radius = int(params.kernel_radius_px) if params.morphology != "none" else 0
-    sep = max(1, radius)
+    sep = max(1, radius, params.outline_radius_px if params.fill_outlines else 0)
     per_part = (_MAX_TALL_ROWS - sep) // (h + sep)
     if per_part < 1:
         raise InputError(f"frames of {h} rows are too tall for the segmentation buffer")
@@ -330,6 +376,8 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     skip |= too_much
     mask[skip] = 0
     buf = tall.buf
+    if params.segmenter == "watershed":
+        _watershed_from_seeds(frames, bgc, params, mask, skip)
 
     if params.clear_border:
         before = tall.counts()
@@ -339,27 +387,12 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
         removed = before - tall.counts()
         counts["frames_with_border_cut"] = int((removed > params.min_size_px).sum())
     tall.set_ladder(0)
-    if params.fill_holes:
-        _fill_holes(tall)
-    if radius:
-        kernel = (disk_kernel(radius) if params.kernel_shape == "disk" else ellipse_kernel(radius))
-        # per-frame OpenCV semantics: outside the frame counts as set for erosion,
-        # unset for dilation
-        if params.morphology == "open":
-            tall.set_ladder(1)
-            eroded = cv2.erode(buf, kernel)
-            buf[...] = eroded
-            tall.set_ladder(0)
-            buf[...] = cv2.dilate(buf, kernel)
-        else:
-            tall.set_ladder(0)
-            dilated = cv2.dilate(buf, kernel)
-            buf[...] = dilated
-            tall.set_ladder(1)
-            buf[...] = cv2.erode(buf, kernel)
-        tall.set_ladder(0)
-        if params.morphology == "close" and params.fill_holes:
-            _fill_holes(tall)
+    raw = buf.copy() if params.fill_outlines else None
+    _clean(tall, params, params.morphology, radius, params.kernel_shape)
+    if params.fill_outlines:
+        _repair_outlines(tall, raw, params, radius, counts)
+    if params.split_touching:
+        _split_touching(tall, params, counts)
 
     conts, _ = cv2.findContours(buf, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if conts:
@@ -375,6 +408,8 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     order = np.argsort(first[:, 1] * (w + 2) + first[:, 0], kind="stable")
     pixels = _object_pixels(buf, pts, c_off, params.min_size_px)
     big = pixels > params.min_size_px
+    if params.min_polygon_area_px > 0:
+        big &= _polygon_area(pts, c_off) > params.min_polygon_area_px
     counts["objects_too_small"] = int((~big).sum())
     order = order[big[order]]
 
@@ -519,6 +554,142 @@ def _fill_holes(tall: _TallImage) -> None:
     cv2.floodFill(buf, None, (0, 0), 2, 0, 0, 4)
     # 2 = reachable background; everything else is a cell or a hole in one
     np.not_equal(buf, 2, out=buf.view(bool))
+
+
+def _morph(tall: _TallImage, kernel: np.ndarray, operation: str) -> None:
+    """Opening or closing of every frame of a tall image, with per-frame OpenCV semantics.
+
+    Outside the frame counts as set for erosion and as unset for dilation.
+    """
+    import cv2
+
+    buf = tall.buf
+    if operation == "open":
+        tall.set_ladder(1)
+        buf[...] = cv2.erode(buf, kernel)
+        tall.set_ladder(0)
+        buf[...] = cv2.dilate(buf, kernel)
+    else:
+        tall.set_ladder(0)
+        buf[...] = cv2.dilate(buf, kernel)
+        tall.set_ladder(1)
+        buf[...] = cv2.erode(buf, kernel)
+    tall.set_ladder(0)
+
+
+def _clean(tall: _TallImage, params: SegmentParams, morphology: str, radius: int,
+           shape: str) -> None:
+    """Fill holes, open or close, and fill the holes a closing made."""
+    if params.fill_holes:
+        _fill_holes(tall)
+    if radius and morphology != "none":
+        kernel = disk_kernel(radius) if shape == "disk" else ellipse_kernel(radius)
+        _morph(tall, kernel, morphology)
+        if morphology == "close" and params.fill_holes:
+            _fill_holes(tall)
+
+
+def _sobel_magnitude(img: np.ndarray) -> np.ndarray:
+    """Sobel gradient magnitude of every frame of (n, H, W) (skimage's ``sobel`` per frame)."""
+    from scipy import ndimage
+
+    smooth = np.array([1.0, 2.0, 1.0]) / 4.0
+    edge = np.array([1.0, 0.0, -1.0])
+    gy = ndimage.correlate1d(ndimage.correlate1d(img, edge, axis=1, mode="reflect"),
+                             smooth, axis=2, mode="reflect")
+    gx = ndimage.correlate1d(ndimage.correlate1d(img, smooth, axis=1, mode="reflect"),
+                             edge, axis=2, mode="reflect")
+    return np.sqrt((gx * gx + gy * gy) / 2.0)
+
+
+def _watershed_from_seeds(frames, bgc, params: SegmentParams, mask: np.ndarray,
+                          skip: np.ndarray) -> None:
+    """dcevent's watershed: flood the Sobel gradient from cell and background seeds.
+
+    Cell seeds: ``image − background − bg_off < threshold``; background seeds:
+    within ±``watershed_bg_level`` of the background. Writes the cell basins
+    into ``mask`` (frames flagged in ``skip`` stay empty).
+    """
+    from skimage.segmentation import watershed
+
+    todo = np.flatnonzero(~skip & mask.reshape(len(mask), -1).any(axis=1))
+    if todo.size == 0:
+        return
+    corr = (frames[todo].astype(np.float64) - bgc.images[bgc.which[todo]]
+            - bgc.bg_off[todo, None, None])
+    seeds = np.zeros(corr.shape, np.int32)
+    seeds[np.abs(corr) < params.watershed_bg_level] = 1
+    seeds[corr < params.threshold] = 2
+    # 4-connected within each frame, never across frames
+    conn = np.zeros((3, 3, 3), bool)
+    conn[1, 1, :] = conn[1, :, 1] = True
+    basins = watershed(_sobel_magnitude(corr), seeds, connectivity=conn)
+    mask[todo] = basins == 2
+
+
+def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, radius: int,
+                     counts: dict) -> None:
+    """Replace fragments and trimmed cells by their closed, hole-filled outline.
+
+    ``raw``: the thresholded buffer before cleaning. See :class:`SegmentParams`
+    (``fill_outlines``).
+    """
+    import cv2
+
+    outline = _TallImage(tall.n, tall.h, tall.w, tall.sep)
+    outline.buf[...] = raw
+    _morph(outline, ellipse_kernel(params.outline_radius_px), "close")
+    _clean(outline, params, params.morphology, radius, params.kernel_shape)
+    n_out, lab = cv2.connectedComponents(outline.buf, connectivity=8, ltype=cv2.CV_32S)
+    if n_out <= 1:
+        return
+    buf = tall.buf
+    kept = buf.astype(bool)
+    area_out = np.bincount(lab.ravel(), minlength=n_out)
+    area_kept = np.bincount(lab[kept], minlength=n_out)
+    replace = (area_kept > 0) & (area_out - area_kept > params.outline_loss * area_out)
+    replace[0] = False
+    if not replace.any():
+        return
+    counts["outlines_filled"] += int(replace.sum())
+    n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
+    pairs = np.unique(lab[kept].astype(np.int64) * n_obj + obj[kept])
+    pieces = np.bincount(pairs // n_obj, minlength=n_out)
+    counts["fragments_merged"] += int((replace & (pieces > 1)).sum())
+    buf[replace[lab]] = 1
+
+
+def _split_touching(tall: _TallImage, params: SegmentParams, counts: dict) -> None:
+    """Cut objects with several distance-transform maxima along the watershed lines.
+
+    A maximum counts when it stands above the saddle to any higher one by the
+    factor 1/``split_neck_ratio``: the h-maxima of the log distance with
+    h = −log(ratio), distances clipped below at ``split_min_radius_px``.
+    """
+    import cv2
+    from skimage.morphology import h_maxima
+    from skimage.segmentation import watershed
+
+    buf = tall.buf
+    dist = cv2.distanceTransform(buf, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    level = np.log(np.maximum(dist, np.float32(params.split_min_radius_px)))
+    peaks = h_maxima(level, -np.log(params.split_neck_ratio)).astype(np.uint8)
+    peaks[dist <= params.split_min_radius_px] = 0
+    _, seeds = cv2.connectedComponents(peaks, connectivity=8, ltype=cv2.CV_32S)
+    n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
+    on = seeds > 0
+    pairs = np.unique(obj[on].astype(np.int64) * (seeds.max() + 1) + seeds[on])
+    per_obj = np.bincount(pairs // (seeds.max() + 1), minlength=n_obj)
+    multi = per_obj > 1
+    multi[0] = False
+    if not multi.any():
+        return
+    region = multi[obj]
+    basins = watershed(-dist, np.where(region, seeds, 0), mask=region)
+    # cut the lower label wherever a higher one is an 8-neighbour: the parts separate
+    higher = cv2.dilate(basins.astype(np.float32), np.ones((3, 3), np.uint8))
+    buf[region & (higher > basins)] = 0
+    counts["touching_split"] += int(multi.sum())
 
 
 def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
