@@ -40,6 +40,7 @@ __all__ = [
     "StoredBackground",
     "make_background",
     "median_image",
+    "median_without_cells",
     "brightness_offset",
     "OFFSET_ROWS",
 ]
@@ -121,7 +122,8 @@ class SparseMedianBackground(Background):
     @classmethod
     def compute(cls, stack, *, kernel_size: int = 200, split_time_s: float = 1.0,
                 thresh_cleansing: float = 0.0, frac_cleansing: float = 0.8,
-                offset_correction: bool = True, progress=None) -> "SparseMedianBackground":
+                offset_correction: bool = True, exclude_cells: bool = False,
+                progress=None) -> "SparseMedianBackground":
         """Median backgrounds of an :class:`~rtdc_analysis.io.stacks.ImageStack`.
 
         ``kernel_size`` frames per median image, one image every
@@ -129,7 +131,10 @@ class SparseMedianBackground(Background):
         the frame rate). Cleansing drops the median images whose channel
         profile stands out (cells in most of the window): with
         ``thresh_cleansing = 0`` a fixed fraction ``1 − frac_cleansing`` is
-        dropped; ``frac_cleansing = 1`` disables it.
+        dropped; ``frac_cleansing = 1`` disables it. ``exclude_cells``: the
+        median of each pixel over the frames where no cell covers it (see
+        :func:`median_without_cells`; for stacks of a few event images, where
+        cells cover the channel centre in many of them).
         """
         n = stack.n_frames
         if n == 0:
@@ -163,6 +168,8 @@ class SparseMedianBackground(Background):
             if bad.any() and (~bad).sum() >= 1:
                 frames = frames[~bad]
             images[i] = median_image(frames)
+            if exclude_cells:
+                images[i] = median_without_cells(frames, images[i])
 
         used = _cleanse(images, thresh_cleansing, frac_cleansing)
         kept_times = step_times[used]
@@ -179,6 +186,7 @@ class SparseMedianBackground(Background):
                   "thresh_cleansing": float(thresh_cleansing),
                   "frac_cleansing": float(frac_cleansing),
                   "offset_correction": bool(offset_correction),
+                  "exclude_cells": bool(exclude_cells),
                   "n_images": int(len(images)), "n_images_cleansed": int((~used).sum())}
         return cls(images=images, frame_to_image=frame_to_image,
                    offset_correction=offset_correction, params=params)
@@ -192,6 +200,26 @@ class SparseMedianBackground(Background):
         else:
             bg_off = np.zeros(len(which))
         return BackgroundChunk(images, which.astype(np.int64), bg_off)
+
+
+def median_without_cells(frames: np.ndarray, median: np.ndarray, level: float = 4.0,
+                         grow_px: int = 3) -> np.ndarray:
+    """Per-pixel median over the frames where the pixel is not part of a cell.
+
+    Cell pixels: darker than ``median`` by more than ``level`` grey levels,
+    grown by ``grow_px`` [px] in every frame. Pixels covered in every frame
+    keep ``median``.
+    """
+    from scipy import ndimage
+
+    cell = frames.astype(np.int16) < median.astype(np.int16) - level
+    size = (1, 2 * grow_px + 1, 2 * grow_px + 1)
+    cell = ndimage.maximum_filter(cell.view(np.uint8), size=size).astype(bool)
+    values = np.where(cell, np.float32(np.nan), frames.astype(np.float32))
+    covered = cell.all(axis=0)
+    values[:, covered] = 0  # no all-NaN slices
+    out = np.rint(np.nanmedian(values, axis=0))
+    return np.where(covered, median, out).astype(np.uint8)
 
 
 def _cleanse(images: np.ndarray, thresh_cleansing: float, frac_cleansing: float) -> np.ndarray:

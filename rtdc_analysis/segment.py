@@ -110,11 +110,17 @@ class SegmentParams:
         replaces what lies inside it (its fragments become one event).
         Counted as ``outlines_filled`` (``fragments_merged``: those made of
         several objects).
+    background_offset, background_exclude_cells
+        For backgrounds computed from the frames (not stored ones): follow
+        the frame brightness (``bg_off``; ``None``: the model's default) and
+        take each pixel's median only over the frames where no cell covers
+        it. Shape-In subtracts no brightness offset; its own background has
+        no cells in it, unlike a median of a few event images.
     split_touching, split_neck_ratio, split_min_radius_px
         Split touching cells by a watershed of the distance transform where
         the neck between two parts is narrower than ``split_neck_ratio`` times
-        the inscribed radius of the smaller part (two equal discs overlap by
-        less than ~1.6 radii apart); parts need an inscribed radius above
+        the inscribed radius of the smaller part (0.6: two equal discs whose
+        centres are more than 1.6 radii apart); parts need an inscribed radius above
         ``split_min_radius_px`` [px]. Counted as ``touching_split``.
     """
 
@@ -137,6 +143,8 @@ class SegmentParams:
     fill_outlines: bool = False
     outline_radius_px: int = 2
     outline_loss: float = 0.1
+    background_offset: bool | None = None
+    background_exclude_cells: bool = False
     split_touching: bool = False
     split_neck_ratio: float = 0.6
     split_min_radius_px: float = 3.0
@@ -181,7 +189,8 @@ PRESETS = {
     "default": SegmentParams(fill_outlines=True),
     "dcnum": SegmentParams(min_area_um=0.0),
     "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0,
-                             min_polygon_area_px=10.0),
+                             min_polygon_area_px=10.0, background_offset=False,
+                             background_exclude_cells=True),
     "dcevent": SegmentParams(segmenter="watershed", morphology="close", kernel_radius_px=5,
                              min_area_um=0.0),
 }
@@ -980,7 +989,8 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         from tqdm.auto import tqdm
 
         bar = tqdm
-    bg = make_background(stack, background, progress=bar, **(background_kwargs or {}))
+    bg = make_background(stack, background, progress=bar,
+                         **_background_defaults(stack, background, params, background_kwargs))
     stop = stack.n_frames if stop is None else min(stop, stack.n_frames)
     if chunk_size is None:
         h, w = stack.frame_shape
@@ -1010,6 +1020,21 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         pbar.close()
     stack.close()
     return _combine(results, stack, bg, params, px, t0, keep_masks)
+
+
+def _background_defaults(stack, background, params: SegmentParams, kwargs) -> dict:
+    """Background keyword arguments: the caller's, completed from the parameters."""
+    kw = dict(kwargs or {})
+    if not isinstance(background, str):
+        return kw
+    method = background
+    if method == "auto":
+        method = "stored" if stack.has_background else "sparsemed"
+    if method in ("sparsemed", "rollmed") and params.background_offset is not None:
+        kw.setdefault("offset_correction", params.background_offset)
+    if method == "sparsemed" and params.background_exclude_cells:
+        kw.setdefault("exclude_cells", True)
+    return kw
 
 
 def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
