@@ -107,7 +107,9 @@ class SegmentParams:
         kernel of radius ``outline_radius_px`` [px], hole-filled and opened
         like the rest; where such an outline has lost more than
         ``outline_loss`` of its area in the ordinary mask, the outline
-        replaces what lies inside it (its fragments become one event).
+        replaces what lies inside it (its fragments become one event), if
+        something of it was left or it is a ring (hole filling made more than
+        30 % of it).
         Counted as ``outlines_filled`` (``fragments_merged``: those made of
         several objects).
     background_offset, background_exclude_cells
@@ -119,8 +121,8 @@ class SegmentParams:
     split_touching, split_neck_ratio, split_min_radius_px
         Split touching cells by a watershed of the distance transform where
         the neck between two parts is narrower than ``split_neck_ratio`` times
-        the inscribed radius of the smaller part (0.6: two equal discs whose
-        centres are more than 1.6 radii apart); parts need an inscribed radius above
+        the inscribed radius of the smaller part (0.7: two equal discs whose
+        centres are more than ~1.5 radii apart); parts need an inscribed radius above
         ``split_min_radius_px`` [px]. Counted as ``touching_split``.
     """
 
@@ -146,7 +148,7 @@ class SegmentParams:
     background_offset: bool | None = None
     background_exclude_cells: bool = False
     split_touching: bool = False
-    split_neck_ratio: float = 0.6
+    split_neck_ratio: float = 0.7
     split_min_radius_px: float = 3.0
 
     def __post_init__(self):
@@ -636,6 +638,10 @@ def _watershed_from_seeds(frames, bgc, params: SegmentParams, mask: np.ndarray,
     mask[todo] = basins == 2
 
 
+#: an outline whose hole filling added more than this fraction is a ring (a cell)
+_RING_INTERIOR = 0.3
+
+
 def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, radius: int,
                      counts: dict) -> None:
     """Replace fragments and trimmed cells by their closed, hole-filled outline.
@@ -648,6 +654,7 @@ def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, r
     outline = _TallImage(tall.n, tall.h, tall.w, tall.sep)
     outline.buf[...] = raw
     _morph(outline, ellipse_kernel(params.outline_radius_px), "close")
+    closed = outline.buf.astype(bool)
     _clean(outline, params, params.morphology, radius, params.kernel_shape)
     n_out, lab = cv2.connectedComponents(outline.buf, connectivity=8, ltype=cv2.CV_32S)
     if n_out <= 1:
@@ -656,7 +663,9 @@ def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, r
     kept = buf.astype(bool)
     area_out = np.bincount(lab.ravel(), minlength=n_out)
     area_kept = np.bincount(lab[kept], minlength=n_out)
-    replace = (area_kept > 0) & (area_out - area_kept > params.outline_loss * area_out)
+    # a ring: a closed rim around an interior as bright as the background
+    ring = area_out - np.bincount(lab[closed], minlength=n_out) > _RING_INTERIOR * area_out
+    replace = ((area_kept > 0) | ring) & (area_out - area_kept > params.outline_loss * area_out)
     replace[0] = False
     if not replace.any():
         return
@@ -672,17 +681,20 @@ def _split_touching(tall: _TallImage, params: SegmentParams, counts: dict) -> No
     """Cut objects with several distance-transform maxima along the watershed lines.
 
     A maximum counts when it stands above the saddle to any higher one by the
-    factor 1/``split_neck_ratio``: the h-maxima of the log distance with
+    factor 1/``split_neck_ratio``: the regional maxima of the h-maxima
+    transform (reconstruction of f − h under f) of the log distance f with
     h = −log(ratio), distances clipped below at ``split_min_radius_px``.
     """
     import cv2
-    from skimage.morphology import h_maxima
+    from skimage.morphology import local_maxima, reconstruction
     from skimage.segmentation import watershed
 
     buf = tall.buf
     dist = cv2.distanceTransform(buf, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    level = np.log(np.maximum(dist, np.float32(params.split_min_radius_px)))
-    peaks = h_maxima(level, -np.log(params.split_neck_ratio)).astype(np.uint8)
+    level = np.log(np.maximum(dist, np.float32(params.split_min_radius_px))).astype(np.float64)
+    h = -np.log(params.split_neck_ratio)
+    flat = reconstruction(level - h, level, method="dilation")
+    peaks = local_maxima(flat, connectivity=2, allow_borders=True).astype(np.uint8)
     peaks[dist <= params.split_min_radius_px] = 0
     _, seeds = cv2.connectedComponents(peaks, connectivity=8, ltype=cv2.CV_32S)
     n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
@@ -782,7 +794,14 @@ class SegmentResult:
                      f"cells cut by the border in {r['frames_with_border_cut']} frames")
         if r["suspect_merged"]:
             lines.append(f"{r['suspect_merged']} events look like touching cells "
-                         f"(convex-hull/raw area > 1.1)")
+                         f"(convex-hull/raw area > 1.1)"
+                         + ("" if self.params.split_touching else "; --split-touching splits "
+                            "those joined by a narrow neck"))
+        if r["outlines_filled"]:
+            lines.append(f"{r['outlines_filled']} cells filled from their closed outline "
+                         f"({r['fragments_merged']} of them were fragments)")
+        if r["touching_split"]:
+            lines.append(f"{r['touching_split']} objects split into touching cells")
         if r["contour_errors"]:
             lines.append(f"{r['contour_errors']} contours could not be measured (NaN, reason in "
                          f"'error')")

@@ -62,9 +62,10 @@ def add_arguments(parser) -> None:
     seg = parser.add_argument_group("segmentation")
     seg.add_argument("--preset", choices=("default", "dcnum", "shapein", "dcevent"),
                      default="default",
-                     help="default: dcnum's threshold segmenter plus the 2 µm² debris gate; "
-                     "dcnum: exactly dcnum; shapein: Shape-In's online segmentation; "
-                     "dcevent: closing with a 5 px disk as dcevent (older CytoShot files)")
+                     help="default: dcnum's threshold segmenter plus the 2 µm² debris gate and "
+                     "the repair of fragmented cells; dcnum: exactly dcnum; shapein: Shape-In's "
+                     "online segmentation; dcevent: dcevent's watershed segmenter (CytoShot "
+                     "files of 2023)")
     seg.add_argument("--threshold", type=float,
                      help="grey levels below the background that count as cell (default -6)")
     seg.add_argument("--kernel-radius-px", type=int,
@@ -74,6 +75,11 @@ def add_arguments(parser) -> None:
                      help="smaller events are debris [µm²] (default 2; 0 keeps all)")
     seg.add_argument("--keep-border", action="store_true",
                      help="keep objects that touch the image border (cut cells)")
+    seg.add_argument("--split-touching", action="store_true",
+                     help="split touching cells where a narrow neck joins them (watershed of "
+                     "the distance transform)")
+    seg.add_argument("--no-fill-outlines", action="store_true",
+                     help="do not replace fragments of one cell by its closed outline")
     out = parser.add_argument_group("output")
     out.add_argument("--save-masks", action="store_true",
                      help="store one mask image per event (large files)")
@@ -108,6 +114,10 @@ def _params(args):
         changes["min_area_um"] = args.min_area_um
     if args.keep_border:
         changes["clear_border"] = False
+    if args.split_touching:
+        changes["split_touching"] = True
+    if args.no_fill_outlines:
+        changes["fill_outlines"] = False
     return p.replace(**changes) if changes else p
 
 
