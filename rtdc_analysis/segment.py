@@ -1175,7 +1175,7 @@ def _metadata(stack, params, bg, px, counts) -> dict:
     meta["experiment:event count"] = int(counts["events"])
     p = params.describe()
     for k, v in p.items():
-        meta[f"user:segment {k}"] = v if not isinstance(v, bool) else str(v)
+        meta[f"user:segment {k}"] = str(v) if v is None or isinstance(v, bool) else v
     for k, v in bg.describe().items():
         meta[f"user:background {k}"] = v if not isinstance(v, bool) else str(v)
     meta["user:segment source"] = str(stack.path) if stack.path else "array"
