@@ -121,8 +121,9 @@ class SegmentParams:
     split_touching, split_neck_ratio, split_min_radius_px
         Split touching cells by a watershed of the distance transform where
         the neck between two parts is narrower than ``split_neck_ratio`` times
-        the inscribed radius of the smaller part (0.7: two equal discs whose
-        centres are more than ~1.5 radii apart); parts need an inscribed radius above
+        the object's largest inscribed radius (0.7: two equal discs whose
+        centres are more than ~1.5 radii apart) and the smaller part reaches
+        past that too; parts need an inscribed radius above
         ``split_min_radius_px`` [px]. Counted as ``touching_split``.
     """
 
@@ -260,13 +261,18 @@ class _TallImage:
         self.buf[:, 0] = value
         self.buf[:, -1] = value
 
-    def counts(self) -> np.ndarray:
-        """Set pixels per frame (the ladder must be 0)."""
+    def counts(self, buf: np.ndarray | None = None) -> np.ndarray:
+        """Set pixels per frame of ``buf`` (default: this image; the ladder must be 0)."""
         import cv2
 
-        blocks = self.buf[self.sep:].reshape(self.n, self.stride, self.w + 2)
+        buf = self.buf if buf is None else buf
+        blocks = buf[self.sep:].reshape(self.n, self.stride, self.w + 2)
         # OpenCV's popcount beats a numpy reduction over uint8 by ~4×
         return np.fromiter((cv2.countNonZero(b) for b in blocks), np.int64, self.n)
+
+    def frames_of(self, buf: np.ndarray) -> np.ndarray:
+        """The (n, H, W) frame view of another buffer of this layout."""
+        return buf[self.sep:].reshape(self.n, self.stride, self.w + 2)[:, :self.h, 1:self.w + 1]
 
     def frame_and_row(self, y: np.ndarray):
         yy = y - self.sep
@@ -652,66 +658,103 @@ def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, r
     import cv2
 
     outline = _TallImage(tall.n, tall.h, tall.w, tall.sep)
-    outline.buf[...] = raw
+    obuf = outline.buf
+    obuf[...] = raw
     _morph(outline, ellipse_kernel(params.outline_radius_px), "close")
-    closed = outline.buf.astype(bool)
-    _clean(outline, params, params.morphology, radius, params.kernel_shape)
-    n_out, lab = cv2.connectedComponents(outline.buf, connectivity=8, ltype=cv2.CV_32S)
-    if n_out <= 1:
+    closed = obuf.copy()
+    _fill_holes(outline)
+    if radius and params.morphology != "none":
+        kernel = (disk_kernel(radius) if params.kernel_shape == "disk"
+                  else ellipse_kernel(radius))
+        _morph(outline, kernel, params.morphology)
+        if params.morphology == "close":
+            _fill_holes(outline)
+    diff = cv2.subtract(obuf, tall.buf)
+    # only frames where the outline holds more than a smallest object beyond the mask
+    sel = np.flatnonzero(tall.counts(diff) > params.min_size_px)
+    if sel.size == 0:
         return
-    buf = tall.buf
-    kept = buf.astype(bool)
-    area_out = np.bincount(lab.ravel(), minlength=n_out)
-    area_kept = np.bincount(lab[kept], minlength=n_out)
+    sub = _TallImage(len(sel), tall.h, tall.w, tall.sep)
+    sub.frames[...] = outline.frames[sel]
+    obuf = sub.buf
+    kept_buf = np.zeros_like(obuf)
+    sub.frames_of(kept_buf)[...] = tall.frames[sel]
+    closed_buf = np.zeros_like(obuf)
+    sub.frames_of(closed_buf)[...] = outline.frames_of(closed)[sel]
+    lost = _nonzero_yx(cv2.subtract(obuf, kept_buf))
+    if lost is None:
+        return
+    n_out, lab = cv2.connectedComponents(obuf, connectivity=8, ltype=cv2.CV_32S)
+    loss = np.bincount(lab[lost], minlength=n_out)
+    kept = _nonzero_yx(kept_buf)
+    area_out = loss + (np.bincount(lab[kept], minlength=n_out) if kept is not None else 0)
+    filled = _nonzero_yx(cv2.subtract(obuf, closed_buf))
+    interior = (np.bincount(lab[filled], minlength=n_out) if filled is not None
+                else np.zeros(n_out, np.int64))
     # a ring: a closed rim around an interior as bright as the background
-    ring = area_out - np.bincount(lab[closed], minlength=n_out) > _RING_INTERIOR * area_out
-    replace = ((area_kept > 0) | ring) & (area_out - area_kept > params.outline_loss * area_out)
+    ring = interior > _RING_INTERIOR * area_out
+    replace = ((loss < area_out) | ring) & (loss > params.outline_loss * area_out)
     replace[0] = False
     if not replace.any():
         return
     counts["outlines_filled"] += int(replace.sum())
-    n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
-    pairs = np.unique(lab[kept].astype(np.int64) * n_obj + obj[kept])
-    pieces = np.bincount(pairs // n_obj, minlength=n_out)
-    counts["fragments_merged"] += int((replace & (pieces > 1)).sum())
-    buf[replace[lab]] = 1
+    if kept is not None:
+        n_obj, obj = cv2.connectedComponents(kept_buf, connectivity=8, ltype=cv2.CV_32S)
+        pairs = np.unique(lab[kept].astype(np.int64) * n_obj + obj[kept])
+        pieces = np.bincount(pairs // n_obj, minlength=n_out)
+        counts["fragments_merged"] += int((replace & (pieces > 1)).sum())
+    kept_buf[replace[lab]] = 1
+    tall.frames[sel] = sub.frames_of(kept_buf)
+
+
+def _nonzero_yx(img: np.ndarray):
+    """(rows, columns) of the set pixels of a uint8 image, or None (OpenCV: fast when sparse)."""
+    import cv2
+
+    pts = cv2.findNonZero(img)
+    if pts is None:
+        return None
+    pts = pts.reshape(-1, 2)
+    return pts[:, 1], pts[:, 0]
 
 
 def _split_touching(tall: _TallImage, params: SegmentParams, counts: dict) -> None:
-    """Cut objects with several distance-transform maxima along the watershed lines.
+    """Cut objects made of several cores along the watershed lines of their distance map.
 
-    A maximum counts when it stands above the saddle to any higher one by the
-    factor 1/``split_neck_ratio``: the regional maxima of the h-maxima
-    transform (reconstruction of f − h under f) of the log distance f with
-    h = −log(ratio), distances clipped below at ``split_min_radius_px``.
+    A core: the pixels farther from the background than ``split_neck_ratio``
+    times the object's largest inscribed radius (and than
+    ``split_min_radius_px``). Two parts joined by a neck narrower than that
+    have one core each; a single cell, however elongated, has one.
     """
     import cv2
-    from skimage.morphology import local_maxima, reconstruction
     from skimage.segmentation import watershed
 
     buf = tall.buf
-    dist = cv2.distanceTransform(buf, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    level = np.log(np.maximum(dist, np.float32(params.split_min_radius_px))).astype(np.float64)
-    h = -np.log(params.split_neck_ratio)
-    flat = reconstruction(level - h, level, method="dilation")
-    peaks = local_maxima(flat, connectivity=2, allow_borders=True).astype(np.uint8)
-    peaks[dist <= params.split_min_radius_px] = 0
-    _, seeds = cv2.connectedComponents(peaks, connectivity=8, ltype=cv2.CV_32S)
+    on = _nonzero_yx(buf)
+    if on is None:
+        return
+    dist = cv2.distanceTransform(buf, cv2.DIST_L2, cv2.DIST_MASK_5)
     n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
-    on = seeds > 0
-    pairs = np.unique(obj[on].astype(np.int64) * (seeds.max() + 1) + seeds[on])
-    per_obj = np.bincount(pairs // (seeds.max() + 1), minlength=n_obj)
-    multi = per_obj > 1
+    peak = np.zeros(n_obj, np.float32)
+    np.maximum.at(peak, obj[on], dist[on])
+    core = np.zeros(buf.shape, np.uint8)
+    core[on] = (dist[on] > params.split_neck_ratio * peak[obj[on]]) \
+        & (dist[on] > params.split_min_radius_px)
+    n_core, cores = cv2.connectedComponents(core, connectivity=8, ltype=cv2.CV_32S)
+    yx = _nonzero_yx(core)
+    if yx is None:
+        return
+    pairs = np.unique(obj[yx].astype(np.int64) * n_core + cores[yx])
+    multi = np.bincount(pairs // n_core, minlength=n_obj) > 1
     multi[0] = False
     if not multi.any():
         return
     region = multi[obj]
-    basins = watershed(-dist, np.where(region, seeds, 0), mask=region)
+    basins = watershed(-dist, np.where(region, cores, 0), mask=region)
     # cut the lower label wherever a higher one is an 8-neighbour: the parts separate
     higher = cv2.dilate(basins.astype(np.float32), np.ones((3, 3), np.uint8))
     buf[region & (higher > basins)] = 0
     counts["touching_split"] += int(multi.sum())
-
 
 def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     """Mean and SD of the raw and background-corrected grey values inside each mask."""
