@@ -17,6 +17,14 @@ The default pipeline is dcnum's ``thresh`` segmenter, step by step:
 7. the pixel-centre contour of each event (as dclab/dcnum) and its measures
    from :func:`rtdc_analysis.contour.measure`.
 
+The default adds the outline repair (``fill_outlines``): where the opening
+cuts a cell into fragments or trims it (a granular cell whose thin dark rim
+surrounds an interior as bright as the background), its closed, hole-filled
+outline replaces the pieces. ``split_touching`` cuts touching cells apart
+along a watershed of the distance map. The presets ``"shapein"`` and
+``"dcevent"`` reproduce the masks those tools stored (``"dcevent"`` replaces
+step 2 by a Sobel watershed between seeds, see :class:`SegmentParams`).
+
 Speed comes from treating a whole chunk of frames as **one tall image**: the
 frames are stacked with a blank separator row, so each OpenCV call (flood
 fill, erosion, dilation, connected components, contour tracing) runs once per
@@ -1015,7 +1023,7 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         ``background_kwargs`` go to it (``kernel_size``, ``split_time_s``…).
     params
         :class:`SegmentParams` or a preset name (``"default"``, ``"dcnum"``,
-        ``"shapein"``).
+        ``"shapein"``, ``"dcevent"``; see :data:`PRESETS`).
     pixel_size_um, frame_rate_hz
         [µm/px], [Hz]: override or supply what the file stores; the pixel
         size is required.
