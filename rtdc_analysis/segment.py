@@ -17,6 +17,14 @@ The default pipeline is dcnum's ``thresh`` segmenter, step by step:
 7. the pixel-centre contour of each event (as dclab/dcnum) and its measures
    from :func:`rtdc_analysis.contour.measure`.
 
+The default adds the outline repair (``fill_outlines``): where the opening
+cuts a cell into fragments or trims it (a granular cell whose thin dark rim
+surrounds an interior as bright as the background), its closed, hole-filled
+outline replaces the pieces. ``split_touching`` cuts touching cells apart
+along a watershed of the distance map. The presets ``"shapein"`` and
+``"dcevent"`` reproduce the masks those tools stored (``"dcevent"`` replaces
+step 2 by a Sobel watershed between seeds, see :class:`SegmentParams`).
+
 Speed comes from treating a whole chunk of frames as **one tall image**: the
 frames are stacked with a blank separator row, so each OpenCV call (flood
 fill, erosion, dilation, connected components, contour tracing) runs once per
@@ -91,6 +99,40 @@ class SegmentParams:
         Skip a frame that repeats the previous one (same camera frame number
         and identical pixels: .rtdc files store one image per event, so two
         cells in one frame give two identical images).
+    segmenter, watershed_bg_level
+        ``"thresh"``: the pixels below ``threshold`` (dcnum, Shape-In).
+        ``"watershed"`` (dcevent, older CytoShot files): a watershed of the
+        Sobel gradient of the corrected image between cell seeds (below
+        ``threshold``) and background seeds (within ±``watershed_bg_level``
+        grey levels of the background); it grows faint rims onto the seeds.
+    min_polygon_area_px
+        Objects need a pixel-centre polygon area above this [px²] (Shape-In's
+        "bin area min"; 0: no gate).
+    fill_outlines, outline_radius_px, outline_loss
+        Repair cells that the noise-removing opening cuts into fragments or
+        trims (granular cells with a thin dark rim and a background-bright
+        interior): the thresholded mask is also closed with an elliptic
+        kernel of radius ``outline_radius_px`` [px], hole-filled and opened
+        like the rest; where such an outline has lost more than
+        ``outline_loss`` of its area in the ordinary mask, the outline
+        replaces what lies inside it (its fragments become one event), if
+        something of it was left or it is a ring (hole filling made more than
+        30 % of it).
+        Counted as ``outlines_filled`` (``fragments_merged``: those made of
+        several objects).
+    background_offset, background_exclude_cells
+        For backgrounds computed from the frames (not stored ones): follow
+        the frame brightness (``bg_off``; ``None``: the model's default) and
+        take each pixel's median only over the frames where no cell covers
+        it. Shape-In subtracts no brightness offset; its own background has
+        no cells in it, unlike a median of a few event images.
+    split_touching, split_neck_ratio, split_min_radius_px
+        Split touching cells by a watershed of the distance transform where
+        the neck between two parts is narrower than ``split_neck_ratio`` times
+        the object's largest inscribed radius (0.7: two equal discs whose
+        centres are more than ~1.5 radii apart) and the smaller part reaches
+        past that too; parts need an inscribed radius above
+        ``split_min_radius_px`` [px]. Counted as ``touching_split``.
     """
 
     threshold: float = -6.0
@@ -106,6 +148,17 @@ class SegmentParams:
     saturated_fraction: float = 0.2
     corrupt_level: float = 25.0
     skip_duplicates: bool = True
+    segmenter: str = "thresh"
+    watershed_bg_level: float = 3.0
+    min_polygon_area_px: float = 0.0
+    fill_outlines: bool = False
+    outline_radius_px: int = 2
+    outline_loss: float = 0.1
+    background_offset: bool | None = None
+    background_exclude_cells: bool = False
+    split_touching: bool = False
+    split_neck_ratio: float = 0.7
+    split_min_radius_px: float = 3.0
 
     def __post_init__(self):
         if not np.isfinite(self.threshold) or self.threshold >= 0:
@@ -120,6 +173,16 @@ class SegmentParams:
             raise InputError("kernel_radius_px, min_size_px and min_area_um must be >= 0")
         if not 0 < self.max_foreground_fraction <= 1:
             raise InputError("max_foreground_fraction must lie in (0, 1]")
+        if self.segmenter not in ("thresh", "watershed"):
+            raise InputError(f"segmenter must be 'thresh' or 'watershed', got {self.segmenter!r}")
+        if self.watershed_bg_level <= 0 or self.watershed_bg_level >= -self.threshold:
+            raise InputError("watershed_bg_level must lie in (0, -threshold)")
+        if self.outline_radius_px < 1 or not 0 < self.outline_loss < 1:
+            raise InputError("outline_radius_px must be >= 1 and outline_loss in (0, 1)")
+        if not 0 < self.split_neck_ratio < 1 or self.split_min_radius_px <= 0:
+            raise InputError("split_neck_ratio must lie in (0, 1) and split_min_radius_px > 0")
+        if self.min_polygon_area_px < 0:
+            raise InputError("min_polygon_area_px must be >= 0")
 
     def describe(self) -> dict:
         return dataclasses.asdict(self)
@@ -128,16 +191,19 @@ class SegmentParams:
         return dataclasses.replace(self, **changes)
 
 
-#: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate,
-#: ``"dcnum"`` = exactly dcnum (no debris gate), ``"shapein"`` = Shape-In's online
-#: segmentation (closing with a 5 × 5 ellipse), ``"dcevent"`` = the mask
-#: post-processing of dcevent's watershed segmenter (closing with a disk of radius 5;
-#: its watershed split of touching cells is not reproduced)
+#: named parameter sets: ``"default"`` = dcnum's thresh segmenter + the debris gate +
+#: outline repair of fragmented cells, ``"dcnum"`` = exactly dcnum (no debris gate),
+#: ``"shapein"`` = Shape-In's online segmentation (closing with a 5 × 5 ellipse, polygon
+#: area > 10 px²), ``"dcevent"`` = dcevent's watershed segmenter (Sobel watershed
+#: between seeds, closing with a disk of radius 5), as in CytoShot files of 2023
 PRESETS = {
-    "default": SegmentParams(),
+    "default": SegmentParams(fill_outlines=True),
     "dcnum": SegmentParams(min_area_um=0.0),
-    "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0),
-    "dcevent": SegmentParams(morphology="close", kernel_radius_px=5, min_area_um=0.0),
+    "shapein": SegmentParams(morphology="close", kernel_shape="ellipse", min_area_um=0.0,
+                             min_polygon_area_px=10.0, background_offset=False,
+                             background_exclude_cells=True),
+    "dcevent": SegmentParams(segmenter="watershed", morphology="close", kernel_radius_px=5,
+                             min_area_um=0.0),
 }
 
 
@@ -164,7 +230,7 @@ COUNTERS = (
     "frames_corrupt", "frames_too_much_foreground", "frames_duplicate", "frames_segmented",
     "frames_empty",
     "frames_with_border_cut", "objects_too_small", "debris_dropped", "contour_errors",
-    "suspect_merged", "events",
+    "suspect_merged", "outlines_filled", "fragments_merged", "touching_split", "events",
 )
 
 
@@ -203,13 +269,18 @@ class _TallImage:
         self.buf[:, 0] = value
         self.buf[:, -1] = value
 
-    def counts(self) -> np.ndarray:
-        """Set pixels per frame (the ladder must be 0)."""
+    def counts(self, buf: np.ndarray | None = None) -> np.ndarray:
+        """Set pixels per frame of ``buf`` (default: this image; the ladder must be 0)."""
         import cv2
 
-        blocks = self.buf[self.sep:].reshape(self.n, self.stride, self.w + 2)
+        buf = self.buf if buf is None else buf
+        blocks = buf[self.sep:].reshape(self.n, self.stride, self.w + 2)
         # OpenCV's popcount beats a numpy reduction over uint8 by ~4×
         return np.fromiter((cv2.countNonZero(b) for b in blocks), np.int64, self.n)
+
+    def frames_of(self, buf: np.ndarray) -> np.ndarray:
+        """The (n, H, W) frame view of another buffer of this layout."""
+        return buf[self.sep:].reshape(self.n, self.stride, self.w + 2)[:, :self.h, 1:self.w + 1]
 
     def frame_and_row(self, y: np.ndarray):
         yy = y - self.sep
@@ -280,7 +351,7 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     frames = np.asarray(frames)
     n, h, w = frames.shape
     radius = int(params.kernel_radius_px) if params.morphology != "none" else 0
-    sep = max(1, radius)
+    sep = max(1, radius, params.outline_radius_px if params.fill_outlines else 0)
     per_part = (_MAX_TALL_ROWS - sep) // (h + sep)
     if per_part < 1:
         raise InputError(f"frames of {h} rows are too tall for the segmentation buffer")
@@ -330,6 +401,8 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     skip |= too_much
     mask[skip] = 0
     buf = tall.buf
+    if params.segmenter == "watershed":
+        _watershed_from_seeds(frames, bgc, params, mask, skip)
 
     if params.clear_border:
         before = tall.counts()
@@ -339,27 +412,12 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
         removed = before - tall.counts()
         counts["frames_with_border_cut"] = int((removed > params.min_size_px).sum())
     tall.set_ladder(0)
-    if params.fill_holes:
-        _fill_holes(tall)
-    if radius:
-        kernel = (disk_kernel(radius) if params.kernel_shape == "disk" else ellipse_kernel(radius))
-        # per-frame OpenCV semantics: outside the frame counts as set for erosion,
-        # unset for dilation
-        if params.morphology == "open":
-            tall.set_ladder(1)
-            eroded = cv2.erode(buf, kernel)
-            buf[...] = eroded
-            tall.set_ladder(0)
-            buf[...] = cv2.dilate(buf, kernel)
-        else:
-            tall.set_ladder(0)
-            dilated = cv2.dilate(buf, kernel)
-            buf[...] = dilated
-            tall.set_ladder(1)
-            buf[...] = cv2.erode(buf, kernel)
-        tall.set_ladder(0)
-        if params.morphology == "close" and params.fill_holes:
-            _fill_holes(tall)
+    raw = buf.copy() if params.fill_outlines else None
+    _clean(tall, params, params.morphology, radius, params.kernel_shape)
+    if params.fill_outlines:
+        _repair_outlines(tall, raw, params, radius, counts)
+    if params.split_touching:
+        _split_touching(tall, params, counts)
 
     conts, _ = cv2.findContours(buf, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     if conts:
@@ -375,6 +433,8 @@ def segment_frames(frames: np.ndarray, bgc, params: SegmentParams, pixel_size_um
     order = np.argsort(first[:, 1] * (w + 2) + first[:, 0], kind="stable")
     pixels = _object_pixels(buf, pts, c_off, params.min_size_px)
     big = pixels > params.min_size_px
+    if params.min_polygon_area_px > 0:
+        big &= _polygon_area(pts, c_off) > params.min_polygon_area_px
     counts["objects_too_small"] = int((~big).sum())
     order = order[big[order]]
 
@@ -521,6 +581,189 @@ def _fill_holes(tall: _TallImage) -> None:
     np.not_equal(buf, 2, out=buf.view(bool))
 
 
+def _morph(tall: _TallImage, kernel: np.ndarray, operation: str) -> None:
+    """Opening or closing of every frame of a tall image, with per-frame OpenCV semantics.
+
+    Outside the frame counts as set for erosion and as unset for dilation.
+    """
+    import cv2
+
+    buf = tall.buf
+    if operation == "open":
+        tall.set_ladder(1)
+        buf[...] = cv2.erode(buf, kernel)
+        tall.set_ladder(0)
+        buf[...] = cv2.dilate(buf, kernel)
+    else:
+        tall.set_ladder(0)
+        buf[...] = cv2.dilate(buf, kernel)
+        tall.set_ladder(1)
+        buf[...] = cv2.erode(buf, kernel)
+    tall.set_ladder(0)
+
+
+def _clean(tall: _TallImage, params: SegmentParams, morphology: str, radius: int,
+           shape: str) -> None:
+    """Fill holes, open or close, and fill the holes a closing made."""
+    if params.fill_holes:
+        _fill_holes(tall)
+    if radius and morphology != "none":
+        kernel = disk_kernel(radius) if shape == "disk" else ellipse_kernel(radius)
+        _morph(tall, kernel, morphology)
+        if morphology == "close" and params.fill_holes:
+            _fill_holes(tall)
+
+
+def _sobel_magnitude(img: np.ndarray) -> np.ndarray:
+    """Sobel gradient magnitude of every frame of (n, H, W) (skimage's ``sobel`` per frame)."""
+    from scipy import ndimage
+
+    smooth = np.array([1.0, 2.0, 1.0]) / 4.0
+    edge = np.array([1.0, 0.0, -1.0])
+    gy = ndimage.correlate1d(ndimage.correlate1d(img, edge, axis=1, mode="reflect"),
+                             smooth, axis=2, mode="reflect")
+    gx = ndimage.correlate1d(ndimage.correlate1d(img, smooth, axis=1, mode="reflect"),
+                             edge, axis=2, mode="reflect")
+    return np.sqrt((gx * gx + gy * gy) / 2.0)
+
+
+def _watershed_from_seeds(frames, bgc, params: SegmentParams, mask: np.ndarray,
+                          skip: np.ndarray) -> None:
+    """dcevent's watershed: flood the Sobel gradient from cell and background seeds.
+
+    Cell seeds: ``image − background − bg_off < threshold``; background seeds:
+    within ±``watershed_bg_level`` of the background. Writes the cell basins
+    into ``mask`` (frames flagged in ``skip`` stay empty).
+    """
+    from skimage.segmentation import watershed
+
+    todo = np.flatnonzero(~skip & mask.reshape(len(mask), -1).any(axis=1))
+    if todo.size == 0:
+        return
+    corr = (frames[todo].astype(np.float64) - bgc.images[bgc.which[todo]]
+            - bgc.bg_off[todo, None, None])
+    seeds = np.zeros(corr.shape, np.int32)
+    seeds[np.abs(corr) < params.watershed_bg_level] = 1
+    seeds[corr < params.threshold] = 2
+    # 4-connected within each frame, never across frames
+    conn = np.zeros((3, 3, 3), bool)
+    conn[1, 1, :] = conn[1, :, 1] = True
+    basins = watershed(_sobel_magnitude(corr), seeds, connectivity=conn)
+    mask[todo] = basins == 2
+
+
+#: an outline whose hole filling added more than this fraction is a ring (a cell)
+_RING_INTERIOR = 0.3
+
+
+def _repair_outlines(tall: _TallImage, raw: np.ndarray, params: SegmentParams, radius: int,
+                     counts: dict) -> None:
+    """Replace fragments and trimmed cells by their closed, hole-filled outline.
+
+    ``raw``: the thresholded buffer before cleaning. See :class:`SegmentParams`
+    (``fill_outlines``).
+    """
+    import cv2
+
+    outline = _TallImage(tall.n, tall.h, tall.w, tall.sep)
+    obuf = outline.buf
+    obuf[...] = raw
+    _morph(outline, ellipse_kernel(params.outline_radius_px), "close")
+    closed = obuf.copy()
+    _fill_holes(outline)
+    if radius and params.morphology != "none":
+        kernel = (disk_kernel(radius) if params.kernel_shape == "disk"
+                  else ellipse_kernel(radius))
+        _morph(outline, kernel, params.morphology)
+        if params.morphology == "close":
+            _fill_holes(outline)
+    diff = cv2.subtract(obuf, tall.buf)
+    # only frames where the outline holds more than a smallest object beyond the mask
+    sel = np.flatnonzero(tall.counts(diff) > params.min_size_px)
+    if sel.size == 0:
+        return
+    sub = _TallImage(len(sel), tall.h, tall.w, tall.sep)
+    sub.frames[...] = outline.frames[sel]
+    obuf = sub.buf
+    kept_buf = np.zeros_like(obuf)
+    sub.frames_of(kept_buf)[...] = tall.frames[sel]
+    closed_buf = np.zeros_like(obuf)
+    sub.frames_of(closed_buf)[...] = outline.frames_of(closed)[sel]
+    lost = _nonzero_yx(cv2.subtract(obuf, kept_buf))
+    if lost is None:
+        return
+    n_out, lab = cv2.connectedComponents(obuf, connectivity=8, ltype=cv2.CV_32S)
+    loss = np.bincount(lab[lost], minlength=n_out)
+    kept = _nonzero_yx(kept_buf)
+    area_out = loss + (np.bincount(lab[kept], minlength=n_out) if kept is not None else 0)
+    filled = _nonzero_yx(cv2.subtract(obuf, closed_buf))
+    interior = (np.bincount(lab[filled], minlength=n_out) if filled is not None
+                else np.zeros(n_out, np.int64))
+    # a ring: a closed rim around an interior as bright as the background
+    ring = interior > _RING_INTERIOR * area_out
+    replace = ((loss < area_out) | ring) & (loss > params.outline_loss * area_out)
+    replace[0] = False
+    if not replace.any():
+        return
+    counts["outlines_filled"] += int(replace.sum())
+    if kept is not None:
+        n_obj, obj = cv2.connectedComponents(kept_buf, connectivity=8, ltype=cv2.CV_32S)
+        pairs = np.unique(lab[kept].astype(np.int64) * n_obj + obj[kept])
+        pieces = np.bincount(pairs // n_obj, minlength=n_out)
+        counts["fragments_merged"] += int((replace & (pieces > 1)).sum())
+    kept_buf[replace[lab]] = 1
+    tall.frames[sel] = sub.frames_of(kept_buf)
+
+
+def _nonzero_yx(img: np.ndarray):
+    """(rows, columns) of the set pixels of a uint8 image, or None (OpenCV: fast when sparse)."""
+    import cv2
+
+    pts = cv2.findNonZero(img)
+    if pts is None:
+        return None
+    pts = pts.reshape(-1, 2)
+    return pts[:, 1], pts[:, 0]
+
+
+def _split_touching(tall: _TallImage, params: SegmentParams, counts: dict) -> None:
+    """Cut objects made of several cores along the watershed lines of their distance map.
+
+    A core: the pixels farther from the background than ``split_neck_ratio``
+    times the object's largest inscribed radius (and than
+    ``split_min_radius_px``). Two parts joined by a neck narrower than that
+    have one core each; a single cell, however elongated, has one.
+    """
+    import cv2
+    from skimage.segmentation import watershed
+
+    buf = tall.buf
+    on = _nonzero_yx(buf)
+    if on is None:
+        return
+    dist = cv2.distanceTransform(buf, cv2.DIST_L2, cv2.DIST_MASK_5)
+    n_obj, obj = cv2.connectedComponents(buf, connectivity=8, ltype=cv2.CV_32S)
+    peak = np.zeros(n_obj, np.float32)
+    np.maximum.at(peak, obj[on], dist[on])
+    core = np.zeros(buf.shape, np.uint8)
+    core[on] = (dist[on] > params.split_neck_ratio * peak[obj[on]]) \
+        & (dist[on] > params.split_min_radius_px)
+    n_core, cores = cv2.connectedComponents(core, connectivity=8, ltype=cv2.CV_32S)
+    yx = _nonzero_yx(core)
+    if yx is None:
+        return
+    pairs = np.unique(obj[yx].astype(np.int64) * n_core + cores[yx])
+    multi = np.bincount(pairs // n_core, minlength=n_obj) > 1
+    multi[0] = False
+    if not multi.any():
+        return
+    region = multi[obj]
+    basins = watershed(-dist, np.where(region, cores, 0), mask=region)
+    # cut the lower label wherever a higher one is an 8-neighbour: the parts separate
+    higher = cv2.dilate(basins.astype(np.float32), np.ones((3, 3), np.uint8))
+    buf[region & (higher > basins)] = 0
+    counts["touching_split"] += int(multi.sum())
+
 def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     """Mean and SD of the raw and background-corrected grey values inside each mask."""
     from scipy import ndimage
@@ -602,7 +845,14 @@ class SegmentResult:
                      f"cells cut by the border in {r['frames_with_border_cut']} frames")
         if r["suspect_merged"]:
             lines.append(f"{r['suspect_merged']} events look like touching cells "
-                         f"(convex-hull/raw area > 1.1)")
+                         f"(convex-hull/raw area > 1.1)"
+                         + ("" if self.params.split_touching else "; --split-touching splits "
+                            "those joined by a narrow neck"))
+        if r["outlines_filled"]:
+            lines.append(f"{r['outlines_filled']} cells filled from their closed outline "
+                         f"({r['fragments_merged']} of them were fragments)")
+        if r["touching_split"]:
+            lines.append(f"{r['touching_split']} objects split into touching cells")
         if r["contour_errors"]:
             lines.append(f"{r['contour_errors']} contours could not be measured (NaN, reason in "
                          f"'error')")
@@ -773,7 +1023,7 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         ``background_kwargs`` go to it (``kernel_size``, ``split_time_s``…).
     params
         :class:`SegmentParams` or a preset name (``"default"``, ``"dcnum"``,
-        ``"shapein"``).
+        ``"shapein"``, ``"dcevent"``; see :data:`PRESETS`).
     pixel_size_um, frame_rate_hz
         [µm/px], [Hz]: override or supply what the file stores; the pixel
         size is required.
@@ -809,7 +1059,8 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         from tqdm.auto import tqdm
 
         bar = tqdm
-    bg = make_background(stack, background, progress=bar, **(background_kwargs or {}))
+    bg = make_background(stack, background, progress=bar,
+                         **_background_defaults(stack, background, params, background_kwargs))
     stop = stack.n_frames if stop is None else min(stop, stack.n_frames)
     if chunk_size is None:
         h, w = stack.frame_shape
@@ -839,6 +1090,21 @@ def segment_stack(source, *, background="auto", params: SegmentParams | str | No
         pbar.close()
     stack.close()
     return _combine(results, stack, bg, params, px, t0, keep_masks)
+
+
+def _background_defaults(stack, background, params: SegmentParams, kwargs) -> dict:
+    """Background keyword arguments: the caller's, completed from the parameters."""
+    kw = dict(kwargs or {})
+    if not isinstance(background, str):
+        return kw
+    method = background
+    if method == "auto":
+        method = "stored" if stack.has_background else "sparsemed"
+    if method in ("sparsemed", "rollmed") and params.background_offset is not None:
+        kw.setdefault("offset_correction", params.background_offset)
+    if method == "sparsemed" and params.background_exclude_cells:
+        kw.setdefault("exclude_cells", True)
+    return kw
 
 
 def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
@@ -960,7 +1226,7 @@ def _metadata(stack, params, bg, px, counts) -> dict:
     meta["experiment:event count"] = int(counts["events"])
     p = params.describe()
     for k, v in p.items():
-        meta[f"user:segment {k}"] = v if not isinstance(v, bool) else str(v)
+        meta[f"user:segment {k}"] = str(v) if v is None or isinstance(v, bool) else v
     for k, v in bg.describe().items():
         meta[f"user:background {k}"] = v if not isinstance(v, bool) else str(v)
     meta["user:segment source"] = str(stack.path) if stack.path else "array"
