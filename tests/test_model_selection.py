@@ -147,3 +147,12 @@ def test_choose_model_for_passages_uses_the_measured_comparisons():
     assert choose_model(5.0, 1500.0, 0.5, stationary, scene="outflow", passage_map=passages).model == "square3d"
     with pytest.raises(ValueError, match="scene"):
         choose_model(5.0, 1500.0, 0.5, stationary, scene="sideways", passage_map=passages)
+
+
+def test_the_measured_passage_comparison_sends_a_tight_inflow_to_3d():
+    from rtdc_analysis.sim.model_selection import choose_model, default_error_map, default_passage_map
+
+    assert len(default_passage_map()) >= 1
+    assert choose_model(5.0, 1500.0, 0.03, default_error_map(), scene="inflow").model == "square3d"
+    assert choose_model(5.0, 1500.0, 0.1, default_error_map(), scene="inflow", metric="tau_error").model == \
+        "axisymmetric"
