@@ -18,9 +18,9 @@ Two families of measures are computed for every contour:
   bit-identical); the seed's ``perimeter_um_raw`` is the exact length.
 
 Contours are *packed* — one (M, 2) array of all points plus an (n + 1,)
-offset array — and measured by compiled kernels
-(:mod:`rtdc_analysis._contour_kernels`), one pass per contour, contours in
-parallel threads. No per-contour Python loop.
+offset array — and measured by compiled kernels (:mod:`rtdc_analysis._kernels`:
+C, numba without a C compiler), one pass per contour, contours in parallel
+threads. No per-contour Python loop.
 
 Units: input coordinates are pixels multiplied by ``pixel_size_um``; simulated
 contours given in µm use ``pixel_size_um=1``. Output columns carry their unit
@@ -185,16 +185,12 @@ def _trig_tables(n_modes: int, n_resample: int):
 
 def _run_kernel(pc: PackedContours, want_seed: bool, want_hull: bool, n_modes: int,
                 n_resample: int, check_simple: bool = True):
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     _, gc, gs, qc, qs = _trig_tables(n_modes, n_resample)
     pts = pc.points if len(pc.points) else np.zeros((0, 2))
-    import numba
-
-    # a few chunks per thread balance the load; each chunk reuses its buffers
-    n_chunks = 16 * numba.get_num_threads()
     return K.measure_packed(pts, pc.offsets, want_seed, want_hull, check_simple,
-                            int(n_resample), gc, gs, qc, qs, n_chunks)
+                            int(n_resample), gc, gs, qc, qs)
 
 
 # --------------------------------------------------------------------------
@@ -232,7 +228,7 @@ def fourier(contour, n_modes: int = 10, n_resample: int = 128) -> FourierShape:
     k = 0 … n_modes − 1 are used (the seed's "first ten"); ``n_resample`` is
     the number N̄ of equidistant angles.
     """
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     _check_modes(n_modes, n_resample)
     c = pack([contour]).points
@@ -319,7 +315,7 @@ def measure(
 
 def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
            columns: str, check_simple: bool = True) -> pd.DataFrame:
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     want_seed = columns in ("all", "seed")
     want_hull = columns in ("all", "dclab")
@@ -445,7 +441,7 @@ def contours_from_masks(masks, return_counts: bool = False):
     """
     import cv2
 
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     masks = np.asarray(masks)
     if masks.ndim == 2:

@@ -698,33 +698,28 @@ def _duplicates(frame_number: np.ndarray, frames: np.ndarray, prev_frame, prev_n
 def _single_threaded():
     """One thread per worker process: parallelism comes from the processes.
 
-    Returns the previous (OpenCV, numba) thread counts for :func:`_restore_threads`.
-    Measured on 2 cores: chunks run ~10 % faster single-threaded than with
-    OpenCV's and numba's thread pools, whose small parallel regions cost more
-    than they gain at this grain.
+    Returns the previous (OpenCV, contour-kernel) thread counts for
+    :func:`_restore_threads`. Measured on 2 cores: chunks run ~10 % faster
+    single-threaded than with OpenCV's and the kernels' threads, whose small
+    parallel regions cost more than they gain at this grain.
     """
     import cv2
 
-    before = (cv2.getNumThreads(), None)
-    cv2.setNumThreads(1)
-    try:
-        import numba
+    from rtdc_analysis import _kernels
 
-        before = (before[0], numba.get_num_threads())
-        numba.set_num_threads(1)
-    except (ImportError, ValueError):  # numba absent or threads already fixed
-        pass
+    before = (cv2.getNumThreads(), _kernels.get_num_threads())
+    cv2.setNumThreads(1)
+    _kernels.set_num_threads(1)
     return before
 
 
 def _restore_threads(before):
     import cv2
 
-    cv2.setNumThreads(before[0])
-    if before[1] is not None:
-        import numba
+    from rtdc_analysis import _kernels
 
-        numba.set_num_threads(before[1])
+    cv2.setNumThreads(before[0])
+    _kernels.set_num_threads(before[1])
 
 
 def _segment_range(stack, background, params, px, start, stop, keep_masks, columns,
