@@ -49,17 +49,22 @@ accurate) — the limit of the seed's polygon through the reconstruction.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from rtdc_analysis.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "PackedContours",
     "pack",
     "measure",
     "measure_masks",
+    "measure_columns",
+    "mask_columns",
     "contours_from_masks",
     "fourier",
     "FourierShape",
@@ -304,17 +309,29 @@ def measure(
     vertices, as OpenCV's boundingRect counts them), ``volume`` [µm³] (dclab's
     frustum revolution about the hull centroid, mean of both halves).
     """
+    import pandas as pd
+
+    return pd.DataFrame(measure_columns(contours, pixel_size_um, n_modes=n_modes,
+                                        n_resample=n_resample, offsets=offsets,
+                                        columns=columns))
+
+
+def measure_columns(contours, pixel_size_um: float = 1.0, *, n_modes: int = 10,
+                    n_resample: int = 128, offsets: np.ndarray | None = None,
+                    columns: str = "all") -> dict:
+    """:func:`measure` as a dict of 1-D arrays, column name → values (no pandas)."""
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
         raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
         raise InputError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
     _check_modes(n_modes, n_resample)
     pc = pack(contours, offsets)
-    return _table(pc, float(pixel_size_um), n_modes, n_resample, columns)
+    return _columns(pc, float(pixel_size_um), n_modes, n_resample, columns)
 
 
-def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
-           columns: str, check_simple: bool = True) -> pd.DataFrame:
+def _columns(pc: PackedContours, px: float, n_modes: int, n_resample: int,
+             columns: str, check_simple: bool = True) -> dict:
+    """The columns of :func:`measure` as a dict of arrays (no pandas)."""
     from rtdc_analysis import _kernels as K
 
     want_seed = columns in ("all", "seed")
@@ -369,13 +386,13 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
                 "size_y": (col["YMAX"] - col["YMIN"] + pad) * px,
                 "volume": col["VOLUME"] * px**3,
             })
-    df = pd.DataFrame(data)
     bad = err != 0
     if want_hull:
-        _isotropic_tilt(df, pc, col, bad)
+        _isotropic_tilt(data, pc, col, bad)
     if bad.any():
-        df.loc[bad, list(data)] = np.nan
-    df["n_points"] = raw[:, K.C_NPTS].astype(np.int64)
+        for values in data.values():
+            values[bad] = np.nan
+    data["n_points"] = raw[:, K.C_NPTS].astype(np.int64)
     messages = np.full(len(err), "", dtype=object)
     for code in np.unique(err[bad]):
         sel = err == code
@@ -383,8 +400,8 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
             messages[sel] = [ERRORS[4].format(turning=t) for t in raw[sel, K.C_TURNING]]
         else:
             messages[sel] = ERRORS[int(code)]
-    df["error"] = messages
-    return df
+    data["error"] = messages
+    return data
 
 
 #: relative size of the anisotropy of the inertia tensor below which the tilt is
@@ -392,7 +409,7 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
 _ISOTROPIC_RTOL = 1e-9
 
 
-def _isotropic_tilt(df: pd.DataFrame, pc: PackedContours, col: dict, bad: np.ndarray) -> None:
+def _isotropic_tilt(data: dict, pc: PackedContours, col: dict, bad: np.ndarray) -> None:
     """Tilt of pixel contours with an isotropic inertia tensor, as dcnum and dclab store it.
 
     For such a shape (I_xx = I_yy, I_xy = 0, e.g. a 13-pixel debris diamond)
@@ -412,12 +429,11 @@ def _isotropic_tilt(df: pd.DataFrame, pc: PackedContours, col: dict, bad: np.nda
         return
     import cv2
 
-    tilt = df["tilt"].to_numpy(copy=True)
+    tilt = data["tilt"]
     for i in rows:
         pts = np.ascontiguousarray(pc.contour(i), dtype=np.int32).reshape(-1, 1, 2)
         mu = cv2.moments(pts)
         tilt[i] = abs(0.5 * np.arctan2(-2 * mu["mu11"], mu["mu20"] - mu["mu02"]))
-    df["tilt"] = tilt
 
 
 # --------------------------------------------------------------------------
@@ -501,6 +517,15 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     ``columns="dclab"`` by default (the Shape-In/dcnum set); ``"all"`` adds
     the seed's polygon measures including D_even/D_odd.
     """
+    import pandas as pd
+
+    return pd.DataFrame(mask_columns(masks, pixel_size_um, columns=columns, n_modes=n_modes,
+                                     n_resample=n_resample))
+
+
+def mask_columns(masks, pixel_size_um: float, *, columns: str = "dclab", n_modes: int = 10,
+                 n_resample: int = 128) -> dict:
+    """:func:`measure_masks` as a dict of 1-D arrays, column name → values (no pandas)."""
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
         raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
@@ -508,9 +533,8 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     _check_modes(n_modes, n_resample)
     points, offsets, counts = contours_from_masks(masks, return_counts=True)
     # OpenCV's border following never produces crossing edges: skip that test
-    df = _table(PackedContours(points, offsets), float(pixel_size_um), n_modes, n_resample,
-                columns, check_simple=False)
-    empty = counts == 0
-    df.loc[empty, "error"] = "empty mask (no object)"
-    df["n_objects"] = counts
-    return df
+    data = _columns(PackedContours(points, offsets), float(pixel_size_um), n_modes, n_resample,
+                    columns, check_simple=False)
+    data["error"][counts == 0] = "empty mask (no object)"
+    data["n_objects"] = counts
+    return data

@@ -79,12 +79,10 @@ def run(args) -> int:
 
 def _measure(args, src, out) -> int:
     import numpy as np
-    import pandas as pd
-    from tqdm import tqdm
 
     from rtdc_analysis import contour, io
     from rtdc_analysis.cli import CLIError, warn_nothing_written
-    from rtdc_analysis.io import atomic
+    from rtdc_analysis.io import columns_csv
 
     kw = dict(columns=args.columns, n_modes=args.modes, n_resample=max(128, 4 * args.modes))
     if src.suffix.lower() == ".rtdc":
@@ -109,46 +107,73 @@ def _measure(args, src, out) -> int:
                                    "(-o NAME.csv)")
             if n == 0:
                 return warn_nothing_written("measure", f"{src} holds no events")
-            with tqdm(total=n, unit="cells", desc="measuring", disable=n < 2000 or args.quiet) as bar:
+            with _progress(n, args.quiet) as bar:
                 if has_masks:
                     for start, chunk in f.iter_chunks("mask", args.chunk_size):
-                        parts.append(contour.measure_masks(chunk, px, **kw))
+                        parts.append(contour.mask_columns(chunk, px, **kw))
                         bar.update(len(chunk))
                 else:
                     for start in range(0, n, args.chunk_size):
                         stop = min(n, start + args.chunk_size)
-                        parts.append(contour.measure(f.contours(start, stop), px, **kw))
+                        parts.append(contour.measure_columns(f.contours(start, stop), px, **kw))
                         bar.update(stop - start)
-            table = pd.concat(parts, ignore_index=True)
-            if len(table) != n:  # never a table that does not line up with the events
-                raise RuntimeError(f"{src}: measured {len(table)} rows for {n} events")
+            table = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+            rows = len(table["error"])
+            if rows != n:  # never a table that does not line up with the events
+                raise RuntimeError(f"{src}: measured {rows} rows for {n} events")
             if out.suffix.lower() == ".rtdc":
+                import pandas as pd
+
                 # the input's own data (images, masks, contours, features we do not
                 # compute such as aspect or bright_avg, traces, logs) are carried over
-                io.write_rtdc(out, table, dict(f.meta), carry_from=f, overwrite=args.overwrite)
+                io.write_rtdc(out, pd.DataFrame(table), dict(f.meta), carry_from=f,
+                              overwrite=args.overwrite)
             else:
                 for keep in ("frame", "time", "index"):
                     if keep in f.features:
-                        table.insert(0, keep, f[keep])
-                atomic.write_csv(out, table, overwrite=args.overwrite)
+                        table = {keep: f[keep], **table}
+                columns_csv.write_csv(out, table, overwrite=args.overwrite)
     else:
         cs = io.read_contours(src, pixel_size_um=args.pixel_size_um)
         if len(cs) == 0:
             return warn_nothing_written("measure", f"{src} holds no contours")
-        table = cs.measure(**kw)
-        atomic.write_csv(out, table, overwrite=args.overwrite)
+        frame = cs.measure(**kw)
+        table = {name: frame[name].to_numpy() for name in frame.columns}
+        columns_csv.write_csv(out, table, overwrite=args.overwrite)
 
     if args.quiet:
         return 0
-    bad = (table["error"] != "").sum()
-    ok = table[table["error"] == ""]
-    print(f"measured {len(table)} contours from {src.name} -> {out}")
-    if len(ok):
-        cols = [c for c in ("area_um", "deform", "inert_ratio_raw", "volume") if c in ok]
-        summary = ", ".join(f"{c} median {np.median(ok[c]):.4g}" for c in cols)
+    error = table["error"]
+    good = error == ""
+    print(f"measured {len(error)} contours from {src.name} -> {out}")
+    if good.any():
+        cols = [c for c in ("area_um", "deform", "inert_ratio_raw", "volume") if c in table]
+        summary = ", ".join(f"{c} median {np.median(table[c][good]):.4g}" for c in cols)
         print(f"  {summary}")
-    if bad:
-        reasons = table.loc[table["error"] != "", "error"].value_counts()
-        print(f"  {bad} contour(s) not measurable: " +
-              "; ".join(f"{k} ({v})" for k, v in reasons.items()))
+    if not good.all():
+        import collections
+
+        reasons = collections.Counter(error[~good].tolist()).most_common()
+        print(f"  {int((~good).sum())} contour(s) not measurable: " +
+              "; ".join(f"{k} ({v})" for k, v in reasons))
     return 0
+
+
+class _NoProgress:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    def update(self, n):
+        pass
+
+
+def _progress(n: int, quiet: bool):
+    """A tqdm bar for large files (imported only then), else a no-op."""
+    if n < 2000 or quiet:
+        return _NoProgress()
+    from tqdm import tqdm
+
+    return tqdm(total=n, unit="cells", desc="measuring")

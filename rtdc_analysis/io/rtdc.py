@@ -25,14 +25,16 @@ from __future__ import annotations
 
 import datetime as _dt
 import pathlib
-from typing import Iterator, Mapping
+from typing import TYPE_CHECKING, Iterator, Mapping
 
 import h5py
 import hdf5plugin  # noqa: F401  (registers the Zstd and other HDF5 filters)
 import numpy as np
-import pandas as pd
 
 from rtdc_analysis.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "RTDCFile",
@@ -405,6 +407,8 @@ class RTDCFile:
 
     def to_dataframe(self, features: list[str] | None = None) -> pd.DataFrame:
         """Scalar features as a DataFrame (all by default)."""
+        import pandas as pd
+
         names = self.features if features is None else list(features)
         return pd.DataFrame({name: self[name] for name in names})
 
@@ -599,6 +603,8 @@ def write_rtdc(
     temporary file, renamed when complete; a concurrent writer of the same
     file gets an :class:`~rtdc_analysis.io.atomic.OutputBusyError`.
     """
+    import pandas as pd
+
     from rtdc_analysis.io import atomic
 
     path = pathlib.Path(path)
