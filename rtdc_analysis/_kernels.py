@@ -58,28 +58,35 @@ def _compiler() -> str | None:
     return None
 
 
-def _library_path(cc: str) -> pathlib.Path:
-    h = hashlib.sha256(_SOURCE.read_bytes())
+def _library_path(cc: str, source: pathlib.Path) -> pathlib.Path:
+    h = hashlib.sha256(source.read_bytes())
     h.update(" ".join([cc, *_FLAGS, sys.platform]).encode())
-    return cache_dir() / f"kernels-{h.hexdigest()[:16]}.so"
+    return cache_dir() / f"{source.stem.lstrip('_')}-{h.hexdigest()[:16]}.so"
 
 
-def build(verbose: bool = False) -> pathlib.Path:
-    """Compile the C kernels into the cache (atomic: concurrent builds are safe)."""
+def build(verbose: bool = False, source: pathlib.Path = _SOURCE) -> pathlib.Path:
+    """Compile ``source`` (the C kernels) into the cache; concurrent builds are safe."""
     cc = _compiler()
     if cc is None:
         raise OSError("no C compiler found (set CC)")
-    path = _library_path(cc)
+    path = _library_path(cc, source)
     if path.exists():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: a private folder in the temporary directory
+        folder = pathlib.Path(tempfile.gettempdir()) / f"rtdc-analysis-{getattr(os, 'getuid', lambda: 0)()}"
+        folder.mkdir(mode=0o700, exist_ok=True)
+        path = folder / path.name
+        if path.exists():
+            return path
     fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".tmp.so", dir=path.parent)
     os.close(fd)
     try:
-        cmd = [*cc.split(), *_FLAGS, str(_SOURCE), "-o", tmp, "-lm"]
+        cmd = [*cc.split(), *_FLAGS, str(source), "-o", tmp, "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
-            raise OSError(f"compiling {_SOURCE.name} failed: {res.stderr.strip()[:2000]}")
+            raise OSError(f"compiling {source.name} failed: {res.stderr.strip()[:2000]}")
         if verbose:
             print(" ".join(cmd), file=sys.stderr)
         os.replace(tmp, path)
@@ -133,6 +140,29 @@ def backend() -> str:
                               "using numba", file=sys.stderr)
                 _backend = "c" if _lib is not None else "numba"
     return _backend
+
+
+_csv_rows = None
+
+
+def csv_rows():
+    """The C row formatter of :mod:`rtdc_analysis.io.columns_csv`, or None (no compiler,
+    or Python's float formatting not reachable from a library)."""
+    global _csv_rows
+    if _csv_rows is None:
+        with _lock:
+            if _csv_rows is None:
+                fn = False
+                if os.environ.get("RTDC_ANALYSIS_KERNELS", "auto").lower() != "numba":
+                    try:
+                        lib = ctypes.PyDLL(str(build(source=_SOURCE.with_name("_csvfmt.c"))))
+                        fn = lib.rtdc_csv_rows
+                        fn.argtypes = [_I, _I, _P, _P, _P, _P, _P, _I]
+                        fn.restype = _I
+                    except (OSError, AttributeError):
+                        fn = False
+                _csv_rows = fn
+    return _csv_rows or None
 
 
 def _numba():
