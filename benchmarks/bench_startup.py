@@ -52,8 +52,11 @@ def dcnum_measure(src: str, out: str) -> None:
     with h5py.File(src, "r") as h5:
         px = float(h5.attrs["imaging:pixel size"])
         masks = h5["events/mask"]
-        for start in range(0, masks.shape[0], 5000):
-            chunk = masks[start:start + 5000].astype(bool)
+        buf = np.empty((min(5000, masks.shape[0]), *masks.shape[1:]), masks.dtype)
+        for start in range(0, masks.shape[0], 5000):  # read like ours: one reused buffer
+            stop = min(start + 5000, masks.shape[0])
+            chunk = buf[:stop - start]
+            masks.read_direct(chunk, np.s_[start:stop], np.s_[0:stop - start])
             feats = moments_based_features(chunk, px, ret_contour=True)
             contours = feats.pop("contour")
             feats["volume"] = volume_from_contours(contours, feats["pos_x"], feats["pos_y"],

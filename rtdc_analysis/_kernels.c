@@ -587,3 +587,22 @@ void rtdc_pack_crops_range(const uint8_t *masks, int64_t h, int64_t w, const int
         }
     }
 }
+
+/* Contours of masks i0 .. i1 - 1 out of the traced canvas: mask i's chosen contour starts at
+ * point start[i] of allpts and goes to points[offsets[i]:offsets[i + 1]], shifted back from
+ * the canvas (row_start[i] + 1, 1) to the mask's box (box[i, 0], box[i, 2]). */
+void rtdc_gather_range(const int64_t *allpts, const int64_t *start, const int64_t *offsets,
+                       const int64_t *box, const int64_t *row_start, int64_t i0, int64_t i1,
+                       int64_t *points) {
+    for (int64_t i = i0; i < i1; i++) {
+        int64_t lo = offsets[i], n = offsets[i + 1] - lo;
+        if (n <= 0) continue;
+        int64_t dx = box[4 * i + 2] - 1, dy = box[4 * i] - row_start[i] - 1;
+        const int64_t *src = allpts + 2 * start[i];
+        int64_t *dst = points + 2 * lo;
+        for (int64_t k = 0; k < n; k++) {
+            dst[2 * k] = src[2 * k] + dx;
+            dst[2 * k + 1] = src[2 * k + 1] + dy;
+        }
+    }
+}

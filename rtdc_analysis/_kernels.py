@@ -106,6 +106,7 @@ _SIGNATURES = {
     "rtdc_areas_range": ([_P, _P, _I, _I, _P], None),
     "rtdc_mask_bboxes_range": ([_P, _I, _I, _I, _I, _P], _C),
     "rtdc_pack_crops_range": ([_P, _I, _I, _P, _P, _P, _I, _I, _I], None),
+    "rtdc_gather_range": ([_P, _P, _P, _P, _P, _I, _I, _P], None),
 }
 
 
@@ -328,3 +329,29 @@ def pack_crops(masks, box, row_start, canvas):
         _run(lambda lo, hi: _lib.rtdc_pack_crops_range(
             _ptr(masks), h, w, _ptr(box), _ptr(row_start), _ptr(canvas), canvas.shape[1],
             lo, hi), _ranges(n))
+
+
+def gather_contours(allpts, start, offsets, box, row_start):
+    """The chosen contour of each mask out of the traced canvas, shifted back to the mask:
+    mask i's points ``allpts[start[i]:][:len_i]`` (len_i from ``offsets``) plus
+    (box[i, 2] − 1, box[i, 0] − row_start[i] − 1); int64 (M, 2)."""
+    allpts = np.ascontiguousarray(allpts, dtype=np.int64)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    start = np.ascontiguousarray(start, dtype=np.int64)
+    n = len(offsets) - 1
+    if backend() == "numba":
+        lens = np.diff(offsets)
+        idx = np.repeat(start - offsets[:-1], lens) + np.arange(offsets[-1])
+        points = allpts[idx]
+        mask_of_point = np.repeat(np.arange(n), lens)
+        points[:, 0] += box[mask_of_point, 2] - 1
+        points[:, 1] += box[mask_of_point, 0] - row_start[mask_of_point] - 1
+        return points
+    box = np.ascontiguousarray(box, dtype=np.int64)
+    row_start = np.ascontiguousarray(row_start, dtype=np.int64)
+    points = np.empty((int(offsets[-1]), 2), dtype=np.int64)
+    if n:
+        _run(lambda lo, hi: _lib.rtdc_gather_range(
+            _ptr(allpts), _ptr(start), _ptr(offsets), _ptr(box), _ptr(row_start), lo, hi,
+            _ptr(points)), _ranges(n, offsets[1:]))
+    return points

@@ -497,12 +497,9 @@ def contours_from_masks(masks, return_counts: bool = False):
     sel_len[owner[chosen]] = lens[chosen]
     offsets = np.concatenate([[0], np.cumsum(sel_len)]).astype(np.int64)
     # gather the chosen contours in mask order without a Python loop
-    starts = c_off[chosen]
-    idx = np.repeat(starts - offsets[owner[chosen]], lens[chosen]) + np.arange(offsets[-1])
-    points = allpts[idx]
-    mask_of_point = np.repeat(np.arange(n), sel_len)
-    points[:, 0] += box[mask_of_point, 2] - 1
-    points[:, 1] += box[mask_of_point, 0] - row_start[mask_of_point] - 1
+    start = np.zeros(n, dtype=np.int64)
+    start[owner[chosen]] = c_off[chosen]
+    points = K.gather_contours(allpts, start, offsets, box, row_start)
     if return_counts:
         return points, offsets, counts
     return points, offsets

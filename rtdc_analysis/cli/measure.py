@@ -109,7 +109,7 @@ def _measure(args, src, out) -> int:
                 return warn_nothing_written("measure", f"{src} holds no events")
             with _progress(n, args.quiet) as bar:
                 if has_masks:
-                    for start, chunk in f.iter_chunks("mask", args.chunk_size):
+                    for start, chunk in f.iter_chunks("mask", args.chunk_size, reuse=True):
                         parts.append(contour.mask_columns(chunk, px, **kw))
                         bar.update(len(chunk))
                 else:

@@ -327,14 +327,29 @@ class RTDCFile:
         except Exception as exc:  # noqa: BLE001 - damaged data: h5py OSError, ValueError …
             raise RTDCFormatError(f"{self.path}: cannot read feature '{name}' ({exc})") from exc
 
-    def iter_chunks(self, name: str, chunk_size: int = 1000) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(start_index, array)`` chunks of a feature or image stack."""
+    def iter_chunks(self, name: str, chunk_size: int = 1000, *,
+                    reuse: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start_index, array)`` chunks of a feature or image stack.
+
+        With ``reuse`` every chunk is read into the same buffer (valid until the
+        next one is read): much faster for large stacks, which then need no
+        fresh memory per chunk.
+        """
         if chunk_size < 1:
             raise InputError("chunk_size must be >= 1")
         ds = self.stack(name) if name in IMAGE_FEATURES else self._dataset(name)
+        buf = None
         for start in range(0, ds.shape[0], chunk_size):
             try:
-                chunk = ds[start:start + chunk_size]
+                if reuse and ds.dtype.kind in "biuf":
+                    stop = min(start + chunk_size, ds.shape[0])
+                    if buf is None:
+                        buf = np.empty((min(chunk_size, ds.shape[0]), *ds.shape[1:]), ds.dtype)
+                    chunk = buf[:stop - start]
+                    if stop > start:
+                        ds.read_direct(chunk, np.s_[start:stop], np.s_[0:stop - start])
+                else:
+                    chunk = ds[start:start + chunk_size]
             except Exception as exc:  # noqa: BLE001 - damaged data
                 raise RTDCFormatError(
                     f"{self.path}: cannot read '{name}' events {start}–{start + chunk_size} "
