@@ -123,7 +123,9 @@ def main(argv=None) -> int:
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_startup_"))
     py = sys.executable
-    env_now = dict(os.environ, PYTHONPATH=str(ROOT))
+    # byte-code caches written and used, as in an installed package
+    base_env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env_now = dict(base_env, PYTHONPATH=str(ROOT))
     versions = {"now": env_now}
     if not args.skip_base:
         # kept between runs: its numba cache takes ~30 s to fill
@@ -133,7 +135,7 @@ def main(argv=None) -> int:
                                       "rtdc_analysis"], capture_output=True, check=True).stdout
             base.mkdir()
             subprocess.run(["tar", "-x", "-C", str(base)], input=archive, check=True)
-        versions["before"] = dict(os.environ, PYTHONPATH=str(base))
+        versions["before"] = dict(base_env, PYTHONPATH=str(base))
     small = str(DATA / "blood_rbc_leukocytes.rtdc")
     wide = str(DATA / "wide_channel_issue_212.rtdc")
     cases = {
