@@ -606,3 +606,180 @@ void rtdc_gather_range(const int64_t *allpts, const int64_t *start, const int64_
         }
     }
 }
+
+/* ---- linear interpolation on a 2-D Delaunay triangulation ---------------------------
+ * The point location of scipy.spatial.Delaunay.find_simplex (walk on the lifted
+ * paraboloid, then a directed walk, brute force as the last resort) and the barycentric
+ * sums of scipy.interpolate.LinearNDInterpolator, in the same order of operations, so the
+ * same simplex and bit-identical values; `start` carries over from point to point. */
+typedef struct {
+    int64_t nsimplex;
+    const double *transform;  /* (nsimplex, 3, 2) */
+    const int32_t *neighbors; /* (nsimplex, 3) */
+    const double *equations;  /* (nsimplex, 4) */
+    double pscale, pshift, min0, min1, max0, max1;
+} tri2;
+
+static inline void bary_single(const double *t, const double *x, double *c, int i) {
+    if (i == 2) {
+        c[2] = 1.0;
+        c[2] -= c[0];
+        c[2] -= c[1];
+    } else {
+        c[i] = 0;
+        c[i] += t[2 * i] * (x[0] - t[4]);
+        c[i] += t[2 * i + 1] * (x[1] - t[5]);
+    }
+}
+
+static int bary_inside(const double *t, const double *x, double *c, double eps) {
+    c[2] = 1.0;
+    for (int i = 0; i < 2; i++) {
+        c[i] = 0;
+        c[i] += t[2 * i] * (x[0] - t[4]);
+        c[i] += t[2 * i + 1] * (x[1] - t[5]);
+        c[2] -= c[i];
+        if (!(-eps <= c[i] && c[i] <= 1 + eps)) return 0;
+    }
+    return -eps <= c[2] && c[2] <= 1 + eps;
+}
+
+static int outside_box(const tri2 *d, const double *x, double eps) {
+    return x[0] < d->min0 - eps || x[0] > d->max0 + eps || x[1] < d->min1 - eps
+        || x[1] > d->max1 + eps;
+}
+
+static int64_t simplex_bruteforce(const tri2 *d, double *c, const double *x, double eps,
+                                  double eps_broad) {
+    if (outside_box(d, x, eps)) return -1;
+    for (int64_t s = 0; s < d->nsimplex; s++) {
+        const double *t = d->transform + 6 * s;
+        if (t[0] == t[0]) {
+            if (bary_inside(t, x, c, eps)) return s;
+        } else {
+            for (int k = 0; k < 3; k++) {
+                int64_t nb = d->neighbors[3 * s + k];
+                if (nb == -1) continue;
+                const double *tn = d->transform + 6 * nb;
+                if (tn[0] != tn[0]) continue;
+                c[2] = 1.0;
+                for (int i = 0; i < 2; i++) {
+                    c[i] = 0;
+                    c[i] += tn[2 * i] * (x[0] - tn[4]);
+                    c[i] += tn[2 * i + 1] * (x[1] - tn[5]);
+                    c[2] -= c[i];
+                }
+                int inside = 1;
+                for (int m = 0; m < 3; m++) {
+                    double lo = d->neighbors[3 * nb + m] == s ? -eps_broad : -eps;
+                    if (!(lo <= c[m] && c[m] <= 1 + eps)) {
+                        inside = 0;
+                        break;
+                    }
+                }
+                if (inside) return nb;
+            }
+        }
+    }
+    return -1;
+}
+
+static int64_t simplex_directed(const tri2 *d, double *c, const double *x, int64_t *start,
+                                double eps, double eps_broad) {
+    int64_t s = *start;
+    if (s < 0 || s >= d->nsimplex) s = 0;
+    int64_t cycles = 1 + d->nsimplex / 4, k;
+    for (k = 0; k < cycles; k++) {
+        if (s == -1) break;
+        const double *t = d->transform + 6 * s;
+        int inside = 1;
+        for (int j = 0; j < 3; j++) {
+            bary_single(t, x, c, j);
+            if (c[j] < -eps) {
+                int64_t m = d->neighbors[3 * s + j];
+                if (m == -1) {
+                    *start = s;
+                    return -1;
+                }
+                s = m;
+                inside = -1;
+                break;
+            } else if (c[j] <= 1 + eps) {
+                /* inside along this coordinate */
+            } else {
+                inside = 0;
+            }
+        }
+        if (inside == -1) continue;
+        if (inside == 0) s = simplex_bruteforce(d, c, x, eps, eps_broad);
+        break;
+    }
+    if (k == cycles) s = simplex_bruteforce(d, c, x, eps, eps_broad);
+    *start = s;
+    return s;
+}
+
+static inline double distplane(const tri2 *d, int64_t s, const double *z) {
+    const double *e = d->equations + 4 * s;
+    double dist = e[3];
+    for (int k = 0; k < 3; k++) dist += e[k] * z[k];
+    return dist;
+}
+
+static int64_t find_simplex(const tri2 *d, double *c, const double *x, int64_t *start,
+                            double eps, double eps_broad) {
+    if (outside_box(d, x, eps) || d->nsimplex <= 0) return -1;
+    int64_t s = *start;
+    if (s < 0 || s >= d->nsimplex) s = 0;
+    double z[3];
+    z[2] = 0;
+    for (int i = 0; i < 2; i++) {
+        z[i] = x[i];
+        z[2] += pow(x[i], 2.0);
+    }
+    z[2] *= d->pscale;
+    z[2] += d->pshift;
+    double best = distplane(d, s, z);
+    int changed = 1;
+    while (changed) {
+        if (best > 0) break;
+        changed = 0;
+        for (int k = 0; k < 3; k++) {
+            int64_t nb = d->neighbors[3 * s + k];
+            if (nb == -1) continue;
+            double dist = distplane(d, nb, z);
+            if (dist > best + eps * (1 + fabs(best))) {
+                s = nb;
+                best = dist;
+                changed = 1;
+            }
+        }
+    }
+    *start = s;
+    return simplex_directed(d, c, x, start, eps, eps_broad);
+}
+
+/* For n query points (xy, (n, 2)): the simplex (or -1) and, with values given, the linear
+ * interpolation (NaN outside). bounds: min0, min1, max0, max1; paraboloid: scale, shift. */
+void rtdc_tri_locate(int64_t n, const double *xy, int64_t nsimplex, const double *transform,
+                     const int32_t *neighbors, const double *equations,
+                     const int32_t *simplices, const double *paraboloid, const double *bounds,
+                     const double *values, int64_t *simplex, double *out) {
+    tri2 d = {nsimplex, transform, neighbors, equations, paraboloid[0], paraboloid[1],
+              bounds[0], bounds[1], bounds[2], bounds[3]};
+    const double eps = 100 * 2.220446049250313e-16, eps_broad = sqrt(2.220446049250313e-16);
+    int64_t start = 0;
+    double c[3];
+    for (int64_t i = 0; i < n; i++) {
+        int64_t s = find_simplex(&d, c, xy + 2 * i, &start, eps, eps_broad);
+        simplex[i] = s;
+        if (!values) continue;
+        if (s < 0) {
+            out[i] = NAN;
+            continue;
+        }
+        double v = 0;
+        for (int j = 0; j < 3; j++) v = v + c[j] * values[simplices[3 * s + j]];
+        out[i] = v;
+    }
+}

@@ -107,6 +107,7 @@ _SIGNATURES = {
     "rtdc_mask_bboxes_range": ([_P, _I, _I, _I, _I, _P], _C),
     "rtdc_pack_crops_range": ([_P, _I, _I, _P, _P, _P, _I, _I, _I], None),
     "rtdc_gather_range": ([_P, _P, _P, _P, _P, _I, _I, _P], None),
+    "rtdc_tri_locate": ([_I, _P, _I, _P, _P, _P, _P, _P, _P, _P, _P, _P], None),
 }
 
 
@@ -355,3 +356,24 @@ def gather_contours(allpts, start, offsets, box, row_start):
             _ptr(allpts), _ptr(start), _ptr(offsets), _ptr(box), _ptr(row_start), lo, hi,
             _ptr(points)), _ranges(n, offsets[1:]))
     return points
+
+
+def tri_locate(xy, transform, neighbors, equations, simplices, paraboloid, bounds, values=None):
+    """scipy's ``Delaunay.find_simplex`` on 2-D points (one walk, in order) and, with
+    ``values`` at the vertices, ``LinearNDInterpolator``'s values: (simplex, values or None).
+    C backend only."""
+    if backend() != "c":
+        raise RuntimeError("tri_locate needs the C kernels")
+    xy = _f64(xy).reshape(-1, 2)
+    arrays = (_f64(transform), np.ascontiguousarray(neighbors, dtype=np.int32), _f64(equations),
+              np.ascontiguousarray(simplices, dtype=np.int32), _f64(paraboloid), _f64(bounds))
+    if arrays[0].shape[1:] != (3, 2) or arrays[4].shape != (2,) or arrays[5].shape != (4,):
+        raise ValueError("tri_locate: not a 2-D triangulation")
+    n = len(xy)
+    simplex = np.empty(n, dtype=np.int64)
+    vals = None if values is None else _f64(values)
+    out = None if values is None else np.empty(n)
+    _lib.rtdc_tri_locate(n, _ptr(xy), len(arrays[0]), *(_ptr(a) for a in arrays),
+                         None if vals is None else _ptr(vals), _ptr(simplex),
+                         None if out is None else _ptr(out))
+    return simplex, out

@@ -105,29 +105,16 @@ class _TableInterpolator:
         points = np.column_stack([lut.data[:, 0] / self.x_norm, lut.data[:, 1] / self.deform_norm])
         # the same triangulation scipy.interpolate.griddata(method="linear") builds,
         # kept in the cache folder after the first use
-        self.triangulation = _triangulation(points, lut.digest)
+        from rtdc_analysis.triangulation import Triangulation
+
+        self.triangulation = Triangulation.of(points, f"lut-{lut.digest[:24]}")
         self._points = points
         self._emodulus_kpa = lut.data[:, 2]
         self._spline = None
         self._lock = threading.Lock()
 
     def _linear(self, xs: np.ndarray, ds: np.ndarray) -> np.ndarray:
-        """scipy's LinearNDInterpolator, bit for bit: the simplex from the same walk, the
-        same barycentric sums (NaN outside the hull)."""
-        tri = self.triangulation
-        simplex = tri.find_simplex(np.column_stack([xs, ds]))
-        out = np.full(xs.shape, np.nan)
-        ok = simplex >= 0
-        t = tri.transform[simplex[ok]]
-        dx = xs[ok] - t[:, 2, 0]
-        dy = ds[ok] - t[:, 2, 1]
-        c0 = t[:, 0, 0] * dx + t[:, 0, 1] * dy
-        c1 = t[:, 1, 0] * dx + t[:, 1, 1] * dy
-        c2 = 1.0 - c0 - c1
-        vert = tri.simplices[simplex[ok]]
-        e = self._emodulus_kpa
-        out[ok] = c0 * e[vert[:, 0]] + c1 * e[vert[:, 1]] + c2 * e[vert[:, 2]]
-        return out
+        return self.triangulation.linear(xs, ds, self._emodulus_kpa)
 
     def __call__(self, x_norm: np.ndarray, deform_norm: np.ndarray) -> np.ndarray:
         """Interpolated E [LUT unit, kPa] at normalised points (NaN outside the hull)."""
@@ -171,49 +158,6 @@ class _TableInterpolator:
                 self._spline = (key, spline)
             spline = self._spline[1]
         return spline.ev(x_norm, deform_norm) / emodulus_scale
-
-
-def _triangulation(points: np.ndarray, digest: str):
-    """scipy's Delaunay triangulation of ``points`` with its barycentric transforms,
-    from the cache folder (:func:`rtdc_analysis._kernels.cache_dir`) when it is there."""
-    import pickle
-
-    import scipy
-    from scipy.spatial import Delaunay
-
-    from rtdc_analysis import _kernels
-
-    path = _kernels.cache_dir() / f"lut-{digest[:24]}-scipy{scipy.__version__}.delaunay.pickle"
-    try:
-        with open(path, "rb") as fh:
-            tri = pickle.load(fh)
-        if isinstance(tri, Delaunay) and np.array_equal(tri.points, points):
-            return tri
-    except Exception:  # noqa: BLE001 - absent, old or damaged: built again
-        pass
-    tri = Delaunay(points)
-    # scipy computes the barycentric transforms (one tiny LAPACK solve per
-    # triangle) lazily at the first look-up; with a multi-threaded OpenBLAS on a
-    # busy machine each of those calls waits for its threads: 13-80 s instead of
-    # 0.1 s for a 13k-point table (measured on 2 loaded cores). One thread here.
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):
-        tri.transform  # noqa: B018 - computed and cached by scipy
-    import os
-    import tempfile
-
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-        with os.fdopen(fd, "wb") as fh:
-            pickle.dump(tri, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    except OSError:  # a read-only cache: built again next time
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-    return tri
 
 
 _CACHE: "collections.OrderedDict[str, _TableInterpolator]" = collections.OrderedDict()
