@@ -198,3 +198,40 @@ def test_columns_csv_equals_pandas_to_csv(c_rows, monkeypatch):
         assert columns_csv.format_csv(cols) == ref
     assert columns_csv.format_csv({"a": np.zeros(0)}) == \
         pd.DataFrame({"a": np.zeros(0)}).to_csv(index=False)
+
+
+def test_triangulation_equals_scipy_bit_for_bit(tmp_path, monkeypatch, c_backend):
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import Delaunay
+
+    from rtdc_analysis.io.lut import resolve_lut
+    from rtdc_analysis.triangulation import Triangulation
+
+    monkeypatch.setenv("RTDC_ANALYSIS_CACHE_DIR", str(tmp_path))
+    lut = resolve_lut("ours")
+    pts = np.column_stack([lut.data[:, 0] / lut.data[:, 0].max(),
+                           lut.data[:, 1] / lut.data[:, 1].max()])
+    ref = Delaunay(pts)
+    built = Triangulation.of(pts, "t")
+    cached = Triangulation.of(pts, "t")  # from the .npz
+    assert len(list(tmp_path.glob("tri-t-*.npz"))) == 1 and cached._scipy is None
+    rng = np.random.default_rng(6)
+    s = ref.simplices
+    q = np.vstack([rng.uniform(-0.05, 1.05, (5000, 2)), pts, (pts[s[:, 0]] + pts[s[:, 1]]) / 2])
+    values = lut.data[:, 2]
+    want = LinearNDInterpolator(ref, values)(q)
+    for tri in (built, cached):
+        assert np.array_equal(tri.find_simplex(q), ref.find_simplex(q))
+        assert _same(tri.linear(q[:, 0], q[:, 1], values), want)
+
+
+def test_emodulus_command_needs_no_scipy_once_the_table_is_cached(tmp_path, shared_data, c_backend):
+    src = real_file("wide_channel_issue_212.rtdc")
+    code = ("from rtdc_analysis.cli import main\n"
+            f"assert main(['emodulus', {str(src)!r}, '--lut', 'ours', '-o', "
+            f"{str(tmp_path / 'e.csv')!r}, '--overwrite', '--quiet']) == 0")
+    cache = str(tmp_path / "cache")
+    first = _imported_after(code, RTDC_ANALYSIS_CACHE_DIR=cache)
+    second = _imported_after(code, RTDC_ANALYSIS_CACHE_DIR=cache)
+    assert "scipy" in first
+    assert "scipy" not in second and "numba" not in second
