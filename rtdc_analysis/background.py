@@ -204,21 +204,34 @@ def _cleanse(images: np.ndarray, thresh_cleansing: float, frac_cleansing: float)
     m = len(images)
     if frac_cleansing == 1 or m < 2:
         return np.ones(m, bool)
-    from scipy import ndimage
-
     profile = np.ptp(images, axis=2).astype(float)  # (m, H): contrast along the channel
     profile -= np.median(profile, axis=0, keepdims=True)
     height = profile.shape[1]
     spread = max(20, height // 4)
     centre = slice(max(0, height // 2 - spread), height // 2 + spread)
     score = profile[:, centre].mean(axis=1)
-    score = score - ndimage.median_filter(score, size=10)
+    score = score - _median_filter_1d(score, 10)
     dev = np.abs(score - np.median(score))
     if thresh_cleansing:
         used = dev <= np.var(dev) * 150 / thresh_cleansing
         if used.mean() >= frac_cleansing:
             return used
     return dev <= np.quantile(dev, frac_cleansing)
+
+
+def _median_filter_1d(x: np.ndarray, size: int) -> np.ndarray:
+    """``scipy.ndimage.median_filter(x, size)`` of a 1-D array (mode "reflect"): the
+    element of rank size // 2 of the window x[i − size//2 : i + (size − 1)//2 + 1]."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    lo, hi = size // 2, (size - 1) // 2
+    # "reflect" (d c b a | a b c d | d c b a), repeated for windows longer than x
+    idx = np.arange(-lo, n + hi)
+    period = 2 * n
+    idx = np.mod(idx, period)
+    idx = np.where(idx >= n, period - 1 - idx, idx)
+    windows = np.lib.stride_tricks.sliding_window_view(x[idx], size)
+    return np.partition(windows, size // 2, axis=1)[:, size // 2]
 
 
 class RollingMedianBackground(Background):

@@ -523,8 +523,6 @@ def _fill_holes(tall: _TallImage) -> None:
 
 def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     """Mean and SD of the raw and background-corrected grey values inside each mask."""
-    from scipy import ndimage
-
     if len(ev_lab) == 0:
         for k in ("bright_avg", "bright_sd", "bright_bc_avg", "bright_bc_sd"):
             df[k] = np.zeros(0)
@@ -532,10 +530,41 @@ def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     lab = lab_frames
     img = frames.astype(np.float64)
     corr = img - bgc.images[bgc.which].astype(np.float64) - bgc.bg_off[:, None, None]
-    df["bright_avg"] = ndimage.mean(img, lab, ev_lab)
-    df["bright_sd"] = ndimage.standard_deviation(img, lab, ev_lab)
-    df["bright_bc_avg"] = ndimage.mean(corr, lab, ev_lab)
-    df["bright_bc_sd"] = ndimage.standard_deviation(corr, lab, ev_lab)
+    df["bright_avg"], df["bright_sd"] = _label_mean_sd(img, lab, ev_lab)
+    df["bright_bc_avg"], df["bright_bc_sd"] = _label_mean_sd(corr, lab, ev_lab)
+
+
+def _label_mean_sd(values, labels, index):
+    """``scipy.ndimage.mean`` and ``standard_deviation`` by label, with the same sums
+    (np.bincount, in the same order), without importing scipy."""
+    labels = np.asarray(labels)
+    index = np.asarray(index)
+    kind = labels.dtype.kind
+    castable = (kind == "i" and labels.dtype.itemsize <= 8) or \
+        (kind == "u" and labels.dtype.itemsize < 8)
+    if not castable or labels.size == 0 or labels.min() < 0 or labels.max() > labels.size \
+            or values.shape != labels.shape or index.ndim != 1:
+        from scipy import ndimage
+
+        return (ndimage.mean(values, labels, index),
+                ndimage.standard_deviation(values, labels, index))
+    flat = labels.ravel()
+    counts = np.bincount(flat)
+    sums = np.bincount(flat, weights=values.ravel())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centred = values - (sums / counts)[labels]
+    sums_c = np.bincount(flat, weights=(centred * centred).ravel())
+    idxs = index.astype(np.int_, copy=True)
+    found = (idxs >= 0) & (idxs < counts.size)
+    idxs[~found] = 0
+    n = counts[idxs]
+    n[~found] = 0
+    total, total_c = sums[idxs], sums_c[idxs]
+    total[~found] = 0
+    total_c[~found] = 0
+    n = n.astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / n, np.sqrt(total_c / n)
 
 
 def _select(df, points, offsets, masks, keep):
