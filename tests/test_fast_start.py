@@ -235,3 +235,25 @@ def test_emodulus_command_needs_no_scipy_once_the_table_is_cached(tmp_path, shar
     second = _imported_after(code, RTDC_ANALYSIS_CACHE_DIR=cache)
     assert "scipy" in first
     assert "scipy" not in second and "numba" not in second
+
+
+def test_segment_helpers_equal_scipy_ndimage():
+    from scipy import ndimage
+
+    from rtdc_analysis.background import _median_filter_1d
+    from rtdc_analysis.segment import _label_mean_sd
+
+    rng = np.random.default_rng(7)
+    for n in [*range(1, 30), 101]:
+        x = rng.normal(size=n)
+        x[: n // 3] = np.round(x[: n // 3])  # ties
+        for size in (1, 2, 5, 10, 11):
+            if (n, size) == (4, 10):
+                continue  # scipy 1.17 returns uninitialised values there (reads past the array)
+            assert _same(_median_filter_1d(x, size), ndimage.median_filter(x, size=size))
+    lab = rng.integers(0, 25, (4, 30, 50)).astype(np.int32)
+    img = rng.normal(100, 20, lab.shape)
+    idx = np.arange(1, 25)
+    mean, sd = _label_mean_sd(img, lab, idx)
+    assert _same(mean, ndimage.mean(img, lab, idx))
+    assert _same(sd, ndimage.standard_deviation(img, lab, idx))
