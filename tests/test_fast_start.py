@@ -250,7 +250,8 @@ def test_segment_helpers_equal_scipy_ndimage():
         for size in (1, 2, 5, 10, 11):
             if (n, size) == (4, 10):
                 continue  # scipy 1.17 returns uninitialised values there (reads past the array)
-            assert _same(_median_filter_1d(x, size), ndimage.median_filter(x, size=size))
+            # equal values (of tied ±0 either may be picked)
+            assert np.array_equal(_median_filter_1d(x, size), ndimage.median_filter(x, size=size))
     lab = rng.integers(0, 25, (4, 30, 50)).astype(np.int32)
     img = rng.normal(100, 20, lab.shape)
     idx = np.arange(1, 25)
