@@ -112,7 +112,9 @@ def main(argv=None):
     ap.add_argument("--n-contours", type=int, default=20000)
     args = ap.parse_args(argv)
 
-    import numba
+    from rtdc_analysis import _kernels as kernels
+
+    n_threads = kernels.get_num_threads()
 
     from rtdc_analysis import contour as C
 
@@ -147,9 +149,9 @@ def main(argv=None):
         return ir, vol
 
     t_dclab, (ir_dclab, vol_dclab) = best_of(dclab_run, repeat=1)
-    numba.set_num_threads(1)
+    kernels.set_num_threads(1)
     t_ours1, ours = best_of(lambda: C.measure_masks(masks, px))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    kernels.set_num_threads(n_threads)
     t_ours2, _ = best_of(lambda: C.measure_masks(masks, px))
     diffs = {}
     for feat in ["deform", "area_um", "pos_x", "inert_ratio_cvx", "inert_ratio_raw", "volume"]:
@@ -160,15 +162,15 @@ def main(argv=None):
     rows.append(("masks → dclab set", "dclab contour+inert_cvx+volume", n / t_dclab, None,
                  np.nanmax(np.abs(ours["inert_ratio_cvx"].to_numpy() - ir_dclab) / ir_dclab)))
     rows.append(("masks → dclab set", "ours, 1 thread", n / t_ours1, t_dcnum / t_ours1, worst))
-    rows.append(("masks → dclab set", f"ours, {numba.config.NUMBA_NUM_THREADS} threads",
+    rows.append(("masks → dclab set", f"ours, {n_threads} threads",
                  n / t_ours2, t_dcnum / t_ours2, worst))
 
     # ---- contours: seed set including Fourier ---------------------------
     pts, offs = smooth_contours(args.n_contours)
     N = len(offs) - 1
-    numba.set_num_threads(1)
+    kernels.set_num_threads(1)
     t_seed1, seed_tab = best_of(lambda: C.measure((pts, offs), columns="seed"))
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    kernels.set_num_threads(n_threads)
     t_seed2, _ = best_of(lambda: C.measure((pts, offs), columns="seed"))
     n_lit = min(N, 2000)
     t0 = time.perf_counter()
@@ -188,9 +190,9 @@ def main(argv=None):
                  0.0))
     rows.append(("contours → seed set", "ours, 1 thread", N / t_seed1, t_lit / t_seed1,
                  err_basic))
-    rows.append(("contours → seed set", f"ours, {numba.config.NUMBA_NUM_THREADS} threads",
+    rows.append(("contours → seed set", f"ours, {n_threads} threads",
                  N / t_seed2, t_lit / t_seed2, err_basic))
-    numba.set_num_threads(1)
+    kernels.set_num_threads(1)
     t_all1, _ = best_of(lambda: C.measure((pts, offs), columns="all"))
     rows.append(("contours → all columns", "ours, 1 thread", N / t_all1, None, None))
 
@@ -219,7 +221,7 @@ def main(argv=None):
     sub_pts, sub_offs = smooth_contours(20000)
     res_list = [20, 32, 64, 128, 256, 512]
     errs, costs = [], []
-    numba.set_num_threads(1)
+    kernels.set_num_threads(1)
     for nr in res_list:
         m = measure((cp, co), n_modes=10, n_resample=nr)
         errs.append(max(np.max(np.abs(m.deform_even - truth.deform_even)),

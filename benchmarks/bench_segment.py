@@ -98,7 +98,7 @@ def run_ours(path, out, opts):
 
 
 def _warm_up():
-    """Import and compile once in a worker (numba cache, OpenCV)."""
+    """Import and load the kernels once in a worker (compiled kernels, OpenCV)."""
     from rtdc_analysis.segment import segment_stack
 
     segment_stack(np.zeros((4, 20, 20), np.uint8), background="rollmed", pixel_size_um=0.34,
@@ -144,7 +144,7 @@ def main(argv=None):
                            env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"})
     address = cluster.scheduler_address
     print(f"dask cluster of {args.workers} workers started in {time.perf_counter() - t0:.1f} s")
-    with Client(cluster) as client:  # load the numba cache in each worker once
+    with Client(cluster) as client:  # load the kernels in each worker once
         client.run(_warm_up)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = pathlib.Path(tmp)

@@ -115,10 +115,20 @@ def main(argv=None) -> int:
     ap.add_argument("--events", type=int, default=20000)
     ap.add_argument("--base-rev", default="4f8cbc9")
     ap.add_argument("--skip-base", action="store_true", help="no before/after rows")
+    ap.add_argument("--chart-only", action="store_true",
+                    help="redraw bench_startup.png from bench_startup.json")
     ap.add_argument("--dcnum-child", nargs=2, metavar=("SRC", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.dcnum_child:
         dcnum_measure(*args.dcnum_child)
+        return 0
+    if args.chart_only:
+        runs = json.loads((HERE / "bench_startup.json").read_text())["runs"]
+        summary = {}
+        for key, r in runs.items():
+            w, c = np.array(r["wall"]), np.array(r["cpu"])
+            summary[tuple(key.split(" | "))] = (np.median(w), w.min(), np.median(c), c.min())
+        _chart(summary, HERE / "bench_startup.png")
         return 0
 
     work = pathlib.Path(tempfile.mkdtemp(prefix="bench_startup_"))
@@ -145,7 +155,8 @@ def main(argv=None) -> int:
         "segment (18 frames)": ["segment", small, "-o", "s.rtdc", "--overwrite", "--quiet"],
         "track (18 events)": ["track", "s.rtdc", "-o", "t.rtdc", "--overwrite", "--quiet"],
     }
-    print("load before:", uptime())
+    load_before = uptime()
+    print("load before:", load_before)
     for name, env in versions.items():  # warm caches (kernel library, numba cache, LUT)
         cwd = work / name
         cwd.mkdir(exist_ok=True)
@@ -209,7 +220,8 @@ def main(argv=None) -> int:
     (HERE / "bench_startup.json").write_text(json.dumps(
         {"reps": args.reps, "events": args.events, "base_rev": args.base_rev,
          "python": sys.version.split()[0], "runs": table,
-         "ratios_dcnum_over": ratios, "load_after": load_after}, indent=1))
+         "ratios_dcnum_over": ratios, "load_before": load_before, "load_after": load_after},
+        indent=1))
     _chart(summary, HERE / "bench_startup.png")
     shutil.rmtree(work, ignore_errors=True)
     return 0
@@ -236,7 +248,7 @@ def _chart(summary: dict, path: pathlib.Path) -> None:
             ax.plot(xs, wall, "k_", ms=12)
         ax.set_xticks([i + 0.4 - width / 2 for i in range(len(sel))])
         ax.set_xticklabels(sel, rotation=15, fontsize=8)
-        ax.set_ylabel("seconds per process (bar: CPU median, tick: wall median)")
+        ax.set_ylabel("s per process (bar: CPU, dash: wall; medians)")
         ax.legend(fontsize=7)
     axes[0].axhline(1.0, color="k", lw=0.6, ls=":")
     axes[0].set_title("start-up on small files")
