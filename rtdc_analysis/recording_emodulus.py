@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from rtdc_analysis.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = ["RecordingEmodulus", "recording_emodulus", "VISCOSITY_MODELS"]
 
@@ -50,10 +53,16 @@ class RecordingEmodulus:
 
     def table(self) -> pd.DataFrame:
         """One row per event: area_um, deform, emodulus_pa, viscosity and the flag."""
-        return pd.DataFrame({"area_um": self.area_um, "deform": self.deform,
-                             "emodulus_pa": self.emodulus_pa,
-                             "emodulus_viscosity_mpa_s": self.viscosity_mpa_s,
-                             "emodulus_outside_lut": self.outside_lut})
+        import pandas as pd
+
+        return pd.DataFrame(self.columns())
+
+    def columns(self) -> dict:
+        """:meth:`table` as a dict of arrays."""
+        return {"area_um": self.area_um, "deform": self.deform,
+                "emodulus_pa": self.emodulus_pa,
+                "emodulus_viscosity_mpa_s": self.viscosity_mpa_s,
+                "emodulus_outside_lut": self.outside_lut}
 
     def rtdc_features(self) -> dict:
         """Features for an .rtdc copy: dclab's ``emodulus`` [kPa] and ours."""
@@ -116,18 +125,18 @@ def _shape_features(f, where):
         raise InputError(f"{where}: has no area_um/deform features, and measuring them from "
                          "the masks needs metadata 'imaging:pixel size'") from None
     if f.has_stack("mask"):
-        parts = [contour.measure_masks(chunk, px, columns="dclab")
-                 for _, chunk in f.iter_chunks("mask", 5000)]
+        parts = [contour.mask_columns(chunk, px, columns="dclab")
+                 for _, chunk in f.iter_chunks("mask", 5000, reuse=True)]
         source = "measured from the masks"
     elif f.has_contours:
-        parts = [contour.measure(f.contours(lo, lo + 5000), px, columns="dclab")
+        parts = [contour.measure_columns(f.contours(lo, lo + 5000), px, columns="dclab")
                  for lo in range(0, len(f), 5000)]
         source = "measured from the stored contours"
     else:
         raise InputError(f"{where}: has no area_um and deform features and no masks or "
                          "contours to measure them from")
-    table = pd.concat(parts, ignore_index=True)
-    return table["area_um"].to_numpy(), table["deform"].to_numpy(), source
+    return (np.concatenate([p["area_um"] for p in parts]),
+            np.concatenate([p["deform"] for p in parts]), source)
 
 
 def recording_emodulus(recording, *, lut="auto", viscosity_model: str = "buyukurganci-2022",

@@ -894,7 +894,7 @@ def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
     if scheduler in (None, "processes"):
         cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
                                processes=True, dashboard_address=None, host="127.0.0.1",
-                               env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+                               env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "RTDC_ANALYSIS_NUM_THREADS": "1",
                                     "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
         client = Client(cluster)
     else:

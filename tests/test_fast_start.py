@@ -225,7 +225,7 @@ def test_triangulation_equals_scipy_bit_for_bit(tmp_path, monkeypatch, c_backend
         assert _same(tri.linear(q[:, 0], q[:, 1], values), want)
 
 
-def test_emodulus_command_needs_no_scipy_once_the_table_is_cached(tmp_path, shared_data, c_backend):
+def test_emodulus_command_needs_no_scipy_nor_pandas_once_the_table_is_cached(tmp_path, shared_data, c_backend):
     src = real_file("wide_channel_issue_212.rtdc")
     code = ("from rtdc_analysis.cli import main\n"
             f"assert main(['emodulus', {str(src)!r}, '--lut', 'ours', '-o', "
@@ -234,7 +234,7 @@ def test_emodulus_command_needs_no_scipy_once_the_table_is_cached(tmp_path, shar
     first = _imported_after(code, RTDC_ANALYSIS_CACHE_DIR=cache)
     second = _imported_after(code, RTDC_ANALYSIS_CACHE_DIR=cache)
     assert "scipy" in first
-    assert "scipy" not in second and "numba" not in second
+    assert set(second) <= {"h5py"}
 
 
 def test_segment_helpers_equal_scipy_ndimage():

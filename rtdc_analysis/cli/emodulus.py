@@ -106,11 +106,13 @@ def _emodulus(args, src, out, settings_file) -> int:
             io.write_rtdc(out, result.rtdc_features(), meta, logs=logs, carry_from=f,
                           overwrite=args.overwrite)
         else:
-            table = result.table()
+            from rtdc_analysis.io import columns_csv
+
+            table = result.columns()
             for keep in ("index", "time", "frame"):
                 if keep in f.features:
-                    table.insert(0, keep, f[keep])
-            atomic.write_csv(out, table, overwrite=args.overwrite)
+                    table = {keep: f[keep], **table}
+            columns_csv.write_csv(out, table, overwrite=args.overwrite)
             atomic.write_text(settings_file, json.dumps(settings, indent=2) + "\n",
                               overwrite=args.overwrite)
     if not args.quiet:
