@@ -18,9 +18,9 @@ Two families of measures are computed for every contour:
   bit-identical); the seed's ``perimeter_um_raw`` is the exact length.
 
 Contours are *packed* — one (M, 2) array of all points plus an (n + 1,)
-offset array — and measured by compiled kernels
-(:mod:`rtdc_analysis._contour_kernels`), one pass per contour, contours in
-parallel threads. No per-contour Python loop.
+offset array — and measured by compiled kernels (:mod:`rtdc_analysis._kernels`:
+C, numba without a C compiler), one pass per contour, contours in parallel
+threads. No per-contour Python loop.
 
 Units: input coordinates are pixels multiplied by ``pixel_size_um``; simulated
 contours given in µm use ``pixel_size_um=1``. Output columns carry their unit
@@ -49,17 +49,22 @@ accurate) — the limit of the seed's polygon through the reconstruction.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from rtdc_analysis.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "PackedContours",
     "pack",
     "measure",
     "measure_masks",
+    "measure_columns",
+    "mask_columns",
     "contours_from_masks",
     "fourier",
     "FourierShape",
@@ -185,16 +190,12 @@ def _trig_tables(n_modes: int, n_resample: int):
 
 def _run_kernel(pc: PackedContours, want_seed: bool, want_hull: bool, n_modes: int,
                 n_resample: int, check_simple: bool = True):
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     _, gc, gs, qc, qs = _trig_tables(n_modes, n_resample)
     pts = pc.points if len(pc.points) else np.zeros((0, 2))
-    import numba
-
-    # a few chunks per thread balance the load; each chunk reuses its buffers
-    n_chunks = 16 * numba.get_num_threads()
     return K.measure_packed(pts, pc.offsets, want_seed, want_hull, check_simple,
-                            int(n_resample), gc, gs, qc, qs, n_chunks)
+                            int(n_resample), gc, gs, qc, qs)
 
 
 # --------------------------------------------------------------------------
@@ -232,7 +233,7 @@ def fourier(contour, n_modes: int = 10, n_resample: int = 128) -> FourierShape:
     k = 0 … n_modes − 1 are used (the seed's "first ten"); ``n_resample`` is
     the number N̄ of equidistant angles.
     """
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     _check_modes(n_modes, n_resample)
     c = pack([contour]).points
@@ -308,18 +309,30 @@ def measure(
     vertices, as OpenCV's boundingRect counts them), ``volume`` [µm³] (dclab's
     frustum revolution about the hull centroid, mean of both halves).
     """
+    import pandas as pd
+
+    return pd.DataFrame(measure_columns(contours, pixel_size_um, n_modes=n_modes,
+                                        n_resample=n_resample, offsets=offsets,
+                                        columns=columns))
+
+
+def measure_columns(contours, pixel_size_um: float = 1.0, *, n_modes: int = 10,
+                    n_resample: int = 128, offsets: np.ndarray | None = None,
+                    columns: str = "all") -> dict:
+    """:func:`measure` as a dict of 1-D arrays, column name → values (no pandas)."""
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
         raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
         raise InputError(f"columns must be 'all', 'seed' or 'dclab', got {columns!r}")
     _check_modes(n_modes, n_resample)
     pc = pack(contours, offsets)
-    return _table(pc, float(pixel_size_um), n_modes, n_resample, columns)
+    return _columns(pc, float(pixel_size_um), n_modes, n_resample, columns)
 
 
-def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
-           columns: str, check_simple: bool = True) -> pd.DataFrame:
-    from rtdc_analysis import _contour_kernels as K
+def _columns(pc: PackedContours, px: float, n_modes: int, n_resample: int,
+             columns: str, check_simple: bool = True) -> dict:
+    """The columns of :func:`measure` as a dict of arrays (no pandas)."""
+    from rtdc_analysis import _kernels as K
 
     want_seed = columns in ("all", "seed")
     want_hull = columns in ("all", "dclab")
@@ -373,13 +386,13 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
                 "size_y": (col["YMAX"] - col["YMIN"] + pad) * px,
                 "volume": col["VOLUME"] * px**3,
             })
-    df = pd.DataFrame(data)
     bad = err != 0
     if want_hull:
-        _isotropic_tilt(df, pc, col, bad)
+        _isotropic_tilt(data, pc, col, bad)
     if bad.any():
-        df.loc[bad, list(data)] = np.nan
-    df["n_points"] = raw[:, K.C_NPTS].astype(np.int64)
+        for values in data.values():
+            values[bad] = np.nan
+    data["n_points"] = raw[:, K.C_NPTS].astype(np.int64)
     messages = np.full(len(err), "", dtype=object)
     for code in np.unique(err[bad]):
         sel = err == code
@@ -387,8 +400,8 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
             messages[sel] = [ERRORS[4].format(turning=t) for t in raw[sel, K.C_TURNING]]
         else:
             messages[sel] = ERRORS[int(code)]
-    df["error"] = messages
-    return df
+    data["error"] = messages
+    return data
 
 
 #: relative size of the anisotropy of the inertia tensor below which the tilt is
@@ -396,7 +409,7 @@ def _table(pc: PackedContours, px: float, n_modes: int, n_resample: int,
 _ISOTROPIC_RTOL = 1e-9
 
 
-def _isotropic_tilt(df: pd.DataFrame, pc: PackedContours, col: dict, bad: np.ndarray) -> None:
+def _isotropic_tilt(data: dict, pc: PackedContours, col: dict, bad: np.ndarray) -> None:
     """Tilt of pixel contours with an isotropic inertia tensor, as dcnum and dclab store it.
 
     For such a shape (I_xx = I_yy, I_xy = 0, e.g. a 13-pixel debris diamond)
@@ -416,12 +429,11 @@ def _isotropic_tilt(df: pd.DataFrame, pc: PackedContours, col: dict, bad: np.nda
         return
     import cv2
 
-    tilt = df["tilt"].to_numpy(copy=True)
+    tilt = data["tilt"]
     for i in rows:
         pts = np.ascontiguousarray(pc.contour(i), dtype=np.int32).reshape(-1, 1, 2)
         mu = cv2.moments(pts)
         tilt[i] = abs(0.5 * np.arctan2(-2 * mu["mu11"], mu["mu20"] - mu["mu02"]))
-    df["tilt"] = tilt
 
 
 # --------------------------------------------------------------------------
@@ -445,7 +457,7 @@ def contours_from_masks(masks, return_counts: bool = False):
     """
     import cv2
 
-    from rtdc_analysis import _contour_kernels as K
+    from rtdc_analysis import _kernels as K
 
     masks = np.asarray(masks)
     if masks.ndim == 2:
@@ -485,12 +497,9 @@ def contours_from_masks(masks, return_counts: bool = False):
     sel_len[owner[chosen]] = lens[chosen]
     offsets = np.concatenate([[0], np.cumsum(sel_len)]).astype(np.int64)
     # gather the chosen contours in mask order without a Python loop
-    starts = c_off[chosen]
-    idx = np.repeat(starts - offsets[owner[chosen]], lens[chosen]) + np.arange(offsets[-1])
-    points = allpts[idx]
-    mask_of_point = np.repeat(np.arange(n), sel_len)
-    points[:, 0] += box[mask_of_point, 2] - 1
-    points[:, 1] += box[mask_of_point, 0] - row_start[mask_of_point] - 1
+    start = np.zeros(n, dtype=np.int64)
+    start[owner[chosen]] = c_off[chosen]
+    points = K.gather_contours(allpts, start, offsets, box, row_start)
     if return_counts:
         return points, offsets, counts
     return points, offsets
@@ -505,6 +514,15 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     ``columns="dclab"`` by default (the Shape-In/dcnum set); ``"all"`` adds
     the seed's polygon measures including D_even/D_odd.
     """
+    import pandas as pd
+
+    return pd.DataFrame(mask_columns(masks, pixel_size_um, columns=columns, n_modes=n_modes,
+                                     n_resample=n_resample))
+
+
+def mask_columns(masks, pixel_size_um: float, *, columns: str = "dclab", n_modes: int = 10,
+                 n_resample: int = 128) -> dict:
+    """:func:`measure_masks` as a dict of 1-D arrays, column name → values (no pandas)."""
     if not np.isfinite(pixel_size_um) or pixel_size_um <= 0:
         raise InputError(f"pixel_size_um must be a positive number, got {pixel_size_um!r}")
     if columns not in ("all", "seed", "dclab"):
@@ -512,9 +530,8 @@ def measure_masks(masks, pixel_size_um: float, *, columns: str = "dclab",
     _check_modes(n_modes, n_resample)
     points, offsets, counts = contours_from_masks(masks, return_counts=True)
     # OpenCV's border following never produces crossing edges: skip that test
-    df = _table(PackedContours(points, offsets), float(pixel_size_um), n_modes, n_resample,
-                columns, check_simple=False)
-    empty = counts == 0
-    df.loc[empty, "error"] = "empty mask (no object)"
-    df["n_objects"] = counts
-    return df
+    data = _columns(PackedContours(points, offsets), float(pixel_size_um), n_modes, n_resample,
+                    columns, check_simple=False)
+    data["error"][counts == 0] = "empty mask (no object)"
+    data["n_objects"] = counts
+    return data

@@ -100,27 +100,21 @@ class _TableInterpolator:
     ORDER_GRID_MAX = 256
 
     def __init__(self, lut: LookupTable):
-        from scipy.interpolate import LinearNDInterpolator
-        from scipy.spatial import Delaunay
-
         self.x_norm = float(lut.data[:, 0].max())
         self.deform_norm = float(lut.data[:, 1].max())
         points = np.column_stack([lut.data[:, 0] / self.x_norm, lut.data[:, 1] / self.deform_norm])
-        # the same triangulation scipy.interpolate.griddata(method="linear") builds
-        self.triangulation = Delaunay(points)
-        # scipy computes the barycentric transforms (one tiny LAPACK solve per
-        # triangle) lazily at the first look-up; with a multi-threaded OpenBLAS on a
-        # busy machine each of those calls waits for its threads: 13-80 s instead of
-        # 0.1 s for a 13k-point table (measured on 2 loaded cores). One thread here.
-        from threadpoolctl import threadpool_limits
+        # the same triangulation scipy.interpolate.griddata(method="linear") builds,
+        # kept in the cache folder after the first use
+        from rtdc_analysis.triangulation import Triangulation
 
-        with threadpool_limits(limits=1, user_api="blas"):
-            self.triangulation.transform  # noqa: B018 - computed and cached by scipy
-        self.interpolator = LinearNDInterpolator(self.triangulation, lut.data[:, 2])
+        self.triangulation = Triangulation.of(points, f"lut-{lut.digest[:24]}")
         self._points = points
         self._emodulus_kpa = lut.data[:, 2]
         self._spline = None
         self._lock = threading.Lock()
+
+    def _linear(self, xs: np.ndarray, ds: np.ndarray) -> np.ndarray:
+        return self.triangulation.linear(xs, ds, self._emodulus_kpa)
 
     def __call__(self, x_norm: np.ndarray, deform_norm: np.ndarray) -> np.ndarray:
         """Interpolated E [LUT unit, kPa] at normalised points (NaN outside the hull)."""
@@ -140,9 +134,9 @@ class _TableInterpolator:
             # keys < 2**16: numpy sorts uint16 by radix sort, in linear time
             order = np.argsort((row * g + col).astype(np.uint16), kind="stable")
             values = np.empty(xs.size)
-            values[order] = self.interpolator(xs[order], ds[order])
+            values[order] = self._linear(xs[order], ds[order])
         else:
-            values = self.interpolator(xs, ds)
+            values = self._linear(xs, ds)
         out[ok] = values
         return out
 

@@ -766,8 +766,6 @@ def _split_touching(tall: _TallImage, params: SegmentParams, counts: dict) -> No
 
 def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     """Mean and SD of the raw and background-corrected grey values inside each mask."""
-    from scipy import ndimage
-
     if len(ev_lab) == 0:
         for k in ("bright_avg", "bright_sd", "bright_bc_avg", "bright_bc_sd"):
             df[k] = np.zeros(0)
@@ -775,10 +773,41 @@ def _brightness(df, frames, bgc, lab_frames, ev_frame, ev_lab):
     lab = lab_frames
     img = frames.astype(np.float64)
     corr = img - bgc.images[bgc.which].astype(np.float64) - bgc.bg_off[:, None, None]
-    df["bright_avg"] = ndimage.mean(img, lab, ev_lab)
-    df["bright_sd"] = ndimage.standard_deviation(img, lab, ev_lab)
-    df["bright_bc_avg"] = ndimage.mean(corr, lab, ev_lab)
-    df["bright_bc_sd"] = ndimage.standard_deviation(corr, lab, ev_lab)
+    df["bright_avg"], df["bright_sd"] = _label_mean_sd(img, lab, ev_lab)
+    df["bright_bc_avg"], df["bright_bc_sd"] = _label_mean_sd(corr, lab, ev_lab)
+
+
+def _label_mean_sd(values, labels, index):
+    """``scipy.ndimage.mean`` and ``standard_deviation`` by label, with the same sums
+    (np.bincount, in the same order), without importing scipy."""
+    labels = np.asarray(labels)
+    index = np.asarray(index)
+    kind = labels.dtype.kind
+    castable = (kind == "i" and labels.dtype.itemsize <= 8) or \
+        (kind == "u" and labels.dtype.itemsize < 8)
+    if not castable or labels.size == 0 or labels.min() < 0 or labels.max() > labels.size \
+            or values.shape != labels.shape or index.ndim != 1:
+        from scipy import ndimage
+
+        return (ndimage.mean(values, labels, index),
+                ndimage.standard_deviation(values, labels, index))
+    flat = labels.ravel()
+    counts = np.bincount(flat)
+    sums = np.bincount(flat, weights=values.ravel())
+    with np.errstate(invalid="ignore", divide="ignore"):
+        centred = values - (sums / counts)[labels]
+    sums_c = np.bincount(flat, weights=(centred * centred).ravel())
+    idxs = index.astype(np.int_, copy=True)
+    found = (idxs >= 0) & (idxs < counts.size)
+    idxs[~found] = 0
+    n = counts[idxs]
+    n[~found] = 0
+    total, total_c = sums[idxs], sums_c[idxs]
+    total[~found] = 0
+    total_c[~found] = 0
+    n = n.astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / n, np.sqrt(total_c / n)
 
 
 def _select(df, points, offsets, masks, keep):
@@ -948,33 +977,28 @@ def _duplicates(frame_number: np.ndarray, frames: np.ndarray, prev_frame, prev_n
 def _single_threaded():
     """One thread per worker process: parallelism comes from the processes.
 
-    Returns the previous (OpenCV, numba) thread counts for :func:`_restore_threads`.
-    Measured on 2 cores: chunks run ~10 % faster single-threaded than with
-    OpenCV's and numba's thread pools, whose small parallel regions cost more
-    than they gain at this grain.
+    Returns the previous (OpenCV, contour-kernel) thread counts for
+    :func:`_restore_threads`. Measured on 2 cores: chunks run ~10 % faster
+    single-threaded than with OpenCV's and the kernels' threads, whose small
+    parallel regions cost more than they gain at this grain.
     """
     import cv2
 
-    before = (cv2.getNumThreads(), None)
-    cv2.setNumThreads(1)
-    try:
-        import numba
+    from rtdc_analysis import _kernels
 
-        before = (before[0], numba.get_num_threads())
-        numba.set_num_threads(1)
-    except (ImportError, ValueError):  # numba absent or threads already fixed
-        pass
+    before = (cv2.getNumThreads(), _kernels.get_num_threads())
+    cv2.setNumThreads(1)
+    _kernels.set_num_threads(1)
     return before
 
 
 def _restore_threads(before):
     import cv2
 
-    cv2.setNumThreads(before[0])
-    if before[1] is not None:
-        import numba
+    from rtdc_analysis import _kernels
 
-        numba.set_num_threads(before[1])
+    cv2.setNumThreads(before[0])
+    _kernels.set_num_threads(before[1])
 
 
 def _segment_range(stack, background, params, px, start, stop, keep_masks, columns,
@@ -1136,7 +1160,7 @@ def _run_dask(stack, bg, args, kw, ranges, workers, scheduler, pbar):
     if scheduler in (None, "processes"):
         cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1,
                                processes=True, dashboard_address=None, host="127.0.0.1",
-                               env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+                               env={"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1", "RTDC_ANALYSIS_NUM_THREADS": "1",
                                     "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"})
         client = Client(cluster)
     else:

@@ -25,14 +25,16 @@ from __future__ import annotations
 
 import datetime as _dt
 import pathlib
-from typing import Iterator, Mapping
+from typing import TYPE_CHECKING, Iterator, Mapping
 
 import h5py
 import hdf5plugin  # noqa: F401  (registers the Zstd and other HDF5 filters)
 import numpy as np
-import pandas as pd
 
 from rtdc_analysis.errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 __all__ = [
     "RTDCFile",
@@ -325,14 +327,29 @@ class RTDCFile:
         except Exception as exc:  # noqa: BLE001 - damaged data: h5py OSError, ValueError …
             raise RTDCFormatError(f"{self.path}: cannot read feature '{name}' ({exc})") from exc
 
-    def iter_chunks(self, name: str, chunk_size: int = 1000) -> Iterator[tuple[int, np.ndarray]]:
-        """Yield ``(start_index, array)`` chunks of a feature or image stack."""
+    def iter_chunks(self, name: str, chunk_size: int = 1000, *,
+                    reuse: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+        """Yield ``(start_index, array)`` chunks of a feature or image stack.
+
+        With ``reuse`` every chunk is read into the same buffer (valid until the
+        next one is read): much faster for large stacks, which then need no
+        fresh memory per chunk.
+        """
         if chunk_size < 1:
             raise InputError("chunk_size must be >= 1")
         ds = self.stack(name) if name in IMAGE_FEATURES else self._dataset(name)
+        buf = None
         for start in range(0, ds.shape[0], chunk_size):
             try:
-                chunk = ds[start:start + chunk_size]
+                if reuse and ds.dtype.kind in "biuf":
+                    stop = min(start + chunk_size, ds.shape[0])
+                    if buf is None:
+                        buf = np.empty((min(chunk_size, ds.shape[0]), *ds.shape[1:]), ds.dtype)
+                    chunk = buf[:stop - start]
+                    if stop > start:
+                        ds.read_direct(chunk, np.s_[start:stop], np.s_[0:stop - start])
+                else:
+                    chunk = ds[start:start + chunk_size]
             except Exception as exc:  # noqa: BLE001 - damaged data
                 raise RTDCFormatError(
                     f"{self.path}: cannot read '{name}' events {start}–{start + chunk_size} "
@@ -405,6 +422,8 @@ class RTDCFile:
 
     def to_dataframe(self, features: list[str] | None = None) -> pd.DataFrame:
         """Scalar features as a DataFrame (all by default)."""
+        import pandas as pd
+
         names = self.features if features is None else list(features)
         return pd.DataFrame({name: self[name] for name in names})
 
@@ -599,6 +618,8 @@ def write_rtdc(
     temporary file, renamed when complete; a concurrent writer of the same
     file gets an :class:`~rtdc_analysis.io.atomic.OutputBusyError`.
     """
+    import pandas as pd
+
     from rtdc_analysis.io import atomic
 
     path = pathlib.Path(path)
