@@ -19,8 +19,8 @@ __all__ = ["FunnelGeometry", "DuctGeometry", "passage_geometry", "FieldTransfer"
            "ordered_interface_nodes", "DUCT_MARGINS_UM"]
 
 #: the 3D ROI: from this far upstream of the start to this far downstream of the end [µm] (within the
-#: scene's ROI). The developed flow of the local section is imposed at the cut; the cell's D(x) moves by
-#: less than 1e-3 when the margins double (benchmarks/README.md, "3D passage")
+#: scene's ROI), with the developed flow of the local section imposed at the cut (the effect of the margins
+#: is not measured yet; the stationary 3D scene's box has 60 µm on either side of the cell)
 DUCT_MARGINS_UM = (50.0, 60.0)
 
 
