@@ -1,0 +1,430 @@
+"""A library of simulated passages on a tensor grid (r, E, η_c), and its interpolation.
+
+The library holds, for every grid node (radius r [µm], Young's modulus E [Pa],
+cell viscosity η_c [Pa s]; seed (3.5)–(3.7)), the curves a camera sees along
+the channel — ``area_um``, ``deform`` (3.18), ``inert_ratio_sq`` (I², (3.19)),
+``deform_even``/``deform_odd`` (App. 3A), ``volume_rot`` (§3.6), the time since
+the inlet ``time_s`` and ``velocity_m_s`` — resampled on one grid of positions
+x [µm] (inlet at 0; cell centroid). Nodes whose simulation failed (or that
+end before the last x) hold NaN beyond what was simulated.
+
+:func:`interpolation_weights` gives the cubic Hermite (Catmull–Rom) weights
+along one axis — in ln r, ln E, ln η_c; area and D in log — so a curve at any (r, E, η_c)
+inside the grid is a weighted sum of the node curves (exact at the nodes,
+C¹ between them); :meth:`PassageLibrary.curve` evaluates it.
+
+Built from a sweep store (:func:`library_from_store`; the sweep config
+``rtdc_analysis/configs/passage_library.toml``) or from any function of
+(r, E, η, x) (:func:`library_from_model`, e.g. for tests). Stored as one
+compressed ``.npz`` (float32 curves, JSON metadata: the grid, the
+simulation parameters and the code version of every run).
+
+Regenerate the bundled library::
+
+    OMP_NUM_THREADS=1 nice -n 10 rtdc-analysis sweep passage_library -o LIB --workers 1
+    python -m rtdc_analysis.passage_library LIB/store.h5 -o rtdc_analysis/data/passage_library.npz
+"""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+from dataclasses import dataclass, field
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from rtdc_analysis.errors import InputError
+
+__all__ = [
+    "LIBRARY_MEASURES",
+    "DEFAULT_X_UM",
+    "BUNDLED_LIBRARY_PATH",
+    "PassageLibrary",
+    "interpolation_weights",
+    "LOG_MEASURES",
+    "library_from_model",
+    "library_from_store",
+    "bundled_library",
+]
+
+FORMAT = "rtdc-analysis passage library"
+FORMAT_VERSION = 1
+
+#: the curves of a library (names of the simulator's measures; I² = inert_ratio_raw²)
+LIBRARY_MEASURES = ("time_s", "velocity_m_s", "area_um", "deform", "inert_ratio_sq",
+                    "deform_even", "deform_odd", "volume_rot")
+
+#: positions of the resampled curves [µm after the inlet]
+DEFAULT_X_UM = np.arange(-60.0, 300.0 + 0.5, 1.0)
+
+#: the bundled library (absent until a library sweep has been bundled)
+BUNDLED_LIBRARY_PATH = pathlib.Path(__file__).parent / "data" / "passage_library.npz"
+
+#: the grid axes; all interpolated in log (power laws in r and E, e.g. D ∝ r²/E, are then
+#: linear), as are the positive measures in :data:`LOG_MEASURES`
+AXES = ("radius_um", "emodulus_pa", "viscosity_pa_s")
+LOG_AXES = (True, True, True)
+LOG_MEASURES = ("area_um", "deform", "volume_rot")
+
+
+def _axis_coordinate(values, log: bool) -> np.ndarray:
+    v = np.asarray(values, float)
+    return np.log(v) if log else v
+
+
+def interpolation_weights(nodes, u, *, derivative: bool = False):
+    """Cubic Hermite weights of the points ``u`` on the increasing ``nodes`` (n,).
+
+    Slopes by centred differences at interior nodes, one-sided at the ends
+    (Catmull–Rom on a non-uniform grid): exact at the nodes, exact for linear
+    data, C¹. Returns ``w`` (len(u), n) with y(u) = w @ y_nodes, and with
+    ``derivative`` also ``dw/du``. Points outside [nodes[0], nodes[-1]] are
+    clipped to the end (the caller flags them). A single node gives weight 1.
+    """
+    x = np.asarray(nodes, float)
+    u = np.atleast_1d(np.asarray(u, float))
+    n = x.size
+    w = np.zeros((u.size, n))
+    dw = np.zeros((u.size, n))
+    if n == 1:
+        w[:, 0] = 1.0
+        return (w, dw) if derivative else w
+    uc = np.clip(u, x[0], x[-1])
+    j = np.clip(np.searchsorted(x, uc, side="right") - 1, 0, n - 2)
+    h = x[j + 1] - x[j]
+    s = (uc - x[j]) / h
+    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
+    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
+    d00, d10 = (6 * s**2 - 6 * s) / h, (3 * s**2 - 4 * s + 1) / h
+    d01, d11 = (-6 * s**2 + 6 * s) / h, (3 * s**2 - 2 * s) / h
+    rows = np.arange(u.size)
+    # slope at node k as weights on the nodes: (y[k+1] − y[k−1]) / (x[k+1] − x[k−1]), one-sided at ends
+    lo = np.clip(np.arange(n) - 1, 0, n - 1)
+    hi = np.clip(np.arange(n) + 1, 0, n - 1)
+    span = x[hi] - x[lo]
+
+    def add(target, k, coef_value, coef_slope):
+        np.add.at(target, (rows, k), coef_value)
+        # slope m_k = (y[hi] − y[lo]) / span: scaled by h (Hermite slopes in units of u)
+        np.add.at(target, (rows, hi[k]), coef_slope * h / span[k])
+        np.add.at(target, (rows, lo[k]), -coef_slope * h / span[k])
+
+    add(w, j, h00, h10)
+    add(w, j + 1, h01, h11)
+    if derivative:
+        add(dw, j, d00, d10)
+        add(dw, j + 1, d01, d11)
+        return w, dw
+    return w
+
+
+@dataclass
+class PassageLibrary:
+    """Curves of simulated passages on a tensor grid (units in the names).
+
+    ``radius_um`` (nr,), ``emodulus_pa`` (nE,), ``viscosity_pa_s`` (nη,):
+    the increasing grid axes; ``x_um`` (nx,): the positions after the inlet;
+    ``curves``: measure name → array (nr, nE, nη, nx); ``meta``: how it was
+    made (``code_versions``, ``parameters`` of the runs, ``source``, …).
+    """
+
+    radius_um: np.ndarray
+    emodulus_pa: np.ndarray
+    viscosity_pa_s: np.ndarray
+    x_um: np.ndarray
+    curves: dict
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in AXES + ("x_um",):
+            v = np.asarray(getattr(self, name), float)
+            if v.ndim != 1 or v.size < 1 or not np.all(np.isfinite(v)) or np.any(np.diff(v) <= 0):
+                raise InputError(f"library axis {name} must be finite and strictly increasing, got {v}")
+            setattr(self, name, v)
+        if self.x_um.size < 2:
+            raise InputError("a library needs at least 2 positions x_um")
+        shape = self.shape + (self.x_um.size,)
+        if not self.curves:
+            raise InputError("a library needs at least one curve")
+        out = {}
+        for key, arr in self.curves.items():
+            a = np.asarray(arr, np.float32)
+            if a.shape != shape:
+                raise InputError(f"curve {key!r} has shape {a.shape}, expected {shape} (r, E, η, x)")
+            out[str(key)] = a
+        self.curves = out
+        self.meta = dict(self.meta)
+
+    # -- grid --------------------------------------------------------------------
+    @property
+    def shape(self) -> tuple:
+        """(nr, nE, nη)."""
+        return (self.radius_um.size, self.emodulus_pa.size, self.viscosity_pa_s.size)
+
+    @property
+    def measures(self) -> tuple:
+        return tuple(self.curves)
+
+    def axis_coordinates(self) -> list:
+        """The interpolation coordinates of the axes (ln r, ln E, ln η)."""
+        return [_axis_coordinate(getattr(self, a), log) for a, log in zip(AXES, LOG_AXES)]
+
+    def valid_nodes(self, measures: Sequence[str] | None = None,
+                    x_range_um: tuple | None = None) -> np.ndarray:
+        """(nr, nE, nη) bool: the node's curves are finite over ``x_range_um`` (default all x)."""
+        sel = slice(None)
+        if x_range_um is not None:
+            sel = (self.x_um >= x_range_um[0]) & (self.x_um <= x_range_um[1])
+        ok = np.ones(self.shape, bool)
+        for m in measures or self.measures:
+            ok &= np.all(np.isfinite(self.curves[m][..., sel]), axis=-1)
+        return ok
+
+    def grid_table(self):
+        """One row per node: r, E, η, τ = η/E and whether its curves are complete."""
+        import pandas as pd
+
+        r, e, eta = np.meshgrid(self.radius_um, self.emodulus_pa, self.viscosity_pa_s, indexing="ij")
+        return pd.DataFrame({"radius_um": r.ravel(), "emodulus_pa": e.ravel(),
+                             "viscosity_pa_s": eta.ravel(), "tau_s": (eta / e).ravel(),
+                             "complete": self.valid_nodes().ravel()})
+
+    def contains(self, radius_um, emodulus_pa, viscosity_pa_s) -> np.ndarray:
+        """Whether the points lie inside the grid's box (element-wise)."""
+        out = np.ones(np.broadcast(radius_um, emodulus_pa, viscosity_pa_s).shape, bool)
+        for ax, v in zip(AXES, (radius_um, emodulus_pa, viscosity_pa_s)):
+            a = getattr(self, ax)
+            out &= (np.asarray(v) >= a[0] * (1 - 1e-12)) & (np.asarray(v) <= a[-1] * (1 + 1e-12))
+        return out
+
+    # -- interpolation -------------------------------------------------------------
+    def weights(self, radius_um, emodulus_pa, viscosity_pa_s, *, derivative: bool = False):
+        """Per axis the Hermite weights (and d/du with ``derivative``) of the points."""
+        coords = self.axis_coordinates()
+        vals = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, float))
+                                     for v in (radius_um, emodulus_pa, viscosity_pa_s)))
+        out = []
+        for c, v, log in zip(coords, vals, LOG_AXES):
+            out.append(interpolation_weights(c, _axis_coordinate(v.ravel(), log), derivative=derivative))
+        return out
+
+    def curve(self, radius_um: float, emodulus_pa: float, viscosity_pa_s: float,
+              measure: str = "deform", x_um=None) -> np.ndarray:
+        """The interpolated curve of ``measure`` at one (r, E, η), on ``x_um`` (default the library's)."""
+        if measure not in self.curves:
+            raise InputError(f"the library has no curve {measure!r}; it has {self.measures}")
+        wr, we, wh = (w[0] for w in self.weights(radius_um, emodulus_pa, viscosity_pa_s))
+        nodes = self.curves[measure].astype(float)
+        log = measure in LOG_MEASURES
+        with np.errstate(invalid="ignore", divide="ignore"):
+            y = np.einsum("a,b,c,abcx->x", wr, we, wh, np.log(nodes) if log else nodes)
+        y = np.exp(y) if log else y
+        if x_um is None:
+            return y
+        return np.interp(np.asarray(x_um, float), self.x_um, y, left=np.nan, right=np.nan)
+
+    # -- storage ---------------------------------------------------------------------
+    def save(self, path, *, overwrite: bool = False) -> pathlib.Path:
+        """Write a compressed ``.npz`` atomically (float32 curves, JSON metadata)."""
+        from rtdc_analysis.io import atomic
+
+        path = pathlib.Path(path)
+        if path.suffix != ".npz":
+            raise InputError(f"{path}: a passage library is stored as .npz")
+        meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **self.meta}
+        arrays = {"radius_um": self.radius_um, "emodulus_pa": self.emodulus_pa,
+                  "viscosity_pa_s": self.viscosity_pa_s, "x_um": self.x_um,
+                  "meta_json": np.array(json.dumps(_jsonable(meta), sort_keys=True))}
+        arrays.update({f"curve__{k}": v for k, v in self.curves.items()})
+        with atomic.atomic_path(path, overwrite=overwrite, keep_suffix=True) as tmp:
+            np.savez_compressed(tmp, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "PassageLibrary":
+        """Read a library written by :meth:`save`."""
+        path = pathlib.Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"{path}: no such passage library")
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(str(z["meta_json"]))
+            if meta.get("format") != FORMAT:
+                raise InputError(f"{path} is not a passage library (format {meta.get('format')!r})")
+            if int(meta.get("format_version", 0)) > FORMAT_VERSION:
+                raise InputError(f"{path}: library format {meta['format_version']} is newer than this "
+                                 f"code reads ({FORMAT_VERSION})")
+            curves = {k[len("curve__"):]: z[k] for k in z.files if k.startswith("curve__")}
+            return cls(z["radius_um"], z["emodulus_pa"], z["viscosity_pa_s"], z["x_um"], curves,
+                       {**meta, "path": str(path)})
+
+
+def _jsonable(obj):
+    from rtdc_analysis.store import _jsonable as j
+
+    return j(obj)
+
+
+# ----------------------------------------------------------------------------
+# building
+# ----------------------------------------------------------------------------
+def library_from_model(model: Callable, radius_um: Sequence[float], emodulus_pa: Sequence[float],
+                       viscosity_pa_s: Sequence[float], *, x_um=DEFAULT_X_UM,
+                       meta: Mapping | None = None) -> PassageLibrary:
+    """A library from ``model(r, E, η, x_um) → {measure: curve over x_um}`` at every node."""
+    x = np.asarray(x_um, float)
+    shape = (len(radius_um), len(emodulus_pa), len(viscosity_pa_s), x.size)
+    curves: dict = {}
+    for i, r in enumerate(radius_um):
+        for j, e in enumerate(emodulus_pa):
+            for k, eta in enumerate(viscosity_pa_s):
+                for key, y in model(float(r), float(e), float(eta), x).items():
+                    curves.setdefault(key, np.full(shape, np.nan, np.float32))[i, j, k] = y
+    return PassageLibrary(radius_um, emodulus_pa, viscosity_pa_s, x, curves,
+                          {"source": "model", **dict(meta or {})})
+
+
+def resample_measures(measures, x_um=DEFAULT_X_UM, *, inlet_x_um: float = 0.0) -> dict:
+    """The library curves of one simulated passage (a measures table) on ``x_um``.
+
+    Monotone cubic (PCHIP) in x between the stored states; NaN outside the
+    simulated stretch. ``time_s`` becomes the time since the centroid crossed
+    the inlet.
+    """
+    from scipy.interpolate import PchipInterpolator
+
+    from rtdc_analysis.passages import crossing_time
+
+    m = measures
+    x = m["x_um"].to_numpy(float) - inlet_x_um
+    order = np.flatnonzero(np.diff(x, prepend=-np.inf) > 0)  # strictly increasing states only
+    x = x[order]
+    grid = np.asarray(x_um, float)
+    t = m["time_s"].to_numpy(float)[order]
+    t_inlet = crossing_time(t, x, 0.0)
+    cols = {"time_s": t - t_inlet, "velocity_m_s": m["velocity_m_s"].to_numpy(float)[order]}
+    if "inert_ratio_raw" in m:
+        cols["inert_ratio_sq"] = m["inert_ratio_raw"].to_numpy(float)[order] ** 2
+    for key in ("area_um", "deform", "deform_even", "deform_odd", "volume_rot"):
+        if key in m:
+            cols[key] = m[key].to_numpy(float)[order]
+    out = {}
+    inside = (grid >= x[0]) & (grid <= x[-1])
+    for key, y in cols.items():
+        v = np.full(grid.shape, np.nan)
+        if x.size >= 2 and inside.any():
+            v[inside] = PchipInterpolator(x, y)(grid[inside])
+        out[key] = v
+    return out
+
+
+def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
+                       include_failed: bool = False) -> PassageLibrary:
+    """A library from the inflow runs of sweep stores that lie on a tensor grid.
+
+    The grid is the largest product of the radii, moduli and viscosities found
+    such that every node has a finished run (runs off that grid — e.g.
+    held-out points — are left out and listed in ``meta["off_grid_runs"]``).
+    Runs that failed count as missing nodes unless ``include_failed``; a
+    grid node without a run holds NaN.
+    """
+    import pandas as pd
+
+    from rtdc_analysis.store import ReferenceStore
+
+    if isinstance(stores, (str, pathlib.Path)):
+        stores = [stores]
+    records = {}
+    for s in stores:
+        for rec in ReferenceStore(s).records(status=None):
+            p = rec.parameters
+            if p.get("scene") != scene or rec.status != "done" and not include_failed:
+                continue
+            if rec.status != "done":
+                continue
+            key = (float(p["radius_um"]), float(p["emodulus_pa"]), float(p["viscosity_pa_s"]))
+            records.setdefault(key, rec)
+    if not records:
+        raise InputError(f"no finished {scene} runs in {[str(s) for s in stores]}")
+    keys = pd.DataFrame(list(records), columns=list(AXES))
+    axes = _largest_full_grid(keys)
+    grid = set(map(tuple, np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T.tolist()))
+    off = [k for k in records if k not in grid]
+    x = np.asarray(x_um, float)
+    shape = tuple(len(a) for a in axes) + (x.size,)
+    curves = {m: np.full(shape, np.nan, np.float32) for m in LIBRARY_MEASURES}
+    params, versions, walls = {}, set(), []
+    for (i, r), (j, e), (k, eta) in ((a, b, c) for a in enumerate(axes[0]) for b in enumerate(axes[1])
+                                     for c in enumerate(axes[2])):
+        rec = records.get((r, e, eta))
+        if rec is None:
+            continue
+        for key, y in resample_measures(rec.measures, x).items():
+            if key in curves:
+                curves[key][i, j, k] = y
+        params[rec.run_id] = rec.parameters
+        versions.add(rec.code_version)
+        walls.append(rec.wall_time_s)
+    meta = {"source": "simulation", "scene": scene, "stores": [str(pathlib.Path(s).resolve()) for s in stores],
+            "parameters": params, "code_versions": sorted(versions),
+            "wall_time_s_median": float(np.nanmedian(walls)) if walls else float("nan"),
+            "wall_time_s_total": float(np.nansum(walls)) if walls else float("nan"),
+            "off_grid_runs": [list(k) for k in off]}
+    return PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)
+
+
+def _largest_full_grid(keys) -> list:
+    """Radii, moduli, viscosities whose product is fully present in ``keys`` (greedy, largest)."""
+    present = set(map(tuple, keys[list(AXES)].to_numpy().tolist()))
+    axes = [sorted(set(keys[a])) for a in AXES]
+
+    def complete(ax):
+        return all((r, e, h) in present for r in ax[0] for e in ax[1] for h in ax[2])
+
+    # drop the value whose removal loses the fewest nodes until the product is complete
+    while not complete(axes):
+        best = None
+        for d in range(3):
+            if len(axes[d]) <= 1:
+                continue
+            for v in axes[d]:
+                trial = [a if i != d else [w for w in a if w != v] for i, a in enumerate(axes)]
+                have = sum((r, e, h) in present for r in trial[0] for e in trial[1] for h in trial[2])
+                total = math.prod(len(a) for a in trial)
+                score = (have == total, have)
+                if best is None or score > best[0]:
+                    best = (score, trial)
+        if best is None:
+            break
+        axes = best[1]
+    return [np.asarray(a, float) for a in axes]
+
+
+def bundled_library() -> PassageLibrary:
+    """The library bundled with the package (FileNotFoundError with the regenerate command)."""
+    if not BUNDLED_LIBRARY_PATH.exists():
+        raise FileNotFoundError(
+            f"{BUNDLED_LIBRARY_PATH} is missing; build it with: rtdc-analysis sweep passage_library -o LIB "
+            "--workers 1 && python -m rtdc_analysis.passage_library LIB/store.h5 -o "
+            f"{BUNDLED_LIBRARY_PATH}")
+    return PassageLibrary.load(BUNDLED_LIBRARY_PATH)
+
+
+def main(argv=None) -> int:
+    """``python -m rtdc_analysis.passage_library STORE… -o LIB.npz``: bundle sweep stores."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m rtdc_analysis.passage_library", description=main.__doc__)
+    ap.add_argument("stores", nargs="+", help="sweep stores (OUT/store.h5 of the passage_library sweep)")
+    ap.add_argument("-o", "--output", default=str(BUNDLED_LIBRARY_PATH), help="library file (.npz)")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+    lib = library_from_store(args.stores)
+    path = lib.save(args.output, overwrite=args.overwrite)
+    n_ok = int(lib.valid_nodes().sum())
+    print(f"{path}: {lib.shape} nodes ({n_ok} complete), {path.stat().st_size / 1e6:.2f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
