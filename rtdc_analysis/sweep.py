@@ -105,6 +105,7 @@ RUNNERS = {
     "simulate": "rtdc_analysis.sweep:run_simulation",
     "developed_flow": "rtdc_analysis.sweep:run_developed_flow",
     "closedloop": "rtdc_analysis.closedloop:run_closed_loop",
+    "analytic_passage": "rtdc_analysis.analytic_passage:run_analytic_passage",
 }
 
 
