@@ -328,7 +328,9 @@ def _levenberg_marquardt(model, p, lo, hi, y_obs, inv_sigma, n, max_iter=25, tol
         jw = np.where(bs[:, None, None], jw_new, jw)
         lam[tracks] = np.where(better, lt / 3.0, lt * 4.0)
         iters[tracks] += act
-        done = (moved < tol) | (better & (rel < 1e-6)) | (lam[tracks] > 1e4)
+        # converged: the step is tiny, or χ² (in units of the noise) changes by a statistically
+        # irrelevant amount
+        done = (moved < tol) | (better & ((rel < 1e-6) | (chi_old - chi_new < 1e-3))) | (lam[tracks] > 1e4)
         active[tracks] &= ~done
     return p, chi, iters, active
 

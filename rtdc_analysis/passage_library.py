@@ -318,15 +318,14 @@ def resample_measures(measures, x_um=DEFAULT_X_UM, *, inlet_x_um: float = 0.0) -
     return out
 
 
-def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
-                       include_failed: bool = False) -> PassageLibrary:
+def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow") -> PassageLibrary:
     """A library from the inflow runs of sweep stores that lie on a tensor grid.
 
     The grid is the largest product of the radii, moduli and viscosities found
     such that every node has a finished run (runs off that grid — e.g.
     held-out points — are left out and listed in ``meta["off_grid_runs"]``).
-    Runs that failed count as missing nodes unless ``include_failed``; a
-    grid node without a run holds NaN.
+    Runs that failed count as missing nodes. Runs without a ``scene``
+    parameter (e.g. the ``analytic_passage`` runner) count as ``scene``.
     """
     import pandas as pd
 
@@ -338,9 +337,7 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     for s in stores:
         for rec in ReferenceStore(s).records(status=None):
             p = rec.parameters
-            if p.get("scene") != scene or rec.status != "done" and not include_failed:
-                continue
-            if rec.status != "done":
+            if p.get("scene", scene) != scene or rec.status != "done":
                 continue
             key = (float(p["radius_um"]), float(p["emodulus_pa"]), float(p["viscosity_pa_s"]))
             records.setdefault(key, rec)

@@ -1,0 +1,217 @@
+"""The passage library and the library inversion, on small libraries built here from cheap models.
+
+The model curves are Kelvin–Voigt relaxations along the channel (seed §3.5)
+whose stationary strain grows as r²/E, so (r, E, η) all shape them; the
+libraries are built in the test from these functions (and, for the sweep, from
+the analytic passage), and the truth of every fitted track is known.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rtdc_analysis import library_fit as lf
+from rtdc_analysis.passage_library import (PassageLibrary, interpolation_weights, library_from_model,
+                                           library_from_store)
+
+RADII = [3.0, 4.5, 6.0, 7.5]
+MODULI = list(np.geomspace(600.0, 6000.0, 5))
+VISCOSITIES = list(np.geomspace(0.02, 4.0, 7))
+TRUE_CONTOURS = lf.CameraModel(pixel_size_um=0.0)
+
+
+def kv_model(r, e, eta, x):
+    """Curves along x [µm]: D relaxes from 3·D_s at the inlet to D_s ∝ r²/E with τ = η/E."""
+    v_um_s = (0.12 + 0.01 * r) * 1e6
+    t = np.maximum(x, 0.0) / v_um_s
+    d_s = 0.009 * (r / 5.0) ** 2 * 1500.0 / e
+    d = d_s * (1.0 + 2.0 * np.exp(-t / (eta / e))) * np.where(x < 0, np.exp(x / 10.0), 1.0)
+    return {"deform": d, "inert_ratio_sq": 1.0 + 8.0 * d, "area_um": np.pi * r**2 * (1.0 + 0.5 * d),
+            "time_s": t}
+
+
+@pytest.fixture(scope="module")
+def library():
+    return library_from_model(kv_model, RADII, MODULI, VISCOSITIES)
+
+
+def _track(r, e, eta, x, *, tid=0, noise=0.0, rng=None):
+    m = kv_model(r, e, eta, np.asarray(x, float))
+    n = len(x)
+    rng = rng or np.random.default_rng(0)
+    return pd.DataFrame({"track_id": tid, "pos_x": x,
+                         "area_um": m["area_um"] + noise * 0.5 * rng.normal(size=n),
+                         "deform": m["deform"] + noise * 0.001 * rng.normal(size=n),
+                         "inert_ratio_sq": m["inert_ratio_sq"] + noise * 0.01 * rng.normal(size=n)})
+
+
+def test_hermite_weights_are_exact_at_nodes_and_for_lines():
+    nodes = np.array([0.0, 1.0, 2.5, 4.0])
+    u = np.linspace(0.0, 4.0, 17)
+    w, dw = interpolation_weights(nodes, u, derivative=True)
+    assert np.allclose(w.sum(axis=1), 1.0) and np.allclose(dw.sum(axis=1), 0.0)
+    assert np.allclose(w @ (3 * nodes + 1), 3 * u + 1) and np.allclose(dw @ (3 * nodes + 1), 3.0)
+    assert np.allclose(interpolation_weights(nodes, nodes), np.eye(4))
+    h = 1e-6
+    y = np.sin(nodes)
+    num = (interpolation_weights(nodes, u[1:-1] + h) - interpolation_weights(nodes, u[1:-1] - h)) @ y / (2 * h)
+    assert np.allclose(num, dw[1:-1] @ y, atol=1e-6)
+
+
+def test_recovers_a_library_point_exactly(library):
+    r, e, eta = RADII[1], MODULI[2], VISCOSITIES[3]
+    x = library.x_um[(library.x_um >= 20) & (library.x_um <= 280)][::13]   # sightings on the x grid
+    out = lf.fit_library_tracks(_track(r, e, eta, x), library, camera=TRUE_CONTOURS)
+    row = out.iloc[0]
+    assert row["identified"], row["reason"]
+    assert row["radius_um"] == pytest.approx(r, rel=1e-5)
+    assert row["emodulus_pa"] == pytest.approx(e, rel=1e-5)
+    assert row["viscosity_pa_s"] == pytest.approx(eta, rel=1e-4)
+
+
+def test_off_grid_point_within_the_interpolation_error(library):
+    r, e, eta = 5.1, 1700.0, 0.31
+    x = np.linspace(20, 280, 30)
+    # the interpolation error of the curves at the truth, in units of the curve's relaxation
+    true = kv_model(r, e, eta, library.x_um)
+    interp = library.curve(r, e, eta, "deform")
+    inside = (library.x_um >= 20) & (library.x_um <= 280)
+    curve_err = np.max(np.abs(interp - true["deform"])[inside]) / np.ptp(true["deform"][inside])
+    assert curve_err < 0.05
+    row = lf.fit_library_tracks(_track(r, e, eta, x), library, camera=TRUE_CONTOURS).iloc[0]
+    assert row["identified"], row["reason"]
+    assert row["emodulus_pa"] == pytest.approx(e, rel=0.02)
+    assert row["radius_um"] == pytest.approx(r, rel=0.01)
+    # an η error of a few times the curve error (the relaxation's share of the curve)
+    assert row["viscosity_pa_s"] == pytest.approx(eta, rel=max(4 * curve_err, 0.02))
+
+
+def test_stiff_fast_cell_is_flagged_and_a_slow_one_is_not(library):
+    x = np.linspace(20, 280, 8)    # 4 kHz at ~0.17 m/s: a sighting every ~40 µm
+    rng = np.random.default_rng(3)
+    ev = pd.concat([_track(6.0, 4000.0, 0.03, x, tid=1, noise=1, rng=rng),      # τ = 7.5 µs
+                    _track(5.0, 900.0, 0.25, x, tid=2, noise=1, rng=rng)])      # τ = 280 µs
+    out = lf.fit_library_tracks(ev, library, camera=TRUE_CONTOURS).set_index("track_id")
+    assert not out.loc[1, "identified"]
+    assert "η" in out.loc[1, "reason"]
+    assert out.loc[1, "emodulus_identified"]       # E still comes from the stationary shape
+    assert out.loc[1, "emodulus_pa"] == pytest.approx(4000.0, rel=0.1)
+    assert out.loc[2, "identified"], out.loc[2, "reason"]
+    assert out.loc[2, "viscosity_pa_s"] == pytest.approx(0.25, rel=0.25)
+
+
+def test_batch_equals_one_by_one_and_uncertainty_covers_the_truth(library):
+    rng = np.random.default_rng(7)
+    r, e, eta = 5.4, 2100.0, 0.45
+    x = np.linspace(20, 280, 12)
+    tracks = [_track(r, e, eta, x + rng.uniform(-10, 10), tid=k, noise=1, rng=rng) for k in range(60)]
+    batch = lf.fit_library_tracks(pd.concat(tracks), library, camera=TRUE_CONTOURS,
+                                  chunk_samples=200).set_index("track_id")
+    for k in (0, 17, 59):
+        single = lf.fit_library_tracks(tracks[k], library, camera=TRUE_CONTOURS).iloc[0]
+        for col in ("radius_um", "emodulus_pa", "viscosity_pa_s", "viscosity_stderr_pa_s"):
+            assert batch.loc[k, col] == pytest.approx(single[col], rel=1e-6)
+    ok = batch[batch["identified"]]
+    assert len(ok) >= 40
+    z = np.abs(ok["viscosity_pa_s"] - eta) / ok["viscosity_stderr_pa_s"]
+    assert np.mean(z < 2.0) >= 0.8        # the curvature error is honest
+    assert np.median(np.abs(ok["viscosity_pa_s"] / eta - 1)) < 0.1
+
+
+def test_camera_model_removes_the_pixelation_bias(library):
+    cam = lf.CameraModel(pixel_size_um=0.34)
+    seen = lf.camera_view(library, cam)
+    r, e, eta = RADII[2], MODULI[1], VISCOSITIES[4]
+    x = library.x_um[(library.x_um >= 20) & (library.x_um <= 280)][::11]
+    i = (np.searchsorted(library.x_um, x),)
+    ev = pd.DataFrame({"track_id": 0, "pos_x": x,
+                       "area_um": seen["area_um"][2, 1, 4][i], "deform": seen["deform"][2, 1, 4][i],
+                       "inert_ratio_sq": seen["inert_ratio_sq"][2, 1, 4][i]})
+    assert np.all(ev["area_um"] < kv_model(r, e, eta, x)["area_um"])   # the camera reads small
+    with_model = lf.fit_library_tracks(ev, library, camera=cam).iloc[0]
+    without = lf.fit_library_tracks(ev, library, camera=TRUE_CONTOURS).iloc[0]
+    assert with_model["emodulus_pa"] == pytest.approx(e, rel=1e-4)
+    assert abs(without["emodulus_pa"] / e - 1) > 0.05
+
+
+def test_library_round_trip_and_store(tmp_path, library):
+    path = library.save(tmp_path / "lib.npz")
+    back = PassageLibrary.load(path)
+    assert back.shape == library.shape and back.measures == library.measures
+    assert np.array_equal(back.curves["deform"], library.curves["deform"])
+    assert back.meta["source"] == "model"
+    with pytest.raises(FileExistsError):
+        library.save(path)
+
+
+# ----------------------------------------------------------------------------
+# building a library with the sweep, killed and resumed
+# ----------------------------------------------------------------------------
+LIBRARY_CONFIG = """
+[sweep]
+name = "tiny-library"
+runner = "analytic_passage"
+[defaults]
+n_states = 800
+[[grid]]
+radius_um = [4.0, 6.0]
+emodulus_pa = [1000.0, 3000.0]
+viscosity_pa_s = [0.1, 0.3, 0.9, 2.7]
+[[grid]]   # held out
+radius_um = 5.0
+emodulus_pa = 1700.0
+viscosity_pa_s = 0.5
+"""
+
+
+def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
+    pytest.importorskip("distributed")
+    (tmp_path / "lib.toml").write_text(LIBRARY_CONFIG)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "lib.toml"), "-o", str(out),
+           "--workers", "2", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    runs_dir = out / "runs"
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            if (runs_dir.exists() and len(list(runs_dir.glob("*.h5"))) >= 2) or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    first = {p.name: p.stat().st_mtime_ns for p in runs_dir.glob("*.h5")}
+    assert 2 <= len(first) < 17, f"the kill came too late or too early: {sorted(first)}"
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{len(first)} already finished (skipped)" in res.stdout
+    assert "in total 17 done, 0 failed, 0 pending" in res.stdout
+    for name, mtime in first.items():
+        assert (runs_dir / name).stat().st_mtime_ns == mtime     # finished runs not redone
+
+    lib = library_from_store(out / "store.h5")
+    assert lib.shape == (2, 2, 4) and lib.valid_nodes(x_range_um=(20, 280)).all()
+    assert lib.meta["off_grid_runs"] == [[5.0, 1700.0, 0.5]]
+    # a node of the library, read back from its own store run through a "camera" of true contours
+    from rtdc_analysis.store import ReferenceStore
+
+    rec = next(r for r in ReferenceStore(out / "store.h5").records()
+               if (r.parameters["radius_um"], r.parameters["emodulus_pa"],
+                   r.parameters["viscosity_pa_s"]) == (6.0, 1000.0, 0.3))
+    m = rec.measures
+    sel = (m["x_um"] >= 20) & (m["x_um"] <= 280)
+    ev = pd.DataFrame({"track_id": 0, "pos_x": m["x_um"][sel], "area_um": m["area_um"][sel],
+                       "deform": m["deform"][sel], "inert_ratio_sq": m["inert_ratio_raw"][sel] ** 2})
+    row = lf.fit_library_tracks(ev, lib, camera=TRUE_CONTOURS).iloc[0]
+    assert row["emodulus_pa"] == pytest.approx(1000.0, rel=1e-3)
+    assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
