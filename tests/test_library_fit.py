@@ -215,3 +215,30 @@ def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
     row = lf.fit_library_tracks(ev, lib, camera=TRUE_CONTOURS).iloc[0]
     assert row["emodulus_pa"] == pytest.approx(1000.0, rel=1e-3)
     assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
+
+
+def test_cli_fit_method_library(tmp_path, library, capsys):
+    from rtdc_analysis.cli import main
+
+    lib = library.save(tmp_path / "lib.npz")
+    x = np.linspace(20, 280, 14)
+    rng = np.random.default_rng(11)
+    ev = pd.concat([_track(5.2, 1500.0, 0.3, x, tid=k, noise=0.3, rng=rng) for k in range(4)])
+    ev["inert_ratio_raw"] = np.sqrt(ev.pop("inert_ratio_sq"))
+    ev["pos_x"] += 100.0        # image coordinates: the inlet at 100 µm
+    ev["time"] = ev["pos_x"] / 0.17e6
+    tracks = tmp_path / "tracks.csv"
+    ev.to_csv(tracks, index=False)
+    out = tmp_path / "res.csv"
+    rc = main(["fit", str(tracks), "-o", str(out), "--method", "library", "--library", str(lib),
+               "--inlet-x-um", "100", "--pixel-size-um", "0"])
+    assert rc == 0
+    assert "4 tracks, identified 4" in capsys.readouterr().out
+    res = pd.read_csv(out)
+    assert set(res["method"]) == {"library"} and len(res) == 4
+    assert np.allclose(res["emodulus_pa"], 1500.0, rtol=0.05)
+    assert np.allclose(res["viscosity_pa_s"], 0.3, rtol=0.2)
+    # a missing library is an error that names it
+    rc = main(["fit", str(tracks), "-o", str(out), "--method", "library", "--library",
+               str(tmp_path / "missing.npz"), "--inlet-x-um", "100", "--pixel-size-um", "0", "--overwrite"])
+    assert rc != 0 and "missing.npz" in capsys.readouterr().err

@@ -29,6 +29,13 @@ Channel width, flow rate, medium, temperature and pixel size are read from an
 Writes one row per track to the -o table (CSV or .h5) and a figure of the
 fitted curves next to it (or to --figure). Rows whose relaxation time cannot be
 told from the data have identified = False and a reason in 'flags'.
+
+--method library instead fits the whole measured curve (area, deformation, I²
+between 20 and 280 µm after the inlet by default) against a library of
+simulated passages (--library; default the one bundled with the package) and
+gives E, the cell viscosity eta and the radius r directly, with standard errors,
+identified and a reason (no look-up table, no regression; the camera's pixel
+size and frame rate enter its camera model). No figure is drawn for it.
 """
 
 class _RemovedFast(argparse.Action):
@@ -62,13 +69,20 @@ def add_arguments(parser) -> None:
     where.add_argument("--frame-rate-hz", type=float, metavar="HZ",
                        help="camera frame rate, to compute 'time' from 'frame' when the "
                        "table has no time column (default: the file's imaging:frame rate)")
-    where.add_argument("--window-um", type=float, nargs=2, default=(50.0, 300.0),
+    where.add_argument("--window-um", type=float, nargs=2, default=None,
                        metavar=("START", "END"), help="fit the relaxation between these "
-                       "distances after the inlet [µm] (default: 50 300)")
+                       "distances after the inlet [µm] (default: 50 300; --method library: "
+                       "20 280)")
     where.add_argument("--stationary-um", type=float, nargs=2, default=(250.0, 300.0),
                        metavar=("START", "END"), help="frames used for the Young's modulus, "
                        "distance after the inlet [µm] (default: 250 300)")
     fitting = parser.add_argument_group("fit")
+    fitting.add_argument("--method", choices=("kelvin-voigt", "library"), default="kelvin-voigt",
+                         help="kelvin-voigt: relaxation time, E from the look-up table, "
+                         "eta_a = E*tau (default); library: E, eta and r from the whole curve "
+                         "against simulated passages")
+    fitting.add_argument("--library", metavar="NPZ", help="passage library for --method library "
+                         "(default: the bundled one)")
     fitting.add_argument("--measure", choices=MEASURES, default="inert_ratio_sq",
                          help="shape measure used as strain: inert_ratio_sq = squared "
                          "inertia ratio I² (recommended), deform_even, deform_odd, or deform "
@@ -128,7 +142,11 @@ def run(args) -> int:
     if out.suffix.lower() not in (".csv", ".h5", ".hdf5", ".hdf"):
         raise CLIError(f"{out}: the results table must end in .csv or .h5")
     figure = None
-    if not args.no_figure:
+    if args.window_um is None:
+        from rtdc_analysis.library_fit import DEFAULT_WINDOW_X_UM
+
+        args.window_um = DEFAULT_WINDOW_X_UM if args.method == "library" else (50.0, 300.0)
+    if not args.no_figure and args.method != "library":
         figure = pathlib.Path(args.figure) if args.figure else out.with_name(
             out.stem + "_fits.png")
     from rtdc_analysis.provenance import settings_path
@@ -203,6 +221,9 @@ def _fit(args, path, out, figure) -> int:
         raise CLIError(f"the pixel size is unknown ({path} has no metadata 'imaging:pixel "
                        "size'): give --pixel-size-um (0 for simulated contours, which need no "
                        "pixelation correction)")
+    if args.method == "library":
+        return _fit_library(args, events, meta, path, out, inlet_x_um=inlet_x_um,
+                            pixel_size_um=pixel_size_um)
     width = setting("channel_width_um", "setup:channel width", "channel width")
     flow = setting("flow_rate_ul_s", "setup:flow rate", "flow rate")
 
@@ -264,6 +285,57 @@ def _fit(args, path, out, figure) -> int:
                             overwrite=args.overwrite)
         print(f"figure of the fitted curves -> {figure}" if written else
               "no figure: no track has sightings to draw")
+    return 0
+
+
+def _fit_library(args, events, meta, path, out, *, inlet_x_um, pixel_size_um) -> int:
+    """``--method library``: (r, E, η) of every track from the passage library."""
+    import warnings
+
+    import numpy as np
+
+    from rtdc_analysis import library_fit
+    from rtdc_analysis.io import write_table
+    from rtdc_analysis.passage_library import PassageLibrary, bundled_library
+
+    try:
+        library = PassageLibrary.load(args.library) if args.library else bundled_library()
+    except FileNotFoundError as exc:
+        raise CLIError(str(exc)) from None
+    rate = args.frame_rate_hz or _number(meta, "imaging:frame rate", path, "--frame-rate-hz") or 4000.0
+    camera = library_fit.CameraModel(frame_rate_hz=float(rate), pixel_size_um=float(pixel_size_um))
+    for option, key, lib_key in (("channel_width_um", "setup:channel width", "channel_width_um"),
+                                 ("flow_rate_ul_s", "setup:flow rate", "flow_rate_ul_s")):
+        given = getattr(args, option)
+        if given is None:
+            given = _number(meta, key, path, f"--{option.replace('_', '-')}")
+        made = {float(p[lib_key]) for p in library.meta.get("parameters", {}).values() if lib_key in p}
+        if given is not None and made and not any(abs(given - m) <= 1e-6 * m for m in made):
+            print(f"warning: {option} = {given:g} but the library was simulated at "
+                  f"{', '.join(f'{m:g}' for m in sorted(made))}; its curves do not apply")
+    if "inert_ratio_sq" not in events.columns and "inert_ratio_raw" in events.columns:
+        events["inert_ratio_sq"] = events["inert_ratio_raw"].to_numpy(dtype=float) ** 2
+    missing = [c for c in library_fit.FIT_MEASURES if c not in events.columns]
+    if missing:
+        raise CLIError(f"{path} lacks {', '.join(missing)} (needed by --method library; "
+                       "inert_ratio_sq may be given as inert_ratio_raw)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        table = library_fit.fit_library_tracks(events, library, inlet_x_um=inlet_x_um,
+                                               window_x_um=tuple(args.window_um), camera=camera)
+    if len(table) == 0:
+        return warn_nothing_written("fit", f"{path}: no track has sightings inside the window "
+                                    f"{args.window_um[0]:g}-{args.window_um[1]:g} µm")
+    table = table.rename(columns={"reason": "flags"})
+    table["method"] = "library"
+    write_table(out, table, overwrite=args.overwrite)
+    ok = table["identified"].to_numpy(dtype=bool)
+    if not args.quiet:
+        med_e = np.nanmedian(table["emodulus_pa"][ok]) if ok.any() else float("nan")
+        med_eta = np.nanmedian(table["viscosity_pa_s"][ok]) if ok.any() else float("nan")
+        print(f"{len(table)} tracks, identified {int(ok.sum())}; median E = {med_e:.4g} Pa, "
+              f"median eta = {med_eta:.3g} Pa s ({table.attrs.get('seconds', float('nan')):.2f} s, "
+              f"library {library.meta.get('path', 'bundled')}) -> {out}")
     return 0
 
 
