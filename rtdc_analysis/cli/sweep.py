@@ -24,12 +24,13 @@ the parameters and the code version), for 'rtdc-analysis charts' or pandas:
     from rtdc_analysis.store import ReferenceStore
     ReferenceStore("OUT/store.h5").curves()
 
-A config names one of the package's runners (simulate, developed_flow,
-closedloop). It cannot run other code: a runner written as module:function
+A config names one of the package's runners (simulate, developed_flow, closedloop,
+analytic_passage). It cannot run other code: a runner written as module:function
 runs only if you allow exactly that function with --allow-runner. The local
 cluster (scheduler, workers, dashboard) listens on 127.0.0.1 only.
 
-Ready grids: rtdc_analysis/configs/seed_grid.toml (the paper's 110 runs),
+Ready grids: rtdc_analysis/configs/seed_grid.toml (the paper's 110 runs), passage_library.toml
+(the library of `fit --method library`),
 closedloop_grid.toml (closed-loop accuracy). Config format: see
 'python -c "import rtdc_analysis.sweep as s; help(s)"'.
 """
@@ -57,7 +58,7 @@ def add_arguments(parser) -> None:
                         help="allow a config to run this function (imported and called with "
                         "the config's parameters: arbitrary code, so only for code you trust); "
                         "by default a config may name only the package's own runners "
-                        "(simulate, developed_flow, closedloop)")
+                        "(simulate, developed_flow, closedloop, analytic_passage)")
 
 
 def _config_path(name: str) -> pathlib.Path:
