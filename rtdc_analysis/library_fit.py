@@ -65,17 +65,21 @@ class CameraModel:
     """What the camera does to the true curves (units in the names).
 
     ``pixel_size_um``: contour pixelation; the measured radius is short by
-    ``radius_offset_px`` pixels (pixel-centre contour, −0.32 px at 0.34 µm/px,
-    −0.38 at 0.5 in the closed loop) and D is raised by Herold's pixelation
-    term. ``frame_rate_hz``: reported in the flags (τ against the frame
-    interval). ``sigma``: prior noise per sighting and measure (scaled by
-    ``pixel_size_um``/0.34 for area and D). ``pixel_size_um = 0``: true
-    contours (no pixelation).
+    ``radius_offset_px`` pixels (the pixel-centre contour) and the measured
+    D is (1 + ``deform_gain``)·D + δ_pix(A) + ``deform_offset`` with δ_pix
+    Herold's pixelation term; the defaults are the closed loop's (rendered
+    bundled reference passages, r = 5 µm, E = 1–3 kPa, 0.34 µm/px, noise ×1:
+    −0.31 px, −7 % and +3e-4; blur rounds the contour). ``frame_rate_hz``:
+    reported in the flags (τ against the frame interval). ``sigma``: prior
+    noise per sighting and measure (scaled by ``pixel_size_um``/0.34 for area
+    and D). ``pixel_size_um = 0``: true contours (no camera terms).
     """
 
     frame_rate_hz: float = 4000.0
     pixel_size_um: float = 0.34
-    radius_offset_px: float = -0.33
+    radius_offset_px: float = -0.31
+    deform_gain: float = -0.07
+    deform_offset: float = 3e-4
     sigma: dict = field(default_factory=dict)
 
     def prior_sigma(self, measure: str) -> float:
@@ -103,7 +107,8 @@ def camera_view(library: PassageLibrary, camera: CameraModel | None) -> dict:
             with np.errstate(invalid="ignore"):
                 delta = np.where(np.isfinite(a_obs), pixelation_delta_deform(np.nan_to_num(a_obs, nan=1.0), px),
                                  np.nan)
-            curves["deform"] = (curves["deform"].astype(float) + delta).astype(np.float32)
+            d = curves["deform"].astype(float) * (1.0 + camera.deform_gain) + camera.deform_offset
+            curves["deform"] = (d + delta).astype(np.float32)
     return curves
 
 

@@ -138,7 +138,10 @@ def test_camera_model_removes_the_pixelation_bias(library):
     with_model = lf.fit_library_tracks(ev, library, camera=cam).iloc[0]
     without = lf.fit_library_tracks(ev, library, camera=TRUE_CONTOURS).iloc[0]
     assert with_model["emodulus_pa"] == pytest.approx(e, rel=1e-4)
-    assert abs(without["emodulus_pa"] / e - 1) > 0.05
+    assert with_model["radius_um"] == pytest.approx(r, rel=1e-5)
+    # the same sightings read as true contours: the cell looks smaller and (here) stiffer
+    assert without["radius_um"] < r * 0.99
+    assert abs(without["emodulus_pa"] / e - 1) > 0.02
 
 
 def test_library_round_trip_and_store(tmp_path, library):
