@@ -282,8 +282,10 @@ def part_speed() -> None:
     from rtdc_analysis import library_fit as lf
     from rtdc_analysis.passages import Passage
 
+    from rtdc_analysis.store import ReferenceStore
+
     lib = _library()
-    rec = _held_out(lib)[0]
+    rec = (_held_out(lib) or list(ReferenceStore(WORK / "store.h5").records()))[0]
     passage = Passage.from_record(rec)
     res = closedloop.closed_loop(passage, closedloop.ClosedLoopSettings(n_cells=20, seed=5,
                                                                         measures=("inert_ratio_sq",)), lut=None)
@@ -305,12 +307,28 @@ def part_speed() -> None:
     t0 = time.perf_counter()
     kvb = relax.fit_tracks(big, inlet_x_um=30.0, window_x_um=KV_WINDOW_X_UM, method="batch")
     t_kvb = time.perf_counter() - t0
+    # the same tracks against a library of the size (5 r x 5 E x 6 η) of closed-form curves:
+    # the cost grows with the node count
+    from rtdc_analysis.passage_library import library_from_model
+
+    def kv_curves(r, e, eta, x):
+        t = np.maximum(x, 0.0) / ((0.12 + 0.01 * r) * 1e6)
+        d = 0.009 * (r / 5) ** 2 * 1500 / e * (1 + 2 * np.exp(-t * e / eta))
+        return {"deform": d, "inert_ratio_sq": 1 + 8 * d, "area_um": np.pi * r**2 * (1 + 0.5 * d)}
+
+    big_lib = library_from_model(kv_curves, np.linspace(2.5, 8, 5), np.geomspace(600, 6000, 5),
+                                 np.geomspace(0.02, 4, 6))
+    t0 = time.perf_counter()
+    tab_big = lf.fit_library_tracks(big, big_lib, inlet_x_um=30.0, camera=cam)
+    t_big = time.perf_counter() - t0
     result = {"n_tracks": n, "samples_per_track": float(tab["n_samples"].mean()),
-              "library_tracks_per_s": n / out["library"], "library_s": out["library"],
+              "library_nodes": int(np.prod(lib.shape)), "library_tracks_per_s": n / out["library"],
+              "library_s": out["library"], "library_150_nodes_tracks_per_s": len(tab_big) / t_big,
               "kv_lmfit_tracks_per_s": len(kv) / t_kv, "kv_batch_tracks_per_s": len(kvb) / t_kvb}
     (WORK / "speed.json").write_text(json.dumps(result, indent=1))
     print(f"\n## Batch speed (one core): {n} tracks, {result['samples_per_track']:.1f} sightings per track "
-          f"in the window: library {result['library_tracks_per_s']:.0f} tracks/s ({out['library']:.2f} s); "
+          f"in the window: library ({result['library_nodes']} nodes) {result['library_tracks_per_s']:.0f} tracks/s "
+          f"({out['library']:.2f} s), 150 nodes {result['library_150_nodes_tracks_per_s']:.0f} tracks/s; "
           f"Kelvin–Voigt lmfit {result['kv_lmfit_tracks_per_s']:.0f}, batch {result['kv_batch_tracks_per_s']:.0f} "
           "tracks/s")
 

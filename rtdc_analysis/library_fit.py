@@ -189,8 +189,7 @@ class _Model:
         nodes = np.stack(nodes, axis=1)   # (N, M, nr, nE, nη)
         outside = (pack.x_um < xg[0]) | (pack.x_um > xg[-1])
         nodes[outside] = np.nan
-        self.nodes = np.ascontiguousarray(nodes)
-        self.nodes32 = self.nodes.astype(np.float32)
+        self.nodes32 = np.ascontiguousarray(nodes, dtype=np.float32)
         self.ti = pack.ti
         if np.any(np.diff(self.ti) < 0):
             raise ValueError("samples must be grouped by track")
@@ -202,7 +201,6 @@ class _Model:
         out = object.__new__(_Model)
         keep = keep_tracks[self.ti]
         out.coords, out.shape, out.log = self.coords, self.shape, self.log
-        out.nodes = self.nodes[keep]
         out.nodes32 = self.nodes32[keep]
         new_index = np.cumsum(keep_tracks) - 1
         out.ti = new_index[self.ti[keep]]
@@ -221,7 +219,7 @@ class _Model:
         weights and their derivatives along η, then E, then r.
         """
         ti = self.ti
-        n, m, nr, ne, nh = self.nodes.shape
+        n, m, nr, ne, nh = self.nodes32.shape
         x = self.nodes32.reshape(n, m * nr * ne, nh)
         ws = [interpolation_weights(c, p[:, k], derivative=True) for k, c in enumerate(self.coords)]
         (wr, dwr), (we, dwe), (wh, dwh) = ws
@@ -253,14 +251,13 @@ class _Model:
     def node_chi2(self, y_obs, inv_sigma):
         """χ² of every library node for every track: (T, nr, nE, nη); inf where a node has no curve."""
         n, m = y_obs.shape
-        nodes = self.nodes.reshape(n, m, -1).copy()
-        nodes[:, self.log] = np.exp(nodes[:, self.log])
-        r = (y_obs[:, :, None] - nodes) * inv_sigma[:, :, None]
-        obs = np.isfinite(y_obs)[:, :, None]
-        bad = (obs & ~np.isfinite(r)).any(axis=1)
-        per = np.einsum("nmk,nmk->nk", np.where(obs, np.nan_to_num(r), 0.0), np.where(obs, np.nan_to_num(r), 0.0))
-        out = self.track_sum(per)
-        out[self.track_sum(bad.astype(np.int32)) > 0] = np.inf
+        nodes = self.nodes32.reshape(n, m, -1).copy()
+        if self.log.any():
+            nodes[:, self.log] = np.exp(nodes[:, self.log])
+        nodes -= y_obs[:, :, None].astype(np.float32)
+        nodes *= inv_sigma[:, :, None].astype(np.float32)
+        out = self.track_sum(np.einsum("nmk,nmk->nk", nodes, nodes).astype(float))
+        out[~np.isfinite(out)] = np.inf
         return out.reshape((-1,) + self.shape)
 
 
@@ -335,7 +332,7 @@ def _levenberg_marquardt(model, p, lo, hi, y_obs, inv_sigma, n, max_iter=25, tol
         iters[tracks] += act
         # converged: the step is tiny, or χ² (in units of the noise) changes by a statistically
         # irrelevant amount
-        done = (moved < tol) | (better & ((rel < 1e-6) | (chi_old - chi_new < 1e-3))) | (lam[tracks] > 1e4)
+        done = (moved < tol) | (better & ((rel < 1e-6) | (chi_old - chi_new < 1e-2))) | (lam[tracks] > 1e4)
         active[tracks] &= ~done
     return p, chi, iters, active
 
@@ -407,32 +404,34 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
     n = pack.track_ids.size
     model = _Model(library, curves, pack)
     prior = np.array([camera.prior_sigma(m) for m in pack.measures])
-    inv_sigma = np.broadcast_to(1.0 / prior, pack.y.shape).copy()
+    obs = np.isfinite(pack.y)          # a missing measure weighs nothing
+    y = np.where(obs, pack.y, 0.0)
+    inv_sigma = np.where(obs, 1.0 / prior, 0.0)
     coords = model.coords
     lo = np.array([c[0] for c in coords])
     hi = np.array([c[-1] for c in coords])
 
     # start: the best library node of every track
-    node_chi = model.node_chi2(pack.y, inv_sigma)
+    node_chi = model.node_chi2(y, inv_sigma)
     flat = node_chi.reshape(n, -1)
     best = np.argmin(np.where(np.isfinite(flat), flat, np.inf), axis=1)
     idx = np.unravel_index(best, node_chi.shape[1:])
     p0 = np.column_stack([coords[k][idx[k]] for k in range(3)])
-    p, chi, iters, unconverged = _levenberg_marquardt(model, p0, lo, hi, pack.y, inv_sigma, n)
+    p, chi, iters, unconverged = _levenberg_marquardt(model, p0, lo, hi, y, inv_sigma, n)
     y_hat, _ = model(p)
-    res = pack.y - y_hat
+    res = np.where(obs, y - y_hat, 0.0)
     nsamp = np.bincount(pack.ti, minlength=n)
-    misfit = chi / np.maximum(nsamp * len(pack.measures) - 3, 1)
+    misfit = chi / np.maximum(model.track_sum(obs.sum(axis=1)) - 3, 1)
     rms = np.sqrt(model.track_sum(np.where(np.isfinite(res), res**2, 0.0))
-                  / np.maximum(nsamp, 1)[:, None])
+                  / np.maximum(model.track_sum(obs.astype(float)), 1))
     if sigma_from_residuals:
         sig = np.maximum(rms, 0.3 * prior)   # the track's own noise (model error included)
-        inv_sigma = 1.0 / sig[pack.ti]
-        p, chi2_own, it2, unconverged = _levenberg_marquardt(model, p, lo, hi, pack.y, inv_sigma, n)
+        inv_sigma = np.where(obs, 1.0 / sig[pack.ti], 0.0)
+        p, chi2_own, it2, unconverged = _levenberg_marquardt(model, p, lo, hi, y, inv_sigma, n, max_iter=8)
         iters = iters + it2
     else:
         chi2_own = chi
-    cov = _covariance(model, p, pack.y, inv_sigma, n)
+    cov = _covariance(model, p, y, inv_sigma, n)
     se = np.sqrt(np.abs(np.einsum("tii->ti", cov)))
 
     # profile ends in η: does the library's smallest/largest η fit as well at the same r, E?
@@ -440,8 +439,8 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
     p_lo[:, 2] = lo[2]
     p_hi = p.copy()
     p_hi[:, 2] = hi[2]
-    chi_lo, _ = _chi2(model, p_lo, pack.y, inv_sigma, n)
-    chi_hi, _ = _chi2(model, p_hi, pack.y, inv_sigma, n)
+    chi_lo, _ = _chi2(model, p_lo, y, inv_sigma, n)
+    chi_hi, _ = _chi2(model, p_hi, y, inv_sigma, n)
 
     r_, e_, h_ = np.exp(p[:, 0]), np.exp(p[:, 1]), np.exp(p[:, 2])
     tau = h_ / e_
