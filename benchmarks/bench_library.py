@@ -11,10 +11,11 @@ Parts (results cached in ``benchmarks/_work/library/``):
   fitted by the library, and by Kelvin–Voigt (η_a = E·τ_a from I², E_a from our
   LUT, η_corr with the paper's and with our regression, refitted on the library's
   own runs: every r).
-- ``loop``: through the camera — every held-out passage rendered as 20 cells at
-  random phases (0.34 µm/px, noise ×1) at 2, 4 and 10 kHz, 2 noise seeds,
-  segmented, tracked; per track and pooled: Kelvin–Voigt η_a, η_corr (paper's
-  and ours), and the library fit (r, E, η); run time per track of each.
+- ``render``: through the camera — every held-out passage rendered as 20 cells
+  at random phases (0.34 µm/px, noise ×1) at 2, 4 and 10 kHz, 2 noise seeds,
+  segmented, tracked, Kelvin–Voigt fits (cached per loop; needs no library).
+- ``loop``: per track and pooled, Kelvin–Voigt η_a, η_corr (paper's and ours)
+  and the library fit (r, E, η) against the truth; run time per track of each.
 - ``speed``: the batch inversion on one core, tracks/s (tracks of the 4 kHz
   loops, replicated).
 - ``report``: tables and ``bench_library_comparison.png``.
@@ -37,6 +38,8 @@ WORK = HERE / "_work" / "library"
 SWEEP = HERE / "_work" / "library-sweep"
 FRAME_RATES_HZ = (2000.0, 4000.0, 10000.0)
 SEEDS = (0, 1)
+#: the held-out passages (off the library grid; rtdc_analysis/configs/passage_library.toml)
+HELD_OUT = {(5.0, 900.0, 0.3), (5.0, 2000.0, 0.1), (5.6, 1600.0, 0.25)}
 KV_WINDOW_X_UM = (50.0, 280.0)        # closedloop.SIM_FIT_WINDOW_X_UM
 KV_STATIONARY_X_UM = (230.0, 270.0)   # closedloop.SIM_STATIONARY_X_UM
 
@@ -163,12 +166,17 @@ def part_curves() -> None:
     print(df.to_string(index=False, float_format=lambda v: f"{v:+.3f}"))
 
 
-def _loop_one(rec, lib, rate, seed, correction_ours):
+def _render_one(rec, rate, seed) -> dict:
+    """The camera part of one loop (frames, events, tracks) and the Kelvin–Voigt fits; cached."""
     from rtdc_analysis import closedloop, relax
-    from rtdc_analysis import library_fit as lf
+    from rtdc_analysis.loop_lut import our_lut
     from rtdc_analysis.passages import Passage
 
     p = rec.parameters
+    key = f"r{p['radius_um']:g}_E{p['emodulus_pa']:g}_eta{p['viscosity_pa_s']:g}_{rate:g}Hz_s{seed}"
+    path = WORK / "loops" / f"{key}.pkl"
+    if path.exists():
+        return pd.read_pickle(path)
     passage = Passage.from_record(rec)
     keep = np.flatnonzero(passage.x_um >= -40.0)
     first = max(int(keep[0]) - 1, 0)
@@ -180,25 +188,34 @@ def _loop_one(rec, lib, rate, seed, correction_ours):
     t0 = time.perf_counter()
     res = closedloop.closed_loop(passage, s, lut="ours")
     t_loop = time.perf_counter() - t0
-    ev = res.events
     inlet = -s.view_x_um[0]   # the image x of the channel inlet (closedloop.render_passages)
-    # Kelvin–Voigt per track, timed alone (I², lmfit, E_a from our LUT)
-    from rtdc_analysis.loop_lut import our_lut
-
     table = our_lut()
     t0 = time.perf_counter()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings():   # Kelvin–Voigt per track, timed alone (I², lmfit, E_a from our LUT)
         warnings.simplefilter("ignore")
-        kv = relax.analyse_tracks(ev, inlet_x_um=inlet, window_x_um=KV_WINDOW_X_UM,
+        kv = relax.analyse_tracks(res.events, inlet_x_um=inlet, window_x_um=KV_WINDOW_X_UM,
                                   stationary_x_um=KV_STATIONARY_X_UM, lut=table,
                                   channel_width_um=table.channel_width_um, flow_rate_ul_s=table.flow_rate_ul_s,
                                   pixel_size_um=0.34)
     t_kv = time.perf_counter() - t0
+    out = {"parameters": dict(p), "rate": rate, "seed": seed, "inlet": inlet, "events": res.events,
+           "kv": kv, "kv_pool": res.pooled[res.pooled["measure"] == "inert_ratio_sq"].iloc[0].to_dict(),
+           "t_loop": t_loop, "t_kv": t_kv}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.to_pickle(out, path)
+    return out
+
+
+def _evaluate(saved, lib, correction_ours) -> dict:
+    """Per-track and pooled errors of Kelvin–Voigt (+ regressions) and the library fit for one loop."""
+    from rtdc_analysis import library_fit as lf
+
+    p, rate, seed, ev, kv, kv_pool = (saved[k] for k in ("parameters", "rate", "seed", "events", "kv", "kv_pool"))
+    inlet = saved["inlet"]
     cam = lf.CameraModel(frame_rate_hz=rate, pixel_size_um=0.34)
     lib_tr = lf.fit_library_tracks(ev, lib, inlet_x_um=inlet, camera=cam)
     lib_pool = lf.fit_library_tracks(ev, lib, inlet_x_um=inlet, camera=cam, pooled=True).iloc[0]
     e_true, eta_true = float(p["emodulus_pa"]), float(p["viscosity_pa_s"])
-    kv_pool = res.pooled[res.pooled["measure"] == "inert_ratio_sq"].iloc[0]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         kv_corr_ours = correction_ours(kv["eta_a_pa_s"], kv["radius_um"], kv["emodulus_pa"]) \
@@ -237,6 +254,7 @@ def _loop_one(rec, lib, rate, seed, correction_ours):
         "lib_eta_abs": med_abs(eta_err_lib, lib_ok), "lib_eta_bias": med(eta_err_lib, lib_ok),
         "lib_eta_abs_unflagged": med_abs(eta_err_lib, ~lib_ok),
         "lib_eta_abs_all": med_abs(eta_err_lib, np.ones(len(lib_tr), bool)),
+        "lib_eta_rel_se": med(lib_tr["viscosity_stderr_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
         "lib_E_abs": med_abs(e_err_lib, lib_ok), "lib_E_bias": med(e_err_lib, lib_ok),
         "lib_r_bias": med(lib_tr["radius_um"].to_numpy(float) / float(p["radius_um"]) - 1, lib_ok),
         "pool_kv_eta_a": kv_pool["eta_a_pa_s"] / eta_true - 1,
@@ -245,36 +263,55 @@ def _loop_one(rec, lib, rate, seed, correction_ours):
         "pool_lib_eta": lib_pool["viscosity_pa_s"] / eta_true - 1,
         "pool_lib_E": lib_pool["emodulus_pa"] / e_true - 1,
         "pool_lib_identified": bool(lib_pool["identified"]), "pool_lib_reason": lib_pool["reason"],
-        "s_per_track_kv": t_kv / max(n_tr, 1),
+        "s_per_track_kv": saved["t_kv"] / max(n_tr, 1),
         "s_per_track_lib": lib_tr.attrs["seconds"] / max(len(lib_tr), 1),
-        "s_loop": t_loop,
+        "s_loop": saved["t_loop"],
     }
+
+
+def _held_out_records():
+    from rtdc_analysis.store import ReferenceStore
+
+    out = []
+    for rec in ReferenceStore(WORK / "store.h5").records():
+        p = rec.parameters
+        key = (float(p["radius_um"]), float(p["emodulus_pa"]), float(p["viscosity_pa_s"]))
+        if key in HELD_OUT:
+            out.append(rec)
+    return out
+
+
+def part_render(sweep: pathlib.Path, seeds=SEEDS) -> None:
+    """The camera part of the loops of every finished held-out passage (no library needed)."""
+    _store(sweep)
+    for rec in _held_out_records():
+        for seed in seeds:
+            for rate in FRAME_RATES_HZ:
+                t0 = time.perf_counter()
+                saved = _render_one(rec, rate, seed)
+                print(f"{saved['parameters']['radius_um']:g} µm, {saved['parameters']['emodulus_pa']:g} Pa, "
+                      f"{saved['parameters']['viscosity_pa_s']:g} Pa s, {rate / 1e3:g} kHz, seed {seed}: "
+                      f"{len(saved['kv'])} tracks ({time.perf_counter() - t0:.0f} s)", flush=True)
 
 
 def part_loop() -> None:
     lib = _library()
     corr = _correction_ours()
     rows = []
-    path = WORK / "loop.csv"
-    done = pd.read_csv(path) if path.exists() else pd.DataFrame()
-    for rec in _held_out(lib):
-        p = rec.parameters
-        for rate in FRAME_RATES_HZ:
-            for seed in SEEDS:
-                if len(done) and ((np.isclose(done["radius_um"], p["radius_um"])
-                                   & np.isclose(done["emodulus_pa"], p["emodulus_pa"])
-                                   & np.isclose(done["eta_pa_s"], p["viscosity_pa_s"])
-                                   & (done["frame_rate_hz"] == rate) & (done["seed"] == seed)).any()):
-                    continue
-                row = _loop_one(rec, lib, rate, seed, corr)
-                rows.append(row)
-                print(f"r {row['radius_um']:g} E {row['emodulus_pa']:g} η {row['eta_pa_s']:g} "
-                      f"{rate / 1e3:g} kHz seed {seed}: {row['n_tracks']} tracks, η |err| KV "
-                      f"{row['kv_eta_a_abs']:.3f}, +paper {row['kv_corr_paper_abs']:.3f}, +ours "
-                      f"{row['kv_corr_ours_abs']:.3f}, library {row['lib_eta_abs']:.3f} "
-                      f"(identified {row['lib_identified']:.2f}); E library {row['lib_E_abs']:.3f}", flush=True)
-                done = pd.concat([done, pd.DataFrame([row])], ignore_index=True)
-                done.to_csv(path, index=False)
+    for f in sorted((WORK / "loops").glob("*.pkl")):
+        saved = pd.read_pickle(f)
+        p = saved["parameters"]
+        if not lib.contains(p["radius_um"], p["emodulus_pa"], p["viscosity_pa_s"]):
+            print(f"{f.name}: outside the library, skipped")
+            continue
+        row = _evaluate(saved, lib, corr)
+        rows.append(row)
+        print(f"r {row['radius_um']:g} E {row['emodulus_pa']:g} η {row['eta_pa_s']:g} "
+              f"{row['frame_rate_hz'] / 1e3:g} kHz seed {row['seed']}: {row['n_tracks']} tracks, η |err| KV "
+              f"{row['kv_eta_a_abs']:.3f}, +paper {row['kv_corr_paper_abs']:.3f}, +ours "
+              f"{row['kv_corr_ours_abs']:.3f}, library {row['lib_eta_abs']:.3f} "
+              f"(identified {row['lib_identified']:.2f}); E library {row['lib_E_abs']:.3f}", flush=True)
+    pd.DataFrame(rows).to_csv(WORK / "loop.csv", index=False)
 
 
 def part_speed() -> None:
@@ -391,16 +428,20 @@ def _chart(df) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--part", default="all", choices=("all", "library", "curves", "loop", "speed", "report"))
+    ap.add_argument("--part", default="all",
+                    choices=("all", "library", "curves", "render", "loop", "speed", "report"))
+    ap.add_argument("--seeds", type=int, nargs="+", default=list(SEEDS), help="noise seeds of the loops")
     ap.add_argument("--sweep", default=str(SWEEP), help="the library sweep's output folder")
     ap.add_argument("--bundle", action="store_true", help="copy the library into rtdc_analysis/data")
     args = ap.parse_args(argv)
-    parts = ["library", "curves", "loop", "speed", "report"] if args.part == "all" else [args.part]
+    parts = ["library", "curves", "render", "loop", "speed", "report"] if args.part == "all" else [args.part]
     for part in parts:
         if part == "library":
             part_library(pathlib.Path(args.sweep), args.bundle)
         elif part == "curves":
             part_curves()
+        elif part == "render":
+            part_render(pathlib.Path(args.sweep), tuple(args.seeds))
         elif part == "loop":
             part_loop()
         elif part == "speed":
