@@ -12,7 +12,7 @@ Parts (results cached in ``benchmarks/_work/library/``):
   LUT, η_corr with the paper's and with our regression, refitted on the library's
   own runs: every r).
 - ``render``: through the camera — every held-out passage rendered as 20 cells
-  at random phases (0.34 µm/px, noise ×1) at 2, 4 and 10 kHz, 2 noise seeds,
+  at random phases (0.34 µm/px, noise ×1) at 2, 4 and 10 kHz, 4 noise seeds,
   segmented, tracked, Kelvin–Voigt fits (cached per loop; needs no library).
 - ``loop``: per track and pooled, Kelvin–Voigt η_a, η_corr (paper's and ours)
   and the library fit (r, E, η) against the truth; run time per track of each.
@@ -37,7 +37,7 @@ HERE = pathlib.Path(__file__).resolve().parent
 WORK = HERE / "_work" / "library"
 SWEEP = HERE / "_work" / "library-sweep"
 FRAME_RATES_HZ = (2000.0, 4000.0, 10000.0)
-SEEDS = (0, 1)
+SEEDS = (0, 1, 2, 3)
 #: the held-out passages (off the library grid; rtdc_analysis/configs/passage_library.toml)
 HELD_OUT = {(5.0, 900.0, 0.3), (5.0, 2000.0, 0.1), (5.6, 1600.0, 0.25)}
 KV_WINDOW_X_UM = (50.0, 280.0)        # closedloop.SIM_FIT_WINDOW_X_UM
@@ -422,7 +422,7 @@ def _chart(df) -> None:
     plots.legend_outside(axes[0][-1])
     plots.legend_outside(axes[1][-1])
     fig.suptitle("held-out simulated passages (off the library grid) through the camera: per-track "
-                 "errors, identified tracks, median over 2 seeds", fontsize=9)
+                 "errors, identified tracks, median over 4 seeds", fontsize=9)
     fig.savefig(HERE / "bench_library_comparison.png", dpi=120, bbox_inches="tight")
 
 

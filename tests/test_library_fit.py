@@ -245,3 +245,27 @@ def test_cli_fit_method_library(tmp_path, library, capsys):
     rc = main(["fit", str(tracks), "-o", str(out), "--method", "library", "--library",
                str(tmp_path / "missing.npz"), "--inlet-x-um", "100", "--pixel-size-um", "0", "--overwrite"])
     assert rc != 0 and "missing.npz" in capsys.readouterr().err
+
+
+def test_bundled_library_is_versioned_small_and_self_consistent():
+    from rtdc_analysis.passage_library import BUNDLED_LIBRARY_PATH, bundled_library
+
+    if not BUNDLED_LIBRARY_PATH.exists():
+        pytest.skip("no bundled passage library")
+    assert BUNDLED_LIBRARY_PATH.stat().st_size <= 20e6
+    lib = bundled_library()
+    assert lib.meta["source"] == "simulation" and lib.meta["code_versions"]
+    runs = lib.meta["parameters"]
+    assert len(runs) == int(np.prod(lib.shape)) and lib.valid_nodes(x_range_um=(20, 280)).all()
+    assert {p["mesh_level"] for p in runs.values()} == {0}
+    # every node's own curves, read as true contours at camera-like positions, give the node back
+    x = np.arange(20.0, 281.0, 40.0)
+    i = np.searchsorted(lib.x_um, x)
+    rows = []
+    for a, b, c in [(0, 0, 1), (1, 1, 2), (lib.shape[0] - 1, lib.shape[1] - 1, 1)]:
+        rows.append(pd.DataFrame({"track_id": len(rows), "pos_x": x,
+                                  **{m: lib.curves[m][a, b, c][i] for m in lf.FIT_MEASURES}}))
+    out = lf.fit_library_tracks(pd.concat(rows), lib, camera=TRUE_CONTOURS)
+    for k, (a, b, c) in enumerate([(0, 0, 1), (1, 1, 2), (lib.shape[0] - 1, lib.shape[1] - 1, 1)]):
+        assert out.loc[k, "emodulus_pa"] == pytest.approx(lib.emodulus_pa[b], rel=1e-3)
+        assert out.loc[k, "viscosity_pa_s"] == pytest.approx(lib.viscosity_pa_s[c], rel=1e-2)
