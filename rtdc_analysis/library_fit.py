@@ -443,6 +443,7 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
     chi_hi, _ = _chi2(model, p_hi, y, inv_sigma, n)
 
     r_, e_, h_ = np.exp(p[:, 0]), np.exp(p[:, 1]), np.exp(p[:, 2])
+    near_filled = _near_filled(library, p)
     tau = h_ / e_
     frame_dt = 1.0 / camera.frame_rate_hz if camera.frame_rate_hz > 0 else np.nan
     reasons, ident, e_ident = [], [], []
@@ -473,6 +474,8 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
                 why.append(f"η uncertain (±{100 * se[t, 2]:.0f} %)")
         if unconverged[t]:
             why.append("the minimiser did not converge")
+        if near_filled[t]:
+            why.append("next to a library node whose simulation failed (its curves extrapolated)")
         reasons.append("; ".join(why_e + why))
         e_ident.append(not why_e and np.isfinite(chi2_own[t]) and nsamp[t] >= min_samples)
         ident.append(not why and not why_e)
@@ -483,6 +486,22 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
         "identified": ident, "emodulus_identified": e_ident, "reason": reasons, "iterations": iters})
     for k, m in enumerate(pack.measures):
         out[f"rms_{m}"] = rms[:, k]
+    return out
+
+
+def _near_filled(library: PassageLibrary, p: np.ndarray) -> np.ndarray:
+    """Whether a corner of the grid cell holding each estimate is a filled (failed) node."""
+    if not library.filled.any():
+        return np.zeros(len(p), bool)
+    cells = []
+    for k, c in enumerate(library.axis_coordinates()):
+        j = np.clip(np.searchsorted(c, p[:, k], side="right") - 1, 0, max(c.size - 2, 0))
+        cells.append((j, np.minimum(j + 1, c.size - 1)))
+    out = np.zeros(len(p), bool)
+    for a in cells[0]:
+        for b in cells[1]:
+            for c in cells[2]:
+                out |= library.filled[a, b, c]
     return out
 
 

@@ -45,6 +45,7 @@ __all__ = [
     "LOG_MEASURES",
     "library_from_model",
     "library_from_store",
+    "fill_failed_nodes",
     "bundled_library",
 ]
 
@@ -126,7 +127,9 @@ class PassageLibrary:
     ``radius_um`` (nr,), ``emodulus_pa`` (nE,), ``viscosity_pa_s`` (nη,):
     the increasing grid axes; ``x_um`` (nx,): the positions after the inlet;
     ``curves``: measure name → array (nr, nE, nη, nx); ``meta``: how it was
-    made (``code_versions``, ``parameters`` of the runs, ``source``, …).
+    made (``code_versions``, ``parameters`` of the runs, ``source``, …);
+    ``filled`` (nr, nE, nη): nodes whose simulation failed and whose curves
+    were extrapolated from their neighbours (:func:`fill_failed_nodes`).
     """
 
     radius_um: np.ndarray
@@ -135,6 +138,7 @@ class PassageLibrary:
     x_um: np.ndarray
     curves: dict
     meta: dict = field(default_factory=dict)
+    filled: np.ndarray | None = None
 
     def __post_init__(self):
         for name in AXES + ("x_um",):
@@ -155,6 +159,8 @@ class PassageLibrary:
             out[str(key)] = a
         self.curves = out
         self.meta = dict(self.meta)
+        self.filled = (np.zeros(self.shape, bool) if self.filled is None
+                       else np.asarray(self.filled, bool).reshape(self.shape))
 
     # -- grid --------------------------------------------------------------------
     @property
@@ -235,7 +241,7 @@ class PassageLibrary:
         meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **self.meta}
         arrays = {"radius_um": self.radius_um, "emodulus_pa": self.emodulus_pa,
                   "viscosity_pa_s": self.viscosity_pa_s, "x_um": self.x_um,
-                  "meta_json": np.array(json.dumps(_jsonable(meta), sort_keys=True))}
+                  "meta_json": np.array(json.dumps(_jsonable(meta), sort_keys=True)), "filled": self.filled}
         arrays.update({f"curve__{k}": v for k, v in self.curves.items()})
         with atomic.atomic_path(path, overwrite=overwrite, keep_suffix=True) as tmp:
             np.savez_compressed(tmp, **arrays)
@@ -255,8 +261,9 @@ class PassageLibrary:
                 raise InputError(f"{path}: library format {meta['format_version']} is newer than this "
                                  f"code reads ({FORMAT_VERSION})")
             curves = {k[len("curve__"):]: z[k] for k in z.files if k.startswith("curve__")}
+            filled = z["filled"] if "filled" in z.files else None
             return cls(z["radius_um"], z["emodulus_pa"], z["viscosity_pa_s"], z["x_um"], curves,
-                       {**meta, "path": str(path)})
+                       {**meta, "path": str(path)}, filled)
 
 
 def _jsonable(obj):
@@ -318,14 +325,18 @@ def resample_measures(measures, x_um=DEFAULT_X_UM, *, inlet_x_um: float = 0.0) -
     return out
 
 
-def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow") -> PassageLibrary:
+def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
+                       fill_failed: bool = True) -> PassageLibrary:
     """A library from the inflow runs of sweep stores that lie on a tensor grid.
 
     The grid is the largest product of the radii, moduli and viscosities found
-    such that every node has a finished run (runs off that grid — e.g.
-    held-out points — are left out and listed in ``meta["off_grid_runs"]``).
-    Runs that failed count as missing nodes. Runs without a ``scene``
-    parameter (e.g. the ``analytic_passage`` runner) count as ``scene``.
+    such that every node has a run (runs off that grid — e.g. held-out points
+    — are left out and listed in ``meta["off_grid_runs"]``). A node whose run
+    failed (the simulator's stability limit, e.g. soft low-viscosity cells) is
+    extrapolated from its neighbours (:func:`fill_failed_nodes`) with
+    ``fill_failed``, else NaN; ``meta["failed_nodes"]`` lists them with the
+    reason. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
+    runner) count as ``scene``.
     """
     import pandas as pd
 
@@ -333,28 +344,33 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow") -> P
 
     if isinstance(stores, (str, pathlib.Path)):
         stores = [stores]
-    records = {}
+    records, failed = {}, {}
     for s in stores:
         for rec in ReferenceStore(s).records(status=None):
             p = rec.parameters
-            if p.get("scene", scene) != scene or rec.status != "done":
+            if p.get("scene", scene) != scene:
                 continue
             key = (float(p["radius_um"]), float(p["emodulus_pa"]), float(p["viscosity_pa_s"]))
-            records.setdefault(key, rec)
+            if rec.status == "done":
+                records.setdefault(key, rec)
+            else:
+                failed.setdefault(key, rec)
+    failed = {k: v for k, v in failed.items() if k not in records}
     if not records:
         raise InputError(f"no finished {scene} runs in {[str(s) for s in stores]}")
-    keys = pd.DataFrame(list(records), columns=list(AXES))
+    keys = pd.DataFrame(list(records) + list(failed), columns=list(AXES))
     axes = _largest_full_grid(keys)
     grid = set(map(tuple, np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T.tolist()))
     off = [k for k in records if k not in grid]
     x = np.asarray(x_um, float)
     shape = tuple(len(a) for a in axes) + (x.size,)
     curves = {m: np.full(shape, np.nan, np.float32) for m in LIBRARY_MEASURES}
-    params, versions, walls = {}, set(), []
+    params, versions, walls, holes = {}, set(), [], []
     for (i, r), (j, e), (k, eta) in ((a, b, c) for a in enumerate(axes[0]) for b in enumerate(axes[1])
                                      for c in enumerate(axes[2])):
         rec = records.get((r, e, eta))
         if rec is None:
+            holes.append(((i, j, k), failed[(r, e, eta)]))
             continue
         for key, y in resample_measures(rec.measures, x).items():
             if key in curves:
@@ -366,8 +382,54 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow") -> P
             "parameters": params, "code_versions": sorted(versions),
             "wall_time_s_median": float(np.nanmedian(walls)) if walls else float("nan"),
             "wall_time_s_total": float(np.nansum(walls)) if walls else float("nan"),
-            "off_grid_runs": [list(k) for k in off]}
-    return PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)
+            "off_grid_runs": [list(k) for k in off],
+            "failed_nodes": [[float(axes[0][i]), float(axes[1][j]), float(axes[2][k]), rec.reason]
+                             for (i, j, k), rec in holes]}
+    lib = PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)
+    if fill_failed and holes:
+        lib = fill_failed_nodes(lib, [h[0] for h in holes])
+    return lib
+
+
+def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:
+    """The library with the curves of ``nodes`` (index triples) extrapolated from their neighbours.
+
+    Along η (then E, then r): the straight line in ln η through the two nearest
+    complete nodes of the same (r, E), in the log of the positive measures
+    (:data:`LOG_MEASURES`). The nodes are marked in ``filled``; the fit flags
+    estimates that lean on them.
+    """
+    coords = library.axis_coordinates()
+    curves = {k: v.copy() for k, v in library.curves.items()}
+    filled = library.filled.copy()
+    todo = {tuple(int(v) for v in n) for n in nodes}
+    for node in sorted(todo):
+        for axis in (2, 1, 0):
+            idx = list(node)
+            line = []
+            for k in range(library.shape[axis]):
+                idx[axis] = k
+                if k != node[axis] and tuple(idx) not in todo:
+                    line.append(k)
+            if len(line) < 2:
+                continue
+            near = sorted(line, key=lambda k: abs(k - node[axis]))[:2]
+            u0, (ua, ub) = coords[axis][node[axis]], (coords[axis][near[0]], coords[axis][near[1]])
+            w = (u0 - ub) / (ua - ub)      # y0 = w·ya + (1 − w)·yb
+            for key, arr in curves.items():
+                ia, ib = list(node), list(node)
+                ia[axis], ib[axis] = near
+                ya, yb = arr[tuple(ia)].astype(float), arr[tuple(ib)].astype(float)
+                if key in LOG_MEASURES:
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        y0 = np.exp(w * np.log(ya) + (1 - w) * np.log(yb))
+                else:
+                    y0 = w * ya + (1 - w) * yb
+                arr[node] = y0
+            filled[node] = True
+            break
+    return PassageLibrary(library.radius_um, library.emodulus_pa, library.viscosity_pa_s, library.x_um,
+                          curves, library.meta, filled)
 
 
 def _largest_full_grid(keys) -> list:

@@ -269,3 +269,21 @@ def test_bundled_library_is_versioned_small_and_self_consistent():
     for k, (a, b, c) in enumerate([(0, 0, 1), (1, 1, 2), (lib.shape[0] - 1, lib.shape[1] - 1, 1)]):
         assert out.loc[k, "emodulus_pa"] == pytest.approx(lib.emodulus_pa[b], rel=1e-3)
         assert out.loc[k, "viscosity_pa_s"] == pytest.approx(lib.viscosity_pa_s[c], rel=1e-2)
+
+
+def test_a_failed_node_is_filled_and_estimates_next_to_it_are_flagged(library):
+    from rtdc_analysis.passage_library import fill_failed_nodes
+
+    holed = PassageLibrary(library.radius_um, library.emodulus_pa, library.viscosity_pa_s, library.x_um,
+                           {k: v.copy() for k, v in library.curves.items()})
+    for v in holed.curves.values():
+        v[1, 1, 1] = np.nan
+    filled = fill_failed_nodes(holed, [(1, 1, 1)])
+    assert filled.filled[1, 1, 1] and filled.filled.sum() == 1
+    assert np.all(np.isfinite(filled.curves["deform"][1, 1, 1]))
+    x = np.linspace(20, 280, 20)
+    near = _track(RADII[1], MODULI[1] * 1.1, VISCOSITIES[1] * 1.2, x, tid=0)
+    far = _track(RADII[2], MODULI[3] * 1.1, VISCOSITIES[4] * 1.2, x, tid=1)
+    out = lf.fit_library_tracks(pd.concat([near, far]), filled, camera=TRUE_CONTOURS).set_index("track_id")
+    assert not out.loc[0, "identified"] and "failed" in out.loc[0, "reason"]
+    assert out.loc[1, "identified"], out.loc[1, "reason"]
