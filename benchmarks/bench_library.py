@@ -404,11 +404,16 @@ def _chart(df) -> None:
     for j, rate in enumerate(FRAME_RATES_HZ):
         d = df[df["frame_rate_hz"] == rate]
         ax = axes[0][j]
+        shown = False
         for k, (col, label, mk) in enumerate(methods):
             g = d.groupby("eta_pa_s")[col].median()
             ax.plot(g.index * (1 + 0.04 * (k - 1.5)), 100 * g.to_numpy(), mk, color=plots.color(k), label=label)
+            shown |= bool(np.any(np.isfinite(g.to_numpy()) & (g.to_numpy() > 0)))
         ax.set_xscale("log")
-        ax.set_yscale("log")
+        if shown:
+            ax.set_yscale("log")
+        else:
+            ax.text(0.5, 0.5, "no track identified", transform=ax.transAxes, ha="center", fontsize=8)
         ax.set_xlabel("true cell viscosity η [Pa s]")
         ax.set_ylabel("median |η error| [%]")
         ax.set_title(f"{rate / 1e3:g} kHz, 0.34 µm/px, noise ×1", fontsize=9)
@@ -417,6 +422,8 @@ def _chart(df) -> None:
                                                ("lib_E_abs", "E from the library", "*")]):
             g = d.groupby("emodulus_pa")[col].median()
             ax.plot(g.index / 1e3, 100 * g.to_numpy(), mk, color=plots.color(2 * k), label=label)
+        if not np.isfinite(d[["kv_E_abs", "lib_E_abs"]].to_numpy(float)).any():
+            ax.text(0.5, 0.5, "no track identified", transform=ax.transAxes, ha="center", fontsize=8)
         ax.set_xlabel("true Young's modulus E [kPa]")
         ax.set_ylabel("median |E error| [%]")
     plots.legend_outside(axes[0][-1])
