@@ -256,7 +256,10 @@ def test_bundled_library_is_versioned_small_and_self_consistent():
     lib = bundled_library()
     assert lib.meta["source"] == "simulation" and lib.meta["code_versions"]
     runs = lib.meta["parameters"]
-    assert len(runs) == int(np.prod(lib.shape)) and lib.valid_nodes(x_range_um=(20, 280)).all()
+    # one run per node, but for the nodes whose simulation failed (extrapolated, listed)
+    assert len(runs) + int(lib.filled.sum()) == int(np.prod(lib.shape))
+    assert len(lib.meta["failed_nodes"]) == int(lib.filled.sum())
+    assert lib.valid_nodes(x_range_um=(20, 280)).all()
     assert {p["mesh_level"] for p in runs.values()} == {0}
     # every node's own curves, read as true contours at camera-like positions, give the node back
     x = np.arange(20.0, 281.0, 40.0)
