@@ -105,6 +105,6 @@ def test_simulate_stationary_help_shows_only_its_options():
     outflow = set(_visible_flags(parsers["simulate outflow"]))
     assert not stationary & {"--x-start-um", "--x-end-um", "--time-tol", "--outflow-start",
                              "--cell-viscosity-pa-s"}
-    assert "--geometry" in stationary and "--geometry" not in inflow
+    assert "--geometry" in stationary and "--geometry" in inflow  # passages run in 3D too
     assert {"--cell-viscosity-pa-s", "--x-end-um", "--time-tol"} <= inflow
     assert "--outflow-start" in outflow and "--outflow-start" not in inflow

@@ -1,0 +1,292 @@
+"""The passage library and the library inversion, on small libraries built here from cheap models.
+
+The model curves are Kelvin–Voigt relaxations along the channel (seed §3.5)
+whose stationary strain grows as r²/E, so (r, E, η) all shape them; the
+libraries are built in the test from these functions (and, for the sweep, from
+the analytic passage), and the truth of every fitted track is known.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from rtdc_analysis import library_fit as lf
+from rtdc_analysis.passage_library import (PassageLibrary, interpolation_weights, library_from_model,
+                                           library_from_store)
+
+RADII = [3.0, 4.5, 6.0, 7.5]
+MODULI = list(np.geomspace(600.0, 6000.0, 5))
+VISCOSITIES = list(np.geomspace(0.02, 4.0, 7))
+TRUE_CONTOURS = lf.CameraModel(pixel_size_um=0.0)
+
+
+def kv_model(r, e, eta, x):
+    """Curves along x [µm]: D relaxes from 3·D_s at the inlet to D_s ∝ r²/E with τ = η/E."""
+    v_um_s = (0.12 + 0.01 * r) * 1e6
+    t = np.maximum(x, 0.0) / v_um_s
+    d_s = 0.009 * (r / 5.0) ** 2 * 1500.0 / e
+    d = d_s * (1.0 + 2.0 * np.exp(-t / (eta / e))) * np.where(x < 0, np.exp(x / 10.0), 1.0)
+    return {"deform": d, "inert_ratio_sq": 1.0 + 8.0 * d, "area_um": np.pi * r**2 * (1.0 + 0.5 * d),
+            "time_s": t}
+
+
+@pytest.fixture(scope="module")
+def library():
+    return library_from_model(kv_model, RADII, MODULI, VISCOSITIES)
+
+
+def _track(r, e, eta, x, *, tid=0, noise=0.0, rng=None):
+    m = kv_model(r, e, eta, np.asarray(x, float))
+    n = len(x)
+    rng = rng or np.random.default_rng(0)
+    return pd.DataFrame({"track_id": tid, "pos_x": x,
+                         "area_um": m["area_um"] + noise * 0.5 * rng.normal(size=n),
+                         "deform": m["deform"] + noise * 0.001 * rng.normal(size=n),
+                         "inert_ratio_sq": m["inert_ratio_sq"] + noise * 0.01 * rng.normal(size=n)})
+
+
+def test_hermite_weights_are_exact_at_nodes_and_for_lines():
+    nodes = np.array([0.0, 1.0, 2.5, 4.0])
+    u = np.linspace(0.0, 4.0, 17)
+    w, dw = interpolation_weights(nodes, u, derivative=True)
+    assert np.allclose(w.sum(axis=1), 1.0) and np.allclose(dw.sum(axis=1), 0.0)
+    assert np.allclose(w @ (3 * nodes + 1), 3 * u + 1) and np.allclose(dw @ (3 * nodes + 1), 3.0)
+    assert np.allclose(interpolation_weights(nodes, nodes), np.eye(4))
+    h = 1e-6
+    y = np.sin(nodes)
+    num = (interpolation_weights(nodes, u[1:-1] + h) - interpolation_weights(nodes, u[1:-1] - h)) @ y / (2 * h)
+    assert np.allclose(num, dw[1:-1] @ y, atol=1e-6)
+
+
+def test_recovers_a_library_point_exactly(library):
+    r, e, eta = RADII[1], MODULI[2], VISCOSITIES[3]
+    x = library.x_um[(library.x_um >= 20) & (library.x_um <= 280)][::13]   # sightings on the x grid
+    out = lf.fit_library_tracks(_track(r, e, eta, x), library, camera=TRUE_CONTOURS)
+    row = out.iloc[0]
+    assert row["identified"], row["reason"]
+    assert row["radius_um"] == pytest.approx(r, rel=1e-5)
+    assert row["emodulus_pa"] == pytest.approx(e, rel=1e-5)
+    assert row["viscosity_pa_s"] == pytest.approx(eta, rel=1e-4)
+
+
+def test_off_grid_point_within_the_interpolation_error(library):
+    r, e, eta = 5.1, 1700.0, 0.31
+    x = np.linspace(20, 280, 30)
+    # the interpolation error of the curves at the truth, in units of the curve's relaxation
+    true = kv_model(r, e, eta, library.x_um)
+    interp = library.curve(r, e, eta, "deform")
+    inside = (library.x_um >= 20) & (library.x_um <= 280)
+    curve_err = np.max(np.abs(interp - true["deform"])[inside]) / np.ptp(true["deform"][inside])
+    assert curve_err < 0.05
+    row = lf.fit_library_tracks(_track(r, e, eta, x), library, camera=TRUE_CONTOURS).iloc[0]
+    assert row["identified"], row["reason"]
+    assert row["emodulus_pa"] == pytest.approx(e, rel=0.02)
+    assert row["radius_um"] == pytest.approx(r, rel=0.01)
+    # an η error of a few times the curve error (the relaxation's share of the curve)
+    assert row["viscosity_pa_s"] == pytest.approx(eta, rel=max(4 * curve_err, 0.02))
+
+
+def test_stiff_fast_cell_is_flagged_and_a_slow_one_is_not(library):
+    x = np.linspace(20, 280, 8)    # 4 kHz at ~0.17 m/s: a sighting every ~40 µm
+    rng = np.random.default_rng(3)
+    ev = pd.concat([_track(6.0, 4000.0, 0.03, x, tid=1, noise=1, rng=rng),      # τ = 7.5 µs
+                    _track(5.0, 900.0, 0.25, x, tid=2, noise=1, rng=rng)])      # τ = 280 µs
+    out = lf.fit_library_tracks(ev, library, camera=TRUE_CONTOURS).set_index("track_id")
+    assert not out.loc[1, "identified"]
+    assert "η" in out.loc[1, "reason"]
+    assert out.loc[1, "emodulus_identified"]       # E still comes from the stationary shape
+    assert out.loc[1, "emodulus_pa"] == pytest.approx(4000.0, rel=0.1)
+    assert out.loc[2, "identified"], out.loc[2, "reason"]
+    assert out.loc[2, "viscosity_pa_s"] == pytest.approx(0.25, rel=0.25)
+
+
+def test_batch_equals_one_by_one_and_uncertainty_covers_the_truth(library):
+    rng = np.random.default_rng(7)
+    r, e, eta = 5.4, 2100.0, 0.45
+    x = np.linspace(20, 280, 12)
+    tracks = [_track(r, e, eta, x + rng.uniform(-10, 10), tid=k, noise=1, rng=rng) for k in range(60)]
+    batch = lf.fit_library_tracks(pd.concat(tracks), library, camera=TRUE_CONTOURS,
+                                  chunk_samples=200).set_index("track_id")
+    for k in (0, 17, 59):
+        single = lf.fit_library_tracks(tracks[k], library, camera=TRUE_CONTOURS).iloc[0]
+        for col in ("radius_um", "emodulus_pa", "viscosity_pa_s", "viscosity_stderr_pa_s"):
+            assert batch.loc[k, col] == pytest.approx(single[col], rel=1e-6)
+    ok = batch[batch["identified"]]
+    assert len(ok) >= 40
+    z = np.abs(ok["viscosity_pa_s"] - eta) / ok["viscosity_stderr_pa_s"]
+    assert np.mean(z < 2.0) >= 0.8        # the curvature error is honest
+    assert np.median(np.abs(ok["viscosity_pa_s"] / eta - 1)) < 0.1
+
+
+def test_camera_model_removes_the_pixelation_bias(library):
+    cam = lf.CameraModel(pixel_size_um=0.34)
+    seen = lf.camera_view(library, cam)
+    r, e, eta = RADII[2], MODULI[1], VISCOSITIES[4]
+    x = library.x_um[(library.x_um >= 20) & (library.x_um <= 280)][::11]
+    i = (np.searchsorted(library.x_um, x),)
+    ev = pd.DataFrame({"track_id": 0, "pos_x": x,
+                       "area_um": seen["area_um"][2, 1, 4][i], "deform": seen["deform"][2, 1, 4][i],
+                       "inert_ratio_sq": seen["inert_ratio_sq"][2, 1, 4][i]})
+    assert np.all(ev["area_um"] < kv_model(r, e, eta, x)["area_um"])   # the camera reads small
+    with_model = lf.fit_library_tracks(ev, library, camera=cam).iloc[0]
+    without = lf.fit_library_tracks(ev, library, camera=TRUE_CONTOURS).iloc[0]
+    assert with_model["emodulus_pa"] == pytest.approx(e, rel=1e-4)
+    assert with_model["radius_um"] == pytest.approx(r, rel=1e-5)
+    # the same sightings read as true contours: the cell looks smaller and (here) stiffer
+    assert without["radius_um"] < r * 0.99
+    assert abs(without["emodulus_pa"] / e - 1) > 0.02
+
+
+def test_library_round_trip_and_store(tmp_path, library):
+    path = library.save(tmp_path / "lib.npz")
+    back = PassageLibrary.load(path)
+    assert back.shape == library.shape and back.measures == library.measures
+    assert np.array_equal(back.curves["deform"], library.curves["deform"])
+    assert back.meta["source"] == "model"
+    with pytest.raises(FileExistsError):
+        library.save(path)
+
+
+# ----------------------------------------------------------------------------
+# building a library with the sweep, killed and resumed
+# ----------------------------------------------------------------------------
+LIBRARY_CONFIG = """
+[sweep]
+name = "tiny-library"
+runner = "analytic_passage"
+[defaults]
+n_states = 800
+[[grid]]
+radius_um = [4.0, 6.0]
+emodulus_pa = [1000.0, 3000.0]
+viscosity_pa_s = [0.1, 0.3, 0.9, 2.7]
+[[grid]]   # held out
+radius_um = 5.0
+emodulus_pa = 1700.0
+viscosity_pa_s = 0.5
+"""
+
+
+def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
+    pytest.importorskip("distributed")
+    (tmp_path / "lib.toml").write_text(LIBRARY_CONFIG)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "lib.toml"), "-o", str(out),
+           "--workers", "2", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    runs_dir = out / "runs"
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline:
+            if (runs_dir.exists() and len(list(runs_dir.glob("*.h5"))) >= 2) or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    first = {p.name: p.stat().st_mtime_ns for p in runs_dir.glob("*.h5")}
+    assert 2 <= len(first) < 17, f"the kill came too late or too early: {sorted(first)}"
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert f"{len(first)} already finished (skipped)" in res.stdout
+    assert "in total 17 done, 0 failed, 0 pending" in res.stdout
+    for name, mtime in first.items():
+        assert (runs_dir / name).stat().st_mtime_ns == mtime     # finished runs not redone
+
+    lib = library_from_store(out / "store.h5")
+    assert lib.shape == (2, 2, 4) and lib.valid_nodes(x_range_um=(20, 280)).all()
+    assert lib.meta["off_grid_runs"] == [[5.0, 1700.0, 0.5]]
+    # a node of the library, read back from its own store run through a "camera" of true contours
+    from rtdc_analysis.store import ReferenceStore
+
+    rec = next(r for r in ReferenceStore(out / "store.h5").records()
+               if (r.parameters["radius_um"], r.parameters["emodulus_pa"],
+                   r.parameters["viscosity_pa_s"]) == (6.0, 1000.0, 0.3))
+    m = rec.measures
+    sel = (m["x_um"] >= 20) & (m["x_um"] <= 280)
+    ev = pd.DataFrame({"track_id": 0, "pos_x": m["x_um"][sel], "area_um": m["area_um"][sel],
+                       "deform": m["deform"][sel], "inert_ratio_sq": m["inert_ratio_raw"][sel] ** 2})
+    row = lf.fit_library_tracks(ev, lib, camera=TRUE_CONTOURS).iloc[0]
+    assert row["emodulus_pa"] == pytest.approx(1000.0, rel=1e-3)
+    assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
+
+
+def test_cli_fit_method_library(tmp_path, library, capsys):
+    from rtdc_analysis.cli import main
+
+    lib = library.save(tmp_path / "lib.npz")
+    x = np.linspace(20, 280, 14)
+    rng = np.random.default_rng(11)
+    ev = pd.concat([_track(5.2, 1500.0, 0.3, x, tid=k, noise=0.3, rng=rng) for k in range(4)])
+    ev["inert_ratio_raw"] = np.sqrt(ev.pop("inert_ratio_sq"))
+    ev["pos_x"] += 100.0        # image coordinates: the inlet at 100 µm
+    ev["time"] = ev["pos_x"] / 0.17e6
+    tracks = tmp_path / "tracks.csv"
+    ev.to_csv(tracks, index=False)
+    out = tmp_path / "res.csv"
+    rc = main(["fit", str(tracks), "-o", str(out), "--method", "library", "--library", str(lib),
+               "--inlet-x-um", "100", "--pixel-size-um", "0"])
+    assert rc == 0
+    assert "4 tracks, identified 4" in capsys.readouterr().out
+    res = pd.read_csv(out)
+    assert set(res["method"]) == {"library"} and len(res) == 4
+    assert np.allclose(res["emodulus_pa"], 1500.0, rtol=0.05)
+    assert np.allclose(res["viscosity_pa_s"], 0.3, rtol=0.2)
+    # a missing library is an error that names it
+    rc = main(["fit", str(tracks), "-o", str(out), "--method", "library", "--library",
+               str(tmp_path / "missing.npz"), "--inlet-x-um", "100", "--pixel-size-um", "0", "--overwrite"])
+    assert rc != 0 and "missing.npz" in capsys.readouterr().err
+
+
+def test_bundled_library_is_versioned_small_and_self_consistent():
+    from rtdc_analysis.passage_library import BUNDLED_LIBRARY_PATH, bundled_library
+
+    if not BUNDLED_LIBRARY_PATH.exists():
+        pytest.skip("no bundled passage library")
+    assert BUNDLED_LIBRARY_PATH.stat().st_size <= 20e6
+    lib = bundled_library()
+    assert lib.meta["source"] == "simulation" and lib.meta["code_versions"]
+    runs = lib.meta["parameters"]
+    # one run per node, but for the nodes whose simulation failed (extrapolated, listed)
+    assert len(runs) + int(lib.filled.sum()) == int(np.prod(lib.shape))
+    assert len(lib.meta["failed_nodes"]) == int(lib.filled.sum())
+    assert lib.valid_nodes(x_range_um=(20, 280)).all()
+    assert {p["mesh_level"] for p in runs.values()} == {0}
+    # every node's own curves, read as true contours at camera-like positions, give the node back
+    x = np.arange(20.0, 281.0, 40.0)
+    i = np.searchsorted(lib.x_um, x)
+    rows = []
+    for a, b, c in [(0, 0, 1), (1, 1, 2), (lib.shape[0] - 1, lib.shape[1] - 1, 1)]:
+        rows.append(pd.DataFrame({"track_id": len(rows), "pos_x": x,
+                                  **{m: lib.curves[m][a, b, c][i] for m in lf.FIT_MEASURES}}))
+    out = lf.fit_library_tracks(pd.concat(rows), lib, camera=TRUE_CONTOURS)
+    for k, (a, b, c) in enumerate([(0, 0, 1), (1, 1, 2), (lib.shape[0] - 1, lib.shape[1] - 1, 1)]):
+        assert out.loc[k, "emodulus_pa"] == pytest.approx(lib.emodulus_pa[b], rel=1e-3)
+        assert out.loc[k, "viscosity_pa_s"] == pytest.approx(lib.viscosity_pa_s[c], rel=1e-2)
+
+
+def test_a_failed_node_is_filled_and_estimates_next_to_it_are_flagged(library):
+    from rtdc_analysis.passage_library import fill_failed_nodes
+
+    holed = PassageLibrary(library.radius_um, library.emodulus_pa, library.viscosity_pa_s, library.x_um,
+                           {k: v.copy() for k, v in library.curves.items()})
+    for v in holed.curves.values():
+        v[1, 1, 1] = np.nan
+    filled = fill_failed_nodes(holed, [(1, 1, 1)])
+    assert filled.filled[1, 1, 1] and filled.filled.sum() == 1
+    assert np.all(np.isfinite(filled.curves["deform"][1, 1, 1]))
+    x = np.linspace(20, 280, 20)
+    near = _track(RADII[1], MODULI[1] * 1.1, VISCOSITIES[1] * 1.2, x, tid=0)
+    far = _track(RADII[2], MODULI[3] * 1.1, VISCOSITIES[4] * 1.2, x, tid=1)
+    out = lf.fit_library_tracks(pd.concat([near, far]), filled, camera=TRUE_CONTOURS).set_index("track_id")
+    assert not out.loc[0, "identified"] and "failed" in out.loc[0, "reason"]
+    assert out.loc[1, "identified"], out.loc[1, "reason"]
