@@ -23,7 +23,7 @@ import threading
 
 import numpy as np
 
-# error codes and output columns (the numba module defines the same)
+# error codes and output columns (also those of the numba kernels)
 OK, FEW_POINTS, NON_FINITE, ZERO_AREA, SELF_INTERSECTING, CROSSING = 0, 1, 2, 3, 4, 5
 (C_AREA, C_PERIM, C_ARC_CV, C_CX, C_CY, C_MU20, C_MU02, C_MU11, C_VOL_ROT,
  C_H_AREA, C_H_PERIM, C_H_ARC_CV, C_H_CX, C_H_CY, C_H_MU20, C_H_MU02,
