@@ -65,7 +65,7 @@ def add_arguments(p):
         q.add_argument("--geometry", choices=["axisymmetric", "square3d"], default="axisymmetric",
                        help="axisymmetric: the channel as a round pipe of equal pressure drop (fast, "
                        "default); square3d: the real square channel in 3D, quarter domain ("
-                       + ("minutes and ~1 GB" if scene == "stationary" else "about an hour and 2–3 GB at level 0")
+                       + ("minutes and ~1 GB" if scene == "stationary" else "~15 CPU min and ~3 GB at level 0")
                        + ", see benchmarks/README.md)")
         q.add_argument("-o", "--output", required=True, metavar="FILE.h5", help="result file (HDF5)")
         q.add_argument("--overwrite", action="store_true", help="replace an existing result file")
