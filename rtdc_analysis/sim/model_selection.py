@@ -346,7 +346,9 @@ def _choose_passage_model(radius_um, emodulus_pa, tolerance, error_map, metric, 
 #: (scene, r µm, E Pa, η Pa s, max |D_axi/D_3d − 1| over the channel, τ_axi/τ_3d − 1) of
 #: `python benchmarks/bench_passage3d.py --report` (axisymmetric level 1 against 3D level 0)
 _OUR_PASSAGES: tuple = (
+    ("inflow", 5.0, 1000.0, 0.125, 0.570, 0.103),
     ("inflow", 5.0, 1500.0, 0.125, 0.563, 0.063),
+    ("inflow", 5.0, 3000.0, 0.125, 0.558, 0.028),
 )
 
 
