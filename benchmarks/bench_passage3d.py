@@ -168,17 +168,21 @@ def _figures(runs):
     from rtdc_analysis.plots import new_figure
 
     fig, axes = new_figure(1, 3, width_in=15, height_in=4.2)
+    keys = sorted({(rec["kind"], rec["radius_um"], rec["emodulus_pa"]) for rec, _ in runs.values()})
+    colours = {k: f"C{i}" for i, k in enumerate(keys)}  # one colour per cell, dashed = axisymmetric
     for name, (rec, res) in sorted(runs.items()):
         m = res.measures
         style = "-" if rec["geometry"] == "square3d" else "--"
+        colour = colours[(rec["kind"], rec["radius_um"], rec["emodulus_pa"])]
         label = f"{rec['kind']} r = {rec['radius_um']:g} µm, E = {rec['emodulus_pa'] / 1e3:g} kPa, " \
                 f"{'3D' if rec['geometry'] == 'square3d' else 'axisym.'} L{rec['level']}"
-        axes[0].plot(m["x_um"], m["deform"], style, label=label)
+        axes[0].plot(m["x_um"], m["deform"], style, color=colour, label=label)
         v_rot = m["volume_rot"]
         v0 = 4.0 / 3.0 * np.pi * rec["radius_um"] ** 3
-        axes[1].plot(m["x_um"], 100 * (v_rot / v0 - 1.0), style, label=label)
-        axes[2].plot(m["x_um"], m["surface_pressure_max_pa"], style, label=label + " p max")
-        axes[2].plot(m["x_um"], m["surface_shear_max_pa"], style, alpha=0.6, label=label + " shear max")
+        axes[1].plot(m["x_um"], 100 * (v_rot / v0 - 1.0), style, color=colour, label=label)
+        axes[2].plot(m["x_um"], m["surface_pressure_max_pa"], style, color=colour, label=label + " p max")
+        axes[2].plot(m["x_um"], m["surface_shear_max_pa"], style, color=colour, alpha=0.45,
+                     label=label + " shear max")
     axes[0].set(xlabel="x [µm] (channel inlet at 0)", ylabel="D", title="deformation along the channel (Fig. 3.6b)")
     axes[1].set(xlabel="x [µm]", ylabel="ΔV = (V_rot − V₀)/V₀ [%]", title="rotational volume error (Fig. 3.13)")
     axes[2].set(xlabel="x [µm]", ylabel="stress [Pa]", title="surface pressure − mean, shear (Fig. 3.5)")
