@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit, prange
 
 # error codes (see contour.ERRORS) and output columns: one definition, shared with the C kernels
-from rtdc_analysis._kernels import (  # noqa: F401  (re-exported to the callers of this module)
+from rtdc_analysis._kernel_columns import (  # noqa: F401  (re-exported to the callers of this module)
     C_ARC_CV, C_AREA, C_CX, C_CY, C_D_EVEN, C_D_ODD, C_H_ARC_CV, C_H_AREA, C_H_CX, C_H_CY, C_H_MU02, C_H_MU20,
     C_H_PERIM, C_INTEGER, C_MU02, C_MU11, C_MU20, C_NPTS, C_PERIM, C_TURNING, C_VOL_ROT, C_VOLUME, C_XMAX,
     C_XMIN, C_YMAX, C_YMIN, CROSSING, FEW_POINTS, N_COLS, NON_FINITE, OK, SELF_INTERSECTING, ZERO_AREA)

@@ -23,13 +23,11 @@ import threading
 
 import numpy as np
 
-# error codes and output columns (also those of the numba kernels)
-OK, FEW_POINTS, NON_FINITE, ZERO_AREA, SELF_INTERSECTING, CROSSING = 0, 1, 2, 3, 4, 5
-(C_AREA, C_PERIM, C_ARC_CV, C_CX, C_CY, C_MU20, C_MU02, C_MU11, C_VOL_ROT,
- C_H_AREA, C_H_PERIM, C_H_ARC_CV, C_H_CX, C_H_CY, C_H_MU20, C_H_MU02,
- C_VOLUME, C_D_EVEN, C_D_ODD, C_XMIN, C_XMAX, C_YMIN, C_YMAX, C_TURNING,
- C_INTEGER, C_NPTS) = range(26)
-N_COLS = 26
+# error codes and output columns: one definition for the C and the numba kernels
+from rtdc_analysis._kernel_columns import (  # noqa: F401  (re-exported to the callers of this module)
+    C_ARC_CV, C_AREA, C_CX, C_CY, C_D_EVEN, C_D_ODD, C_H_ARC_CV, C_H_AREA, C_H_CX, C_H_CY, C_H_MU02, C_H_MU20,
+    C_H_PERIM, C_INTEGER, C_MU02, C_MU11, C_MU20, C_NPTS, C_PERIM, C_TURNING, C_VOL_ROT, C_VOLUME, C_XMAX,
+    C_XMIN, C_YMAX, C_YMIN, CROSSING, FEW_POINTS, N_COLS, NON_FINITE, OK, SELF_INTERSECTING, ZERO_AREA)
 
 _SOURCE = pathlib.Path(__file__).with_name("_kernels.c")
 #: no fast-math and no FMA contraction: the same rounding as the numba kernels
