@@ -18,12 +18,14 @@ one sighting, first the camera's prior, then the track's own residual.
 The minimiser is vectorised over tracks: the best library node as the start,
 then Levenberg–Marquardt on all tracks at once (analytic Jacobian of the
 Hermite interpolation). Uncertainty: the covariance (JᵀWJ)⁻¹ at the minimum
-(misfit curvature). Identifiability: ``identified`` is False, with the
-``reason``, when η sits at the library's edge, when the curve is explained
-as well (Δχ² < 4) by the library's smallest or largest η at the same r, E
-(τ shorter than the window resolves, or a cell that does not relax in it),
-when the relative error of η exceeds ``max_rel_error``, or with too few
-sightings.
+(misfit curvature), and the bound of the shift the library's own
+interpolation error can cause (:meth:`PassageLibrary.interpolation_error`
+propagated through the fit). Identifiability: ``identified`` is False, with
+the ``reason``, when η sits at the library's edge, when the curve is
+explained as well (Δχ² < 4) by the library's smallest or largest η at the
+same r, E (τ shorter than the window resolves, or a cell that does not relax
+in it), when the relative error of η (noise and interpolation in quadrature)
+exceeds ``max_rel_error``, or with too few sightings.
 """
 from __future__ import annotations
 
@@ -168,7 +170,7 @@ class _Model:
     are ``np.add.reduceat`` over the groups.
     """
 
-    def __init__(self, library: PassageLibrary, curves: dict, pack: _Pack):
+    def __init__(self, library: PassageLibrary, curves: dict, pack: _Pack, *, log_measures=LOG_MEASURES):
         self.coords = library.axis_coordinates()
         self.shape = library.shape
         xg = library.x_um
@@ -176,10 +178,10 @@ class _Model:
         j = np.clip(np.searchsorted(xg, x, side="right") - 1, 0, xg.size - 2)
         f = ((x - xg[j]) / (xg[j + 1] - xg[j]))[:, None, None, None]
         nodes = []
-        self.log = np.array([m in LOG_MEASURES for m in pack.measures])
+        self.log = np.array([m in log_measures for m in pack.measures])
         for m in pack.measures:
             c = curves[m]
-            if m in LOG_MEASURES:
+            if m in log_measures:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     c = np.log(c.astype(float))
             # (nr, nE, nη, nx) → (N, nr, nE, nη) by linear interpolation in x
@@ -359,7 +361,8 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
 
     Columns: ``track_id``, ``n_samples``, ``radius_um``, ``emodulus_pa``,
     ``viscosity_pa_s``, ``tau_s`` (= η/E), their ``*_stderr_*`` (misfit
-    curvature), ``chi2``, ``misfit`` (reduced χ² with the camera's prior σ),
+    curvature: the noise) and ``*_interp_error_*`` (the largest shift the
+    library's estimated interpolation error can cause), ``chi2``, ``misfit`` (reduced χ² with the camera's prior σ),
     ``rms_<measure>``, ``identified`` (η and E), ``emodulus_identified``,
     ``reason``, ``iterations``. Tracks are fitted in chunks of about
     ``chunk_samples`` sightings.
@@ -371,6 +374,7 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
     missing = [m for m in pack.measures if m not in curves]
     if missing:
         raise InputError(f"the library has no curves {missing}; it has {library.measures}")
+    errors = library.interpolation_error({m: curves[m] for m in pack.measures})
     rows = []
     n_tr = pack.track_ids.size
     if n_tr == 0:
@@ -387,18 +391,39 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
         sel = order[s0:ends[stop_t - 1]]
         sub = _Pack(pack.track_ids[start_t:stop_t], pack.ti[sel] - start_t, pack.x_um[sel], pack.y[sel],
                     pack.measures)
-        rows.append(_fit_chunk(sub, library, curves, camera, sigma_from_residuals, max_rel_error,
+        rows.append(_fit_chunk(sub, library, curves, errors, camera, sigma_from_residuals, max_rel_error,
                                min_samples))
         start_t = stop_t
     return pd.concat(rows, ignore_index=True)
 
 
 _COLUMNS = ["track_id", "n_samples", "radius_um", "radius_stderr_um", "emodulus_pa", "emodulus_stderr_pa",
-            "viscosity_pa_s", "viscosity_stderr_pa_s", "tau_s", "chi2", "misfit", "identified",
+            "viscosity_pa_s", "viscosity_stderr_pa_s", "radius_interp_error_um", "emodulus_interp_error_pa_s",
+            "viscosity_interp_error_pa_s", "tau_s", "chi2", "misfit", "identified",
             "emodulus_identified", "reason", "iterations"]
 
 
-def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_error, min_samples):
+def _interpolation_shift(library, errors, pack, model, p, y_hat, obs, inv_sigma, cov):
+    """Per track the shift of (ln r, ln E, ln η) the library's interpolation error would cause.
+
+    δy: the error estimate of :meth:`PassageLibrary.interpolation_error` at the
+    estimate (back from log for the log measures). A weighted least-squares fit
+    moves by δp = (JᵀWJ)⁻¹JᵀW·δy; the error of one measure is smooth along x
+    (one sign over the track), the measures' errors are independent: their
+    shifts add in quadrature.
+    """
+    err_model = _Model(library, errors, pack, log_measures=())
+    dy, _ = err_model(p)
+    dy = np.abs(np.where(np.isfinite(dy), dy, 0.0))
+    dy = np.where(model.log[None, :], dy * np.abs(y_hat), dy)
+    _, jac = model(p, jacobian=True)
+    jw = np.where(np.isfinite(jac) & obs[..., None], jac * inv_sigma[..., None], 0.0)
+    gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)                 # ∂p/∂y_i · σ_i
+    per_measure = model.track_sum(gain * (dy * inv_sigma)[..., None])      # (T, M, 3)
+    return np.sqrt(np.sum(per_measure**2, axis=1))
+
+
+def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_rel_error, min_samples):
     import pandas as pd
 
     n = pack.track_ids.size
@@ -433,6 +458,9 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
         chi2_own = chi
     cov = _covariance(model, p, y, inv_sigma, n)
     se = np.sqrt(np.abs(np.einsum("tii->ti", cov)))
+    y_hat, _ = model(p)
+    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, obs, inv_sigma, cov)
+    se_all = np.hypot(se, shift)
 
     # profile ends in η: does the library's smallest/largest η fit as well at the same r, E?
     p_lo = p.copy()
@@ -457,8 +485,9 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
         for k, name in ((0, "r"), (1, "E")):
             if p[t, k] <= lo[k] + edge or p[t, k] >= hi[k] - edge:
                 why_e.append(f"{name} at the edge of the library")
-        if se[t, 1] > 0.1:
-            why_e.append(f"E uncertain (±{100 * se[t, 1]:.0f} %)")
+        if se_all[t, 1] > 0.1:
+            why_e.append(f"E uncertain (±{100 * se_all[t, 1]:.0f} %, the library's interpolation "
+                         f"±{100 * shift[t, 1]:.0f} %)")
         if p[t, 2] <= lo[2] + edge:
             why.append(f"η at the library's smallest value ({math.exp(lo[2]):.3g} Pa s)")
         elif p[t, 2] >= hi[2] - edge:
@@ -470,8 +499,9 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
             if chi_hi[t] - chi2_own[t] < _DCHI2:
                 why.append(f"the curve fits as well with η = {math.exp(hi[2]):.3g} Pa s: the cell does "
                            "not relax inside the window")
-            if se[t, 2] > max_rel_error:
-                why.append(f"η uncertain (±{100 * se[t, 2]:.0f} %)")
+            if se_all[t, 2] > max_rel_error:
+                why.append(f"η uncertain (±{100 * se_all[t, 2]:.0f} %, the library's interpolation "
+                           f"±{100 * shift[t, 2]:.0f} %)")
         if unconverged[t]:
             why.append("the minimiser did not converge")
         if near_filled[t]:
@@ -482,7 +512,9 @@ def _fit_chunk(pack, library, curves, camera, sigma_from_residuals, max_rel_erro
     out = pd.DataFrame({
         "track_id": pack.track_ids, "n_samples": nsamp, "radius_um": r_, "radius_stderr_um": r_ * se[:, 0],
         "emodulus_pa": e_, "emodulus_stderr_pa": e_ * se[:, 1], "viscosity_pa_s": h_,
-        "viscosity_stderr_pa_s": h_ * se[:, 2], "tau_s": tau, "chi2": chi2_own, "misfit": misfit,
+        "viscosity_stderr_pa_s": h_ * se[:, 2], "radius_interp_error_um": r_ * shift[:, 0],
+        "emodulus_interp_error_pa_s": e_ * shift[:, 1], "viscosity_interp_error_pa_s": h_ * shift[:, 2],
+        "tau_s": tau, "chi2": chi2_own, "misfit": misfit,
         "identified": ident, "emodulus_identified": e_ident, "reason": reasons, "iterations": iters})
     for k, m in enumerate(pack.measures):
         out[f"rms_{m}"] = rms[:, k]

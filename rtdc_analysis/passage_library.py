@@ -230,6 +230,32 @@ class PassageLibrary:
             return y
         return np.interp(np.asarray(x_um, float), self.x_um, y, left=np.nan, right=np.nan)
 
+    def interpolation_error(self, curves: Mapping | None = None) -> dict:
+        """Estimated interpolation error of every node's curves (same shape), per measure.
+
+        In the space the curves are interpolated in (log for :data:`LOG_MEASURES`).
+        Along each axis with ≥ 3 nodes every interior node is predicted from
+        the grid without it (leave-one-out, the spacing doubled there); cubic
+        Hermite error grows as h³, so a quarter of that miss (a factor 2 of margin
+        on 1/8) estimates the error inside a cell of the real grid; the ends
+        take their neighbour's. Along an axis of 2 nodes (linear) a quarter of
+        the nodes' difference; of 1 node, none. Axes add in quadrature.
+        ``curves``: other curves on the same grid (e.g. the camera's view).
+        """
+        curves = self.curves if curves is None else curves
+        coords = self.axis_coordinates()
+        out = {}
+        for m, arr in curves.items():
+            a = np.asarray(arr, float)
+            if m in LOG_MEASURES:
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    a = np.log(a)
+            total = np.zeros_like(a)
+            for axis, c in enumerate(coords):
+                total += _leave_one_out_error(a, c, axis) ** 2
+            out[m] = np.sqrt(total).astype(np.float32)
+        return out
+
     # -- storage ---------------------------------------------------------------------
     def save(self, path, *, overwrite: bool = False) -> pathlib.Path:
         """Write a compressed ``.npz`` atomically (float32 curves, JSON metadata)."""
@@ -264,6 +290,26 @@ class PassageLibrary:
             filled = z["filled"] if "filled" in z.files else None
             return cls(z["radius_um"], z["emodulus_pa"], z["viscosity_pa_s"], z["x_um"], curves,
                        {**meta, "path": str(path)}, filled)
+
+
+#: the leave-one-out miss of a node (grid spacing doubled) over the error inside a cell
+LEAVE_ONE_OUT_SCALE = 0.25
+
+
+def _leave_one_out_error(a: np.ndarray, coord: np.ndarray, axis: int) -> np.ndarray:
+    """|a − prediction from the other nodes| · scale along ``axis``, ends copied from their neighbour."""
+    n = coord.size
+    a = np.moveaxis(a, axis, 0)
+    err = np.zeros_like(a)
+    if n == 2:
+        err[:] = 0.25 * np.abs(a[1] - a[0])
+    elif n >= 3:
+        for k in range(1, n - 1):
+            others = np.delete(np.arange(n), k)
+            w = interpolation_weights(coord[others], coord[k:k + 1])[0]
+            err[k] = LEAVE_ONE_OUT_SCALE * np.abs(np.tensordot(w, a[others], axes=(0, 0)) - a[k])
+        err[0], err[-1] = err[1], err[-2]
+    return np.moveaxis(np.where(np.isfinite(err), err, 0.0), 0, axis)
 
 
 def _jsonable(obj):

@@ -103,8 +103,39 @@ def test_stiff_fast_cell_is_flagged_and_a_slow_one_is_not(library):
     assert "η" in out.loc[1, "reason"]
     assert out.loc[1, "emodulus_identified"]       # E still comes from the stationary shape
     assert out.loc[1, "emodulus_pa"] == pytest.approx(4000.0, rel=0.1)
-    assert out.loc[2, "identified"], out.loc[2, "reason"]
+    # the slow cell's τ is resolved; with 8 noisy sightings on this coarse library its stated
+    # uncertainty (noise and interpolation) sits near the 25 % limit, so only that may flag it
+    assert "not resolved" not in out.loc[2, "reason"] and "smallest" not in out.loc[2, "reason"]
+    assert out.loc[2, "identified"] or out.loc[2, "reason"].startswith("η uncertain")
     assert out.loc[2, "viscosity_pa_s"] == pytest.approx(0.25, rel=0.25)
+    quiet = lf.fit_library_tracks(_track(5.0, 900.0, 0.25, x, tid=2, noise=0.3, rng=rng), library,
+                                  camera=TRUE_CONTOURS).iloc[0]
+    assert quiet["identified"], quiet["reason"]
+
+
+def test_interpolation_error_estimate_against_the_true_error(library):
+    """Leave-one-out estimate of the library's error against the model's truth at random off-grid points."""
+    est = library.interpolation_error()
+    rng = np.random.default_rng(11)
+    inside = (library.x_um > 20) & (library.x_um < 280)
+    curve_ratio, eta_ratio = [], []
+    for _ in range(30):
+        r = rng.uniform(RADII[0], RADII[-1])
+        e, eta = np.exp(rng.uniform(np.log(MODULI[0]), np.log(MODULI[-1]))), np.exp(
+            rng.uniform(np.log(VISCOSITIES[1]), np.log(VISCOSITIES[-2])))
+        wr, we, wh = (w[0] for w in library.weights(r, e, eta))
+        guess = np.abs(np.einsum("a,b,c,abcx->x", wr, we, wh, est["deform"].astype(float)))
+        true = np.abs(np.log(library.curve(r, e, eta, "deform")) - np.log(kv_model(r, e, eta, library.x_um)["deform"]))
+        curve_ratio.append(true[inside].max() / guess[inside].max())
+        row = lf.fit_library_tracks(_track(r, e, eta, np.linspace(20, 280, 14)), library,
+                                    camera=TRUE_CONTOURS).iloc[0]
+        if row["identified"]:
+            eta_ratio.append(abs(row["viscosity_pa_s"] / eta - 1) / (row["viscosity_interp_error_pa_s"]
+                                                                      / row["viscosity_pa_s"]))
+    # the estimate is of the right size (neither hides the error nor cries wolf) and rarely exceeded
+    assert 0.25 < np.median(curve_ratio) < 1.5 and np.quantile(curve_ratio, 0.9) < 1.5
+    assert len(eta_ratio) >= 15
+    assert 0.2 < np.median(eta_ratio) < 2.0 and np.quantile(eta_ratio, 0.9) < 4.0
 
 
 def test_batch_equals_one_by_one_and_uncertainty_covers_the_truth(library):
