@@ -39,7 +39,7 @@ SWEEP = HERE / "_work" / "library-sweep"
 FRAME_RATES_HZ = (2000.0, 4000.0, 10000.0)
 SEEDS = (0, 1, 2, 3)
 #: the held-out passages (off the library grid; rtdc_analysis/configs/passage_library.toml)
-HELD_OUT = {(5.0, 900.0, 0.3), (5.0, 2000.0, 0.1), (5.6, 1600.0, 0.25)}
+HELD_OUT = {(4.5, 1200.0, 0.18), (5.5, 2200.0, 0.09), (3.6, 1250.0, 0.4), (6.4, 2500.0, 0.7)}
 KV_WINDOW_X_UM = (50.0, 280.0)        # closedloop.SIM_FIT_WINDOW_X_UM
 KV_STATIONARY_X_UM = (230.0, 270.0)   # closedloop.SIM_STATIONARY_X_UM
 
@@ -252,9 +252,14 @@ def _evaluate(saved, lib, correction_ours) -> dict:
         "kv_corr_paper_abs": med_abs(eta_err_corr, kv_ok), "kv_corr_ours_abs": med_abs(eta_err_ours, kv_ok),
         "kv_E_abs": med_abs(e_err_kv, np.isfinite(e_err_kv)),
         "lib_eta_abs": med_abs(eta_err_lib, lib_ok), "lib_eta_bias": med(eta_err_lib, lib_ok),
-        "lib_eta_abs_unflagged": med_abs(eta_err_lib, ~lib_ok),
+        "lib_eta_abs_flagged": med_abs(eta_err_lib, ~lib_ok),
         "lib_eta_abs_all": med_abs(eta_err_lib, np.ones(len(lib_tr), bool)),
         "lib_eta_rel_se": med(lib_tr["viscosity_stderr_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
+        "lib_eta_rel_interp": med(lib_tr["viscosity_interp_error_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
+        # share of identified tracks whose η error lies within 2× the stated uncertainty (noise ⊕ interpolation)
+        "lib_eta_covered": float(np.mean((np.abs(eta_err_lib) <= 2 * np.hypot(
+            lib_tr["viscosity_stderr_pa_s"], lib_tr["viscosity_interp_error_pa_s"]) / lib_tr["viscosity_pa_s"])
+            [lib_ok])) if lib_ok.any() else np.nan,
         "lib_E_abs": med_abs(e_err_lib, lib_ok), "lib_E_bias": med(e_err_lib, lib_ok),
         "lib_r_bias": med(lib_tr["radius_um"].to_numpy(float) / float(p["radius_um"]) - 1, lib_ok),
         "pool_kv_eta_a": kv_pool["eta_a_pa_s"] / eta_true - 1,
@@ -330,12 +335,12 @@ def part_speed() -> None:
     n_copies = int(np.ceil(5000 / ev["track_id"].nunique()))
     big = pd.concat([ev.assign(track_id=ev["track_id"] + 100000 * k) for k in range(n_copies)], ignore_index=True)
     cam = lf.CameraModel()
-    out = {}
-    for _ in range(2):
-        t0 = time.perf_counter()
+    times = []
+    for _ in range(3):
+        t0 = time.process_time()
         tab = lf.fit_library_tracks(big, lib, inlet_x_um=30.0, camera=cam)
-        dt = time.perf_counter() - t0
-        out["library"] = min(out.get("library", np.inf), dt)
+        times.append(time.process_time() - t0)
+    out = {"library": float(np.median(times)), "library_best": float(np.min(times))}
     n = len(tab)
     sub = big[big["track_id"] < 100000 * 4]
     t0 = time.perf_counter()
@@ -355,17 +360,19 @@ def part_speed() -> None:
 
     big_lib = library_from_model(kv_curves, np.linspace(2.5, 8, 5), np.geomspace(600, 6000, 5),
                                  np.geomspace(0.02, 4, 6))
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     tab_big = lf.fit_library_tracks(big, big_lib, inlet_x_um=30.0, camera=cam)
-    t_big = time.perf_counter() - t0
+    t_big = time.process_time() - t0
     result = {"n_tracks": n, "samples_per_track": float(tab["n_samples"].mean()),
               "library_nodes": int(np.prod(lib.shape)), "library_tracks_per_s": n / out["library"],
-              "library_s": out["library"], "library_150_nodes_tracks_per_s": len(tab_big) / t_big,
+              "library_cpu_s_median": out["library"], "library_cpu_s_best": out["library_best"], "repetitions": 3,
+              "library_150_nodes_tracks_per_s": len(tab_big) / t_big,
               "kv_lmfit_tracks_per_s": len(kv) / t_kv, "kv_batch_tracks_per_s": len(kvb) / t_kvb}
     (WORK / "speed.json").write_text(json.dumps(result, indent=1))
     print(f"\n## Batch speed (one core): {n} tracks, {result['samples_per_track']:.1f} sightings per track "
           f"in the window: library ({result['library_nodes']} nodes) {result['library_tracks_per_s']:.0f} tracks/s "
-          f"({out['library']:.2f} s), 150 nodes {result['library_150_nodes_tracks_per_s']:.0f} tracks/s; "
+          f"(median of 3: {out['library']:.2f} CPU s, best {out['library_best']:.2f}), "
+          f"150 nodes {result['library_150_nodes_tracks_per_s']:.0f} tracks/s; "
           f"Kelvin–Voigt lmfit {result['kv_lmfit_tracks_per_s']:.0f}, batch {result['kv_batch_tracks_per_s']:.0f} "
           "tracks/s")
 
@@ -376,8 +383,10 @@ def part_report() -> None:
         print("no loop results")
         return
     df = pd.read_csv(path)
-    cols = ["kv_eta_a_abs", "kv_corr_paper_abs", "kv_corr_ours_abs", "lib_eta_abs", "lib_eta_abs_unflagged",
-            "lib_identified", "kv_identified", "lib_E_abs", "kv_E_abs", "s_per_track_kv", "s_per_track_lib"]
+    cols = ["kv_eta_a_abs", "kv_corr_paper_abs", "kv_corr_ours_abs", "lib_eta_abs", "lib_eta_abs_flagged",
+            "lib_identified", "kv_identified", "lib_E_abs", "kv_E_abs", "lib_eta_rel_se", "lib_eta_rel_interp",
+            "lib_eta_covered", "s_per_track_kv", "s_per_track_lib"]
+    cols = [c for c in cols if c in df]
     print("\n## Through the camera: median over tracks (identified ones), then over seeds")
     g = df.groupby(["frame_rate_hz", "radius_um", "emodulus_pa", "eta_pa_s"])[cols].median()
     print(g.to_string(float_format=lambda v: f"{v:.3g}"))

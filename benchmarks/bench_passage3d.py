@@ -159,7 +159,71 @@ def report():
                   f"D end axi/3D − 1 {da[-1] / db[-1] - 1:+.1%}; D within 1 % on {within1.size / max(big.sum(), 1):.0%}"
                   f" of the stretch with D > 0.2 max D, within 3 % on {within3.size / max(big.sum(), 1):.0%}; "
                   f"τ 3D {tau3 * 1e3:.4f} ms, axi {tau2 * 1e3:.4f} ms ({tau2 / tau3 - 1:+.1%})")
+    _levels(runs)
     _figures(runs)
+
+
+def _curve_error(ref, other):
+    """max |D_other − D_ref| over max D_ref on the common stretch of x."""
+    import numpy as np
+
+    a, b = ref.measures, other.measures
+    lo, hi = max(a["x_um"].iloc[0], b["x_um"].iloc[0]), min(a["x_um"].iloc[-1], b["x_um"].iloc[-1])
+    xs = np.linspace(lo, hi, 800)
+    da, db = np.interp(xs, a["x_um"], a["deform"]), np.interp(xs, b["x_um"], b["deform"])
+    return float(np.max(np.abs(db - da)) / np.max(da))
+
+
+def _levels(runs):
+    """Error against time: every run of one cell against the finest complete 3D run of that cell."""
+    from rtdc_analysis.plots import new_figure
+
+    cells = {}
+    for name, (rec, res) in runs.items():
+        if res.complete:
+            cells.setdefault((rec["kind"], rec["radius_um"], rec["emodulus_pa"], rec["viscosity_pa_s"]), []).append(
+                (rec, res))
+    rows = []
+    for key, group in sorted(cells.items()):
+        three_d = [g for g in group if g[0]["geometry"] == "square3d"]
+        if len(group) < 2 or not three_d:
+            continue
+        ref_rec, ref = max(three_d, key=lambda g: g[0]["level"])
+        tau_ref = _tau_s(ref.measures)
+        for rec, res in sorted(group, key=lambda g: (g[0]["geometry"], g[0]["level"])):
+            if rec is ref_rec:
+                continue
+            model = f"{'3D' if rec['geometry'] == 'square3d' else 'axisym.'} L{rec['level']}"
+            rows.append({"cell": key, "model": model,
+                         "reference": f"3D L{ref_rec['level']}", "cpu_s": rec["cpu_s"],
+                         "d_error": _curve_error(ref, res), "tau_error": _tau_s(res.measures) / tau_ref - 1.0,
+                         "ref_cpu_s": ref_rec["cpu_s"]})
+    if not rows:
+        return
+    print("\nError against the finest 3D run of the same cell (max |ΔD| / max D; τ of the I² fit)")
+    for r in rows:
+        kind, rad, e, eta = r["cell"]
+        print(f"  {kind} r = {rad:g} µm, E = {e:g} Pa, η = {eta:g} Pa s: {r['model']:11s} vs {r['reference']}: "
+              f"D {r['d_error']:6.1%}, τ {r['tau_error']:+6.1%}, CPU {r['cpu_s']:6.0f} s "
+              f"(reference {r['ref_cpu_s']:.0f} s)")
+    fig, axes = new_figure(1, 2, width_in=11, height_in=4.2)
+    for i, key in enumerate(sorted({r["cell"] for r in rows})):
+        sel = [r for r in rows if r["cell"] == key]
+        for ax, col in zip(axes, ("d_error", "tau_error")):
+            ax.plot([r["cpu_s"] for r in sel], [abs(r[col]) for r in sel], "o", color=f"C{i}",
+                    label=f"{key[0]} r = {key[1]:g} µm, E = {key[2] / 1e3:g} kPa (ref. {sel[0]['reference']}, "
+                          f"{sel[0]['ref_cpu_s']:.0f} CPU s)")
+            for r in sel:
+                ax.annotate(r["model"], (r["cpu_s"], abs(r[col])), fontsize=6, xytext=(3, 3),
+                            textcoords="offset points")
+    axes[0].set(xscale="log", yscale="log", xlabel="CPU s per passage", ylabel="max |ΔD| / max D",
+                title="D(x) against the finest 3D passage")
+    axes[1].set(xscale="log", yscale="log", xlabel="CPU s per passage", ylabel="|τ / τ_ref − 1|",
+                title="τ (inertia-ratio fit, 10–150 µm) against the finest 3D passage")
+    for ax in axes:
+        ax.legend(fontsize=6)
+    fig.savefig(ROOT / "benchmarks" / "bench_passage3d_levels.png", dpi=130)
+    print("wrote benchmarks/bench_passage3d_levels.png")
 
 
 def _figures(runs):
