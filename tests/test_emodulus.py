@@ -240,3 +240,19 @@ def test_deformation_floor_of_shipped_and_our_tables():
 def test_deformation_floor_refuses_an_empty_window():
     with pytest.raises(ValueError, match="widen the window"):
         emodulus.deformation_floor("HE-3D-FEM-22", min_emodulus_kpa=100.0)
+
+
+@pytest.mark.parametrize("radius_um, emodulus_pa", [(2.7, 2200.0), (3.3, 1300.0)])
+def test_our_table_reaches_small_cells(radius_um, emodulus_pa):
+    """A stationary simulation of a small cell off the table's grid (r = 2.5 µm is its smallest radius)
+    is inside our table, and the table gives back its E (what the camera contours of 3 µm cells need)."""
+    pytest.importorskip("skfem")
+    from rtdc_analysis.sim import simulate
+
+    res = simulate("stationary", radius_um, emodulus_pa, mesh_level=1)
+    ours = str(importlib.resources.files("rtdc_analysis") / "data" / "lut_RA-HE-2D-FEM.txt")
+    value = emodulus.get_emodulus(np.array([res.area_um]), np.array([res.deform]), lut=ours,
+                                  channel_width_um=20.0, flow_rate_ul_s=0.04, viscosity_mpa_s=6.0)
+    # the table is linear in (area, D) between nodes of a factor 1.25 in E: a few per cent
+    assert value[0] == pytest.approx(emodulus_pa, rel=0.03)
+    assert read_lut(ours).area_um.min() < np.pi * 2.5**2 * 1.01
