@@ -40,6 +40,10 @@ FRAME_RATES_HZ = (2000.0, 4000.0, 10000.0)
 SEEDS = (0, 1, 2, 3)
 #: the held-out passages (off the library grid; rtdc_analysis/configs/passage_library.toml)
 HELD_OUT = {(4.5, 1200.0, 0.18), (5.5, 2200.0, 0.09), (3.6, 1250.0, 0.4), (6.4, 2500.0, 0.7)}
+#: the seed's inflow grid (§3.5; rtdc_analysis/configs/seed_grid.toml)
+SEED_RADII_UM = (3.0, 5.0, 7.0)
+SEED_MODULI_PA = (1000.0, 1500.0, 3000.0)
+SEED_VISCOSITIES_PA_S = (0.03125, 0.0625, 0.125, 0.25, 0.5, 1.0)
 KV_WINDOW_X_UM = (50.0, 280.0)        # closedloop.SIM_FIT_WINDOW_X_UM
 KV_STATIONARY_X_UM = (230.0, 270.0)   # closedloop.SIM_STATIONARY_X_UM
 
@@ -131,13 +135,23 @@ def part_curves() -> None:
     rows = pa.viscosity_rows(recs, measures=("inert_ratio_sq",), lut="ours")
     held = {r.run_id for r in _held_out(lib)}
     fit_rows = rows[~rows["run_id"].isin(held)]
-    ours, table = pa.refit_correction(fit_rows, drop_at_bound=True)
-    ours_lut, table_lut = pa.refit_correction(fit_rows, drop_at_bound=True, eta_a_column="eta_a_lut_pa_s",
+    ours, table = pa.refit_correction(fit_rows, drop_at_bound=True, drop_unbounded=True)
+    ours_lut, table_lut = pa.refit_correction(fit_rows, drop_at_bound=True, drop_unbounded=True,
+                                              eta_a_column="eta_a_lut_pa_s",
                                               emodulus_column="emodulus_a_pa")
-    print(f"\n## Regression refitted on the library's runs ({table.attrs['n_samples']} rows, τ not at the "
-          "search bound; true E / E_a from our LUT)")
+    print(f"\n## Regression refitted on the library's runs ({table.attrs['n_samples']} rows, τ bounded by the "
+          "data and not at the search bound; true E / E_a from our LUT)")
     print(pd.concat([table.set_index("term"), table_lut.set_index("term")["ours"].rename("ours, E_a LUT")],
                     axis=1).to_string(float_format=lambda v: f"{v:.4g}"))
+    seed = fit_rows[fit_rows["radius_um"].isin(SEED_RADII_UM) & fit_rows["emodulus_pa"].isin(SEED_MODULI_PA)
+                    & np.isclose(fit_rows["eta_true_pa_s"].to_numpy(float)[:, None], SEED_VISCOSITIES_PA_S).any(1)]
+    if len(seed):
+        _, t_seed = pa.refit_correction(seed, drop_at_bound=True, drop_unbounded=True)
+        _, t_seed_lut = pa.refit_correction(seed, drop_at_bound=True, drop_unbounded=True,
+                                            eta_a_column="eta_a_lut_pa_s", emodulus_column="emodulus_a_pa")
+        print(f"\n## The same on the seed's inflow grid only ({len(seed)} runs, {t_seed.attrs['n_samples']} rows used)")
+        print(pd.concat([t_seed.set_index("term"), t_seed_lut.set_index("term")["ours"].rename("ours, E_a LUT")],
+                        axis=1).to_string(float_format=lambda v: f"{v:.4g}"))
     (WORK / "correction.json").write_text(json.dumps({
         "coef_radius_per_um": ours_lut.coef_radius_per_um, "coef_emodulus_per_pa": ours_lut.coef_emodulus_per_pa,
         "coef_eta_a": ours_lut.coef_eta_a, "intercept_pa_s": ours_lut.intercept_pa_s, "r2": ours_lut.r2,

@@ -72,10 +72,18 @@ def run_point(kind, r, E, eta, geometry, level, extra):
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     log = WORK / f"{name}.log"  # the progress lines, one per step
-    with open(log, "w") as fh:
-        proc = subprocess.run([sys.executable, "-c", CHILD, str(out), kind, str(r), str(E), str(eta), geometry,
-                               str(level), json.dumps(extra)], env=env, cwd=str(ROOT), stdout=fh,
-                              stderr=subprocess.STDOUT, text=True)
+    lock = WORK / f"{name}.lock"  # a second run of the same point would overwrite this one's saves
+    try:
+        lock.open("x").close()
+    except FileExistsError:
+        raise SystemExit(f"{name} is running already (remove {lock} if it is not)") from None
+    try:
+        with open(log, "w") as fh:
+            proc = subprocess.run([sys.executable, "-c", CHILD, str(out), kind, str(r), str(E), str(eta), geometry,
+                                   str(level), json.dumps(extra)], env=env, cwd=str(ROOT), stdout=fh,
+                                  stderr=subprocess.STDOUT, text=True)
+    finally:
+        lock.unlink()
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     lines = log.read_text().strip().splitlines()
@@ -159,8 +167,27 @@ def report():
                   f"D end axi/3D − 1 {da[-1] / db[-1] - 1:+.1%}; D within 1 % on {within1.size / max(big.sum(), 1):.0%}"
                   f" of the stretch with D > 0.2 max D, within 3 % on {within3.size / max(big.sum(), 1):.0%}; "
                   f"τ 3D {tau3 * 1e3:.4f} ms, axi {tau2 * 1e3:.4f} ms ({tau2 / tau3 - 1:+.1%})")
+    _passage_map_rows(runs)
     _levels(runs)
     _figures(runs)
+
+
+def _passage_map_rows(runs):
+    """The rows of sim.model_selection._OUR_PASSAGES: the axisymmetric passage against the finest 3D one."""
+    from rtdc_analysis.sim.model_selection import passage_model_error
+
+    print("\nmodel_selection._OUR_PASSAGES (axisymmetric level 1 against the finest complete 3D run):")
+    for name, (rec, res) in sorted(runs.items()):
+        if rec["geometry"] != "axisymmetric" or rec["level"] != 1 or not res.complete:
+            continue
+        same = [(r2, s2) for r2, s2 in runs.values() if r2["geometry"] == "square3d" and s2.complete
+                and all(r2[k] == rec[k] for k in ("kind", "radius_um", "emodulus_pa", "viscosity_pa_s"))]
+        if not same:
+            continue
+        ref = max(same, key=lambda g: g[0]["level"])[1]
+        err = passage_model_error(res, ref)
+        print(f"    ({rec['kind']!r}, {rec['radius_um']:g}, {rec['emodulus_pa']:g}, {rec['viscosity_pa_s']:g}, "
+              f"{err['deform_error_max']:.3f}, {err['tau_error']:.3f}),")
 
 
 def _curve_error(ref, other):
@@ -183,24 +210,29 @@ def _levels(runs):
         if res.complete:
             cells.setdefault((rec["kind"], rec["radius_um"], rec["emodulus_pa"], rec["viscosity_pa_s"]), []).append(
                 (rec, res))
+    def tag(rec):
+        return f"{'3D' if rec['geometry'] == 'square3d' else 'axisym.'} L{rec['level']}"
+
     rows = []
     for key, group in sorted(cells.items()):
-        three_d = [g for g in group if g[0]["geometry"] == "square3d"]
-        if len(group) < 2 or not three_d:
-            continue
-        ref_rec, ref = max(three_d, key=lambda g: g[0]["level"])
-        tau_ref = _tau_s(ref.measures)
-        for rec, res in sorted(group, key=lambda g: (g[0]["geometry"], g[0]["level"])):
-            if rec is ref_rec:
+        # the model error (against the finest 3D run) and the discretisation error (against the finest
+        # run of the same geometry)
+        for geometry in ("square3d", "axisymmetric"):
+            refs = [g for g in group if g[0]["geometry"] == geometry]
+            if not refs:
                 continue
-            model = f"{'3D' if rec['geometry'] == 'square3d' else 'axisym.'} L{rec['level']}"
-            rows.append({"cell": key, "model": model,
-                         "reference": f"3D L{ref_rec['level']}", "cpu_s": rec["cpu_s"],
-                         "d_error": _curve_error(ref, res), "tau_error": _tau_s(res.measures) / tau_ref - 1.0,
-                         "ref_cpu_s": ref_rec["cpu_s"]})
+            ref_rec, ref = max(refs, key=lambda g: g[0]["level"])
+            tau_ref = _tau_s(ref.measures)
+            for rec, res in sorted(group, key=lambda g: (g[0]["geometry"], g[0]["level"])):
+                if rec is ref_rec or (geometry == "axisymmetric" and rec["geometry"] != geometry):
+                    continue
+                rows.append({"cell": key, "model": tag(rec), "reference": tag(ref_rec), "cpu_s": rec["cpu_s"],
+                             "d_error": _curve_error(ref, res), "tau_error": _tau_s(res.measures) / tau_ref - 1.0,
+                             "ref_cpu_s": ref_rec["cpu_s"], "same_geometry": rec["geometry"] == geometry})
     if not rows:
         return
-    print("\nError against the finest 3D run of the same cell (max |ΔD| / max D; τ of the I² fit)")
+    print("\nError against the finest 3D run of the cell (model error) and against the finest run of the same "
+          "geometry (discretisation error): max |ΔD| / max D; τ of the I² fit")
     for r in rows:
         kind, rad, e, eta = r["cell"]
         print(f"  {kind} r = {rad:g} µm, E = {e:g} Pa, η = {eta:g} Pa s: {r['model']:11s} vs {r['reference']}: "
@@ -210,16 +242,16 @@ def _levels(runs):
     for i, key in enumerate(sorted({r["cell"] for r in rows})):
         sel = [r for r in rows if r["cell"] == key]
         for ax, col in zip(axes, ("d_error", "tau_error")):
-            ax.plot([r["cpu_s"] for r in sel], [abs(r[col]) for r in sel], "o", color=f"C{i}",
-                    label=f"{key[0]} r = {key[1]:g} µm, E = {key[2] / 1e3:g} kPa (ref. {sel[0]['reference']}, "
-                          f"{sel[0]['ref_cpu_s']:.0f} CPU s)")
             for r in sel:
-                ax.annotate(r["model"], (r["cpu_s"], abs(r[col])), fontsize=6, xytext=(3, 3),
-                            textcoords="offset points")
+                ax.plot(r["cpu_s"], max(abs(r[col]), 1e-4), "o", color=f"C{i}",
+                        markerfacecolor=f"C{i}" if r["reference"].startswith("3D") else "none")
+                ax.annotate(f"{r['model']} vs {r['reference']}", (r["cpu_s"], max(abs(r[col]), 1e-4)), fontsize=6,
+                            xytext=(3, 3), textcoords="offset points")
+            ax.plot([], [], "o", color=f"C{i}", label=f"{key[0]} r = {key[1]:g} µm, E = {key[2] / 1e3:g} kPa")
     axes[0].set(xscale="log", yscale="log", xlabel="CPU s per passage", ylabel="max |ΔD| / max D",
-                title="D(x) against the finest 3D passage")
+                title="D(x): filled vs the finest 3D run, open vs the same geometry")
     axes[1].set(xscale="log", yscale="log", xlabel="CPU s per passage", ylabel="|τ / τ_ref − 1|",
-                title="τ (inertia-ratio fit, 10–150 µm) against the finest 3D passage")
+                title="τ (I² fit, 10–150 µm)")
     for ax in axes:
         ax.legend(fontsize=6)
     fig.savefig(ROOT / "benchmarks" / "bench_passage3d_levels.png", dpi=130)

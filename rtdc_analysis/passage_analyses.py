@@ -169,10 +169,11 @@ def viscosity_rows(records, *, measures: Sequence[str] = tuple(FIT_MEASURES),
 
 #: the fit's reason when τ ran to the end of its search range (no measurement of τ at all)
 _AT_BOUND = "edge of the search range"
+_UNBOUNDED = "the data do not bound τ"
 
 
 def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
-                     identified_only: bool = False, drop_at_bound: bool = False,
+                     identified_only: bool = False, drop_at_bound: bool = False, drop_unbounded: bool = False,
                      eta_a_column: str = "eta_a_pa_s", emodulus_column: str = "emodulus_pa"):
     """Our regression η_true ~ r + E + η_a (seed §3.5) beside the paper's.
 
@@ -187,7 +188,9 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
     ``drop_at_bound`` drops only those whose τ ran to the edge of the search
     range (``reason``; e.g. a cell relaxed before the window starts), keeping
     τ's that are merely poorly bounded (longer than half the window, as for
-    η = 1 Pa s). ``eta_a_column`` / ``emodulus_column`` choose the explanatory η_a and E
+    η = 1 Pa s). ``drop_unbounded`` also drops those whose confidence
+    interval of τ is open (the data bound τ on neither side or one: a fit
+    the data cannot check). ``eta_a_column`` / ``emodulus_column`` choose the explanatory η_a and E
     (e.g. ``"eta_a_lut_pa_s"`` and ``"emodulus_a_pa"``: the look-up values of
     :func:`viscosity_rows` instead of the simulated E).
     """
@@ -202,6 +205,8 @@ def refit_correction(rows: pd.DataFrame, *, measure: str = "inert_ratio_sq",
         sel = sel[sel["identified"].astype(bool)]
     if drop_at_bound and "reason" in sel:
         sel = sel[~sel["reason"].fillna("").astype(str).str.contains(_AT_BOUND, regex=False)]
+    if drop_unbounded and "reason" in sel:
+        sel = sel[~sel["reason"].fillna("").astype(str).str.contains(_UNBOUNDED, regex=False)]
     if "eta_true_pa_s" in sel and sel["eta_true_pa_s"].nunique() < 2:
         raise ValueError("the regression needs runs with at least two different true "
                          "viscosities (η is its response)")

@@ -397,3 +397,10 @@ def test_refit_can_drop_fits_whose_tau_ran_to_the_search_bound():
     corr = cl.refit_correction(both, drop_at_bound=True)[0]
     assert corr.n_samples == n and corr.r2 > 0.999
     assert corr.coef_eta_a == pytest.approx(1.1, rel=1e-6)
+    # a fit the data do not bound (seen at r = 7 µm, 3 kPa, 0.0625 Pa s: η_a 4.3 Pa s), not at the bound
+    open_ci = runaway.assign(eta_a_pa_s=4.3, reason="τ = 0.00143 s is longer than 0.5 of the fit window; the "
+                             "confidence interval of τ is open (the data do not bound τ)")
+    three = pd.concat([rows, runaway, open_ci], ignore_index=True)
+    assert cl.refit_correction(three, drop_at_bound=True)[0].n_samples == n + 1
+    corr = cl.refit_correction(three, drop_at_bound=True, drop_unbounded=True)[0]
+    assert corr.n_samples == n and corr.coef_eta_a == pytest.approx(1.1, rel=1e-6)

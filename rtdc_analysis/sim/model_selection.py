@@ -343,12 +343,19 @@ def _choose_passage_model(radius_um, emodulus_pa, tolerance, error_map, metric, 
                        "(measured against the 3D passage)", cost)
 
 
-#: (scene, r µm, E Pa, η Pa s, max |D_axi/D_3d − 1| over the channel, τ_axi/τ_3d − 1) of
-#: `python benchmarks/bench_passage3d.py --report` (axisymmetric level 1 against 3D level 0)
+#: (scene, r µm, E Pa, η Pa s, max |D_axi/D_3d − 1| where D_3d > 0.2 max D_3d, τ_axi/τ_3d − 1) of
+#: `python benchmarks/bench_passage3d.py --report` (axisymmetric level 1 against the finest complete 3D
+#: run: level 1 at r = 5 µm, 1.5 kPa, else level 0; the outflow's τ is not fitted)
 _OUR_PASSAGES: tuple = (
+    ("inflow", 3.0, 1000.0, 0.125, 0.608, 0.087),
+    ("inflow", 3.0, 1500.0, 0.125, 0.594, 0.064),
     ("inflow", 5.0, 1000.0, 0.125, 0.570, 0.103),
-    ("inflow", 5.0, 1500.0, 0.125, 0.563, 0.063),
+    ("inflow", 5.0, 1500.0, 0.125, 0.560, 0.068),
     ("inflow", 5.0, 3000.0, 0.125, 0.558, 0.028),
+    ("inflow", 7.0, 1000.0, 0.125, 0.498, 0.100),
+    ("inflow", 7.0, 1500.0, 0.125, 0.498, 0.059),
+    ("inflow", 7.0, 3000.0, 0.125, 0.496, 0.002),
+    ("outflow", 5.0, 1500.0, 0.125, 0.435, float("nan")),
 )
 
 
