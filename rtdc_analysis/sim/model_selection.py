@@ -349,6 +349,7 @@ def _choose_passage_model(radius_um, emodulus_pa, tolerance, error_map, metric, 
 _OUR_PASSAGES: tuple = (
     ("inflow", 3.0, 1000.0, 0.125, 0.608, 0.087),
     ("inflow", 3.0, 1500.0, 0.125, 0.594, 0.064),
+    ("inflow", 3.0, 3000.0, 0.125, 0.584, 0.057),
     ("inflow", 5.0, 1000.0, 0.125, 0.570, 0.103),
     ("inflow", 5.0, 1500.0, 0.125, 0.560, 0.068),
     ("inflow", 5.0, 3000.0, 0.125, 0.558, 0.028),
