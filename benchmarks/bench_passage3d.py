@@ -259,32 +259,42 @@ def _levels(runs):
 
 
 def _figures(runs):
+    """D(x), ΔV(x) and the surface stresses of every cell: the finest 3D run (solid) and the
+    axisymmetric level 1 (dashed); one colour per cell, one legend."""
     import numpy as np
+    from matplotlib.lines import Line2D
 
     from rtdc_analysis.plots import new_figure
 
-    fig, axes = new_figure(1, 3, width_in=15, height_in=4.2)
-    keys = sorted({(rec["kind"], rec["radius_um"], rec["emodulus_pa"]) for rec, _ in runs.values()})
-    colours = {k: f"C{i}" for i, k in enumerate(keys)}  # one colour per cell, dashed = axisymmetric
-    for name, (rec, res) in sorted(runs.items()):
+    fig, axes = new_figure(1, 3, width_in=16, height_in=4.6)
+    finest = {}
+    for name, (rec, res) in runs.items():
+        key = (rec["kind"], rec["radius_um"], rec["emodulus_pa"], rec["geometry"])
+        if rec["geometry"] == "axisymmetric" and rec["level"] != 1:
+            continue
+        if key not in finest or rec["level"] > finest[key][0]["level"]:
+            finest[key] = (rec, res)
+    cells = sorted({k[:3] for k in finest})
+    colours = {k: f"C{i % 10}" for i, k in enumerate(cells)}
+    for (kind, r, e, geometry), (rec, res) in sorted(finest.items()):
         m = res.measures
-        style = "-" if rec["geometry"] == "square3d" else "--"
-        colour = colours[(rec["kind"], rec["radius_um"], rec["emodulus_pa"])]
-        label = f"{rec['kind']} r = {rec['radius_um']:g} µm, E = {rec['emodulus_pa'] / 1e3:g} kPa, " \
-                f"{'3D' if rec['geometry'] == 'square3d' else 'axisym.'} L{rec['level']}"
-        axes[0].plot(m["x_um"], m["deform"], style, color=colour, label=label)
-        v_rot = m["volume_rot"]
-        v0 = 4.0 / 3.0 * np.pi * rec["radius_um"] ** 3
-        axes[1].plot(m["x_um"], 100 * (v_rot / v0 - 1.0), style, color=colour, label=label)
-        axes[2].plot(m["x_um"], m["surface_pressure_max_pa"], style, color=colour, label=label + " p max")
-        axes[2].plot(m["x_um"], m["surface_shear_max_pa"], style, color=colour, alpha=0.45,
-                     label=label + " shear max")
+        style = "-" if geometry == "square3d" else "--"
+        colour = colours[(kind, r, e)]
+        axes[0].plot(m["x_um"], m["deform"], style, color=colour, lw=1.1)
+        axes[1].plot(m["x_um"], 100 * (m["volume_rot"] / (4.0 / 3.0 * np.pi * r**3) - 1.0), style, color=colour,
+                     lw=1.1)
+        axes[2].plot(m["x_um"], m["surface_pressure_max_pa"], style, color=colour, lw=1.1)
+        axes[2].plot(m["x_um"], m["surface_shear_max_pa"], style, color=colour, lw=0.8, alpha=0.4)
     axes[0].set(xlabel="x [µm] (channel inlet at 0)", ylabel="D", title="deformation along the channel (Fig. 3.6b)")
     axes[1].set(xlabel="x [µm]", ylabel="ΔV = (V_rot − V₀)/V₀ [%]", title="rotational volume error (Fig. 3.13)")
-    axes[2].set(xlabel="x [µm]", ylabel="stress [Pa]", title="surface pressure − mean, shear (Fig. 3.5)")
-    for ax in axes:
-        ax.legend(fontsize=6)
-    fig.savefig(ROOT / "benchmarks" / "bench_passage3d.png", dpi=130)
+    axes[2].set(xlabel="x [µm]", ylabel="stress [Pa]",
+                title="max p − p_mean (dark), max shear (light) (Fig. 3.5)")
+    handles = [Line2D([], [], color=colours[c], label=f"{c[0]} r = {c[1]:g} µm, E = {c[2] / 1e3:g} kPa")
+               for c in cells]
+    handles += [Line2D([], [], color="k", ls="-", label="3D (finest level)"),
+                Line2D([], [], color="k", ls="--", label="axisymmetric L1")]
+    axes[2].legend(handles=handles, fontsize=6, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+    fig.savefig(ROOT / "benchmarks" / "bench_passage3d.png", dpi=130, bbox_inches="tight")
     print("wrote benchmarks/bench_passage3d.png")
 
 
