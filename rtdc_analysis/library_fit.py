@@ -340,15 +340,16 @@ def _levenberg_marquardt(model, p, lo, hi, y_obs, inv_sigma, n, max_iter=25, tol
 
 
 def _covariance(model, p, y_obs, inv_sigma, n):
+    """(JᵀWJ)⁻¹ per track at ``p``, with the model ŷ and the weighted Jacobian √W·J it was made of."""
     y, jac = model(p, jacobian=True)
     ok = np.isfinite(y_obs - y)
     jw = np.where(ok[..., None], jac * inv_sigma[..., None], 0.0)
     h = model.track_sum(np.einsum("nmi,nmj->nij", jw, jw))
     with np.errstate(all="ignore"):
         try:
-            return np.linalg.inv(h)
+            return np.linalg.inv(h), y, jw
         except np.linalg.LinAlgError:
-            return np.linalg.pinv(h)
+            return np.linalg.pinv(h), y, jw
 
 
 # ----------------------------------------------------------------------------
@@ -403,7 +404,7 @@ _COLUMNS = ["track_id", "n_samples", "radius_um", "radius_stderr_um", "emodulus_
             "emodulus_identified", "reason", "iterations"]
 
 
-def _interpolation_shift(library, errors, pack, model, p, y_hat, obs, inv_sigma, cov):
+def _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, cov):
     """Per track the shift of (ln r, ln E, ln η) the library's interpolation error would cause.
 
     δy: the error estimate of :meth:`PassageLibrary.interpolation_error` at the
@@ -416,8 +417,6 @@ def _interpolation_shift(library, errors, pack, model, p, y_hat, obs, inv_sigma,
     dy, _ = err_model(p)
     dy = np.abs(np.where(np.isfinite(dy), dy, 0.0))
     dy = np.where(model.log[None, :], dy * np.abs(y_hat), dy)
-    _, jac = model(p, jacobian=True)
-    jw = np.where(np.isfinite(jac) & obs[..., None], jac * inv_sigma[..., None], 0.0)
     gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)                 # ∂p/∂y_i · σ_i
     per_measure = model.track_sum(gain * (dy * inv_sigma)[..., None])      # (T, M, 3)
     return np.sqrt(np.sum(per_measure**2, axis=1))
@@ -456,10 +455,9 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
         iters = iters + it2
     else:
         chi2_own = chi
-    cov = _covariance(model, p, y, inv_sigma, n)
+    cov, y_hat, jw = _covariance(model, p, y, inv_sigma, n)
     se = np.sqrt(np.abs(np.einsum("tii->ti", cov)))
-    y_hat, _ = model(p)
-    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, obs, inv_sigma, cov)
+    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, np.nan_to_num(jw), inv_sigma, cov)
     se_all = np.hypot(se, shift)
 
     # profile ends in η: does the library's smallest/largest η fit as well at the same r, E?

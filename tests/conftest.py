@@ -272,3 +272,31 @@ def check_in_browser(html_path, tmp_path, *, min_images: int = 1) -> dict:
     assert found["images"] >= min_images and found["broken"] == 0, found
     assert found["external"] == 0 and found["errors"] == [], found
     return found
+
+
+def start_and_kill_sweep(config, out, *, min_runs: int = 2, timeout_s: float = 240.0):
+    """Start ``rtdc-analysis sweep CONFIG -o OUT`` on 2 workers and SIGKILL its whole process group
+    (driver, scheduler, workers) once ``min_runs`` runs are saved; returns (the command, its env)
+    for the resume."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(config), "-o", str(out),
+           "--workers", "2", "--quiet"]
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    runs_dir = pathlib.Path(out) / "runs"
+    deadline = time.time() + timeout_s
+    try:
+        while time.time() < deadline:
+            done = list(runs_dir.glob("*.h5")) if runs_dir.exists() else []
+            if len(done) >= min_runs or proc.poll() is not None:
+                break
+            time.sleep(0.05)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    return cmd, env

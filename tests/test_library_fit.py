@@ -7,11 +7,7 @@ the analytic passage), and the truth of every fitted track is known.
 """
 from __future__ import annotations
 
-import os
-import signal
 import subprocess
-import sys
-import time
 
 import numpy as np
 import pandas as pd
@@ -20,6 +16,7 @@ import pytest
 from rtdc_analysis import library_fit as lf
 from rtdc_analysis.passage_library import (PassageLibrary, interpolation_weights, library_from_model,
                                            library_from_store)
+from tests.conftest import start_and_kill_sweep
 
 RADII = [3.0, 4.5, 6.0, 7.5]
 MODULI = list(np.geomspace(600.0, 6000.0, 5))
@@ -209,21 +206,8 @@ def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
     pytest.importorskip("distributed")
     (tmp_path / "lib.toml").write_text(LIBRARY_CONFIG)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "lib.toml"), "-o", str(out),
-           "--workers", "2", "--quiet"]
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    cmd, env = start_and_kill_sweep(tmp_path / "lib.toml", out)
     runs_dir = out / "runs"
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline:
-            if (runs_dir.exists() and len(list(runs_dir.glob("*.h5"))) >= 2) or proc.poll() is not None:
-                break
-            time.sleep(0.05)
-    finally:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
     first = {p.name: p.stat().st_mtime_ns for p in runs_dir.glob("*.h5")}
     assert 2 <= len(first) < 17, f"the kill came too late or too early: {sorted(first)}"
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)

@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
-import signal
 import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 
 from rtdc_analysis import store, sweep
+from tests.conftest import start_and_kill_sweep
 
 pytest.importorskip("distributed")
 
@@ -166,23 +163,8 @@ def _digest(path):
 def test_killed_sweep_resumes_without_redoing_finished_runs(tmp_path):
     (tmp_path / "duct.toml").write_text(DUCT_CONFIG)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "rtdc_analysis.cli", "sweep", str(tmp_path / "duct.toml"),
-           "-o", str(out), "--workers", "2", "--quiet"]
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    cmd, env = start_and_kill_sweep(tmp_path / "duct.toml", out)
     runs_dir = out / "runs"
-    deadline = time.time() + 240
-    try:
-        while time.time() < deadline:
-            done = list(runs_dir.glob("*.h5")) if runs_dir.exists() else []
-            if len(done) >= 2 or proc.poll() is not None:
-                break
-            time.sleep(0.05)
-    finally:
-        # kill the driver, its scheduler and both workers at once (their process group)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
     first = {p.name: (_digest(p), p.stat().st_mtime_ns) for p in runs_dir.glob("*.h5")}
     assert 2 <= len(first) < 8, f"the kill came too late or too early: {sorted(first)}"
     assert (out / ".sweep.lock").exists()  # the killed driver never cleaned up
