@@ -17,7 +17,7 @@ one sighting, first the camera's prior, then the track's own residual.
 
 The minimiser is vectorised over tracks: the best library node as the start,
 then Levenberg–Marquardt on all tracks at once (analytic Jacobian of the
-Hermite interpolation). Uncertainty: the covariance (JᵀWJ)⁻¹ at the minimum
+spline interpolation). Uncertainty: the covariance (JᵀWJ)⁻¹ at the minimum
 (misfit curvature), and the bound of the shift the library's own
 interpolation error can cause (:meth:`PassageLibrary.interpolation_error`
 propagated through the fit). Identifiability: ``identified`` is False, with
@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from types import SimpleNamespace
 from typing import Sequence
 
 import numpy as np
@@ -217,7 +218,7 @@ class _Model:
     def __call__(self, p: np.ndarray, jacobian: bool = False):
         """ŷ (N, M) at the tracks' parameters ``p`` (T, 3) and, with ``jacobian``, ∂ŷ/∂p (N, M, 3).
 
-        One pass over the node values: batched float32 products with the Hermite
+        One pass over the node values: batched float32 products with the spline
         weights and their derivatives along η, then E, then r.
         """
         ti = self.ti
@@ -375,7 +376,7 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
     missing = [m for m in pack.measures if m not in curves]
     if missing:
         raise InputError(f"the library has no curves {missing}; it has {library.measures}")
-    errors = library.interpolation_error({m: curves[m] for m in pack.measures})
+    errors = library.interpolation_error({m: curves[m] for m in pack.measures}, per_axis=True)
     rows = []
     n_tr = pack.track_ids.size
     if n_tr == 0:
@@ -407,19 +408,23 @@ _COLUMNS = ["track_id", "n_samples", "radius_um", "radius_stderr_um", "emodulus_
 def _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, cov):
     """Per track the shift of (ln r, ln E, ln η) the library's interpolation error would cause.
 
-    δy: the error estimate of :meth:`PassageLibrary.interpolation_error` at the
-    estimate (back from log for the log measures). A weighted least-squares fit
-    moves by δp = (JᵀWJ)⁻¹JᵀW·δy; the error of one measure is smooth along x
-    (one sign over the track), the measures' errors are independent: their
-    shifts add in quadrature.
+    δy: the signed error estimates along each axis of
+    :meth:`PassageLibrary.interpolation_error` (``per_axis``) at the estimate
+    (back from log for the log measures); their shape along x decides
+    whether they move η (a change of the relaxation) or only E and r (a
+    change of level). A weighted least-squares fit moves by
+    δp = (JᵀWJ)⁻¹JᵀW·δy; the shifts of the measures and axes, independent,
+    add in quadrature.
     """
-    err_model = _Model(library, errors, pack, log_measures=())
+    keys = [(m, axis) for m in pack.measures for axis in range(3)]
+    view = SimpleNamespace(x_um=pack.x_um, ti=pack.ti, measures=[f"{m}/{axis}" for m, axis in keys])
+    err_model = _Model(library, {f"{m}/{axis}": errors[m][axis] for m, axis in keys}, view, log_measures=())
     dy, _ = err_model(p)
-    dy = np.abs(np.where(np.isfinite(dy), dy, 0.0))
-    dy = np.where(model.log[None, :], dy * np.abs(y_hat), dy)
+    dy = np.where(np.isfinite(dy), dy, 0.0).reshape(dy.shape[0], len(pack.measures), 3)
+    dy = np.where(model.log[None, :, None], dy * y_hat[:, :, None], dy)
     gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)                 # ∂p/∂y_i · σ_i
-    per_measure = model.track_sum(gain * (dy * inv_sigma)[..., None])      # (T, M, 3)
-    return np.sqrt(np.sum(per_measure**2, axis=1))
+    per_part = model.track_sum(gain[:, :, None, :] * (dy * inv_sigma[:, :, None])[..., None])  # (T, M, 3, 3)
+    return np.sqrt(np.sum(per_part**2, axis=(1, 2)))
 
 
 def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_rel_error, min_samples):

@@ -8,10 +8,10 @@ the inlet ``time_s`` and ``velocity_m_s`` — resampled on one grid of positions
 x [µm] (inlet at 0; cell centroid). Nodes whose simulation failed (or that
 end before the last x) hold NaN beyond what was simulated.
 
-:func:`interpolation_weights` gives the cubic Hermite (Catmull–Rom) weights
-along one axis — in ln r, ln E, ln η_c; area and D in log — so a curve at any (r, E, η_c)
+:func:`interpolation_weights` gives the cubic-spline weights along one axis
+— in ln r, ln E, ln η_c; area and D in log — so a curve at any (r, E, η_c)
 inside the grid is a weighted sum of the node curves (exact at the nodes,
-C¹ between them); :meth:`PassageLibrary.curve` evaluates it.
+C² between them); :meth:`PassageLibrary.curve` evaluates it.
 
 Built from a sweep store (:func:`library_from_store`; the sweep config
 ``rtdc_analysis/configs/passage_library.toml``) or from any function of
@@ -75,49 +75,36 @@ def _axis_coordinate(values, log: bool) -> np.ndarray:
 
 
 def interpolation_weights(nodes, u, *, derivative: bool = False):
-    """Cubic Hermite weights of the points ``u`` on the increasing ``nodes`` (n,).
+    """Cubic-spline weights of the points ``u`` on the increasing ``nodes`` (n,).
 
-    Slopes by centred differences at interior nodes, one-sided at the ends
-    (Catmull–Rom on a non-uniform grid): exact at the nodes, exact for linear
-    data, C¹. Returns ``w`` (len(u), n) with y(u) = w @ y_nodes, and with
-    ``derivative`` also ``dw/du``. Points outside [nodes[0], nodes[-1]] are
-    clipped to the end (the caller flags them). A single node gives weight 1.
+    The not-a-knot cubic spline through the nodes is linear in the node
+    values, so its weights are the splines of the unit vectors: exact at the
+    nodes and for cubics, C². (Against the local Catmull–Rom slopes it
+    halves the interpolation error of the library's D(x) at the held-out
+    points; benchmarks/README.md, "Passage library".) Returns ``w``
+    (len(u), n) with y(u) = w @ y_nodes, and with ``derivative`` also
+    ``dw/du``. Points outside [nodes[0], nodes[-1]] are clipped to the end
+    (the caller flags them). Two nodes interpolate linearly, three by the
+    parabola, one gives weight 1.
     """
+    from scipy.interpolate import CubicSpline
+
     x = np.asarray(nodes, float)
     u = np.atleast_1d(np.asarray(u, float))
     n = x.size
-    w = np.zeros((u.size, n))
-    dw = np.zeros((u.size, n))
     if n == 1:
-        w[:, 0] = 1.0
+        w, dw = np.ones((u.size, 1)), np.zeros((u.size, 1))
         return (w, dw) if derivative else w
     uc = np.clip(u, x[0], x[-1])
-    j = np.clip(np.searchsorted(x, uc, side="right") - 1, 0, n - 2)
-    h = x[j + 1] - x[j]
-    s = (uc - x[j]) / h
-    h00, h10 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s
-    h01, h11 = -2 * s**3 + 3 * s**2, s**3 - s**2
-    d00, d10 = (6 * s**2 - 6 * s) / h, (3 * s**2 - 4 * s + 1) / h
-    d01, d11 = (-6 * s**2 + 6 * s) / h, (3 * s**2 - 2 * s) / h
-    rows = np.arange(u.size)
-    # slope at node k as weights on the nodes: (y[k+1] − y[k−1]) / (x[k+1] − x[k−1]), one-sided at ends
-    lo = np.clip(np.arange(n) - 1, 0, n - 1)
-    hi = np.clip(np.arange(n) + 1, 0, n - 1)
-    span = x[hi] - x[lo]
-
-    def add(target, k, coef_value, coef_slope):
-        np.add.at(target, (rows, k), coef_value)
-        # slope m_k = (y[hi] − y[lo]) / span: scaled by h (Hermite slopes in units of u)
-        np.add.at(target, (rows, hi[k]), coef_slope * h / span[k])
-        np.add.at(target, (rows, lo[k]), -coef_slope * h / span[k])
-
-    add(w, j, h00, h10)
-    add(w, j + 1, h01, h11)
-    if derivative:
-        add(dw, j, d00, d10)
-        add(dw, j + 1, d01, d11)
-        return w, dw
-    return w
+    if n == 2:
+        s = (uc - x[0]) / (x[1] - x[0])
+        w = np.stack([1 - s, s], axis=1)
+        dw = np.broadcast_to(np.array([-1.0, 1.0]) / (x[1] - x[0]), w.shape).copy()
+    else:
+        spline = CubicSpline(x, np.eye(n), axis=0, bc_type="not-a-knot")
+        w = spline(uc)
+        dw = spline(uc, 1) if derivative else None
+    return (w, dw) if derivative else w
 
 
 @dataclass
@@ -206,7 +193,7 @@ class PassageLibrary:
 
     # -- interpolation -------------------------------------------------------------
     def weights(self, radius_um, emodulus_pa, viscosity_pa_s, *, derivative: bool = False):
-        """Per axis the Hermite weights (and d/du with ``derivative``) of the points."""
+        """Per axis the spline weights (and d/du with ``derivative``) of the points."""
         coords = self.axis_coordinates()
         vals = np.broadcast_arrays(*(np.atleast_1d(np.asarray(v, float))
                                      for v in (radius_um, emodulus_pa, viscosity_pa_s)))
@@ -230,17 +217,20 @@ class PassageLibrary:
             return y
         return np.interp(np.asarray(x_um, float), self.x_um, y, left=np.nan, right=np.nan)
 
-    def interpolation_error(self, curves: Mapping | None = None) -> dict:
+    def interpolation_error(self, curves: Mapping | None = None, *, per_axis: bool = False) -> dict:
         """Estimated interpolation error of every node's curves (same shape), per measure.
 
         In the space the curves are interpolated in (log for :data:`LOG_MEASURES`).
         Along each axis with ≥ 3 nodes every interior node is predicted from
-        the grid without it (leave-one-out, the spacing doubled there); cubic
-        Hermite error grows as h³, so a quarter of that miss (a factor 2 of margin
-        on 1/8) estimates the error inside a cell of the real grid; the ends
+        the grid without it (leave-one-out, the spacing doubled there); cubic-spline
+        error grows as h⁴, so a quarter of that miss (a factor 4 of margin on
+        1/16: true errors of an analytic model are a median 0.45× and a 90th
+        percentile 0.74× the estimate) bounds the error inside a cell of the real grid; the ends
         take their neighbour's. Along an axis of 2 nodes (linear) a quarter of
         the nodes' difference; of 1 node, none. Axes add in quadrature.
         ``curves``: other curves on the same grid (e.g. the camera's view).
+        ``per_axis``: instead, per measure the signed estimates along each axis
+        (3, *shape), whose shape along x says which parameter the error moves.
         """
         curves = self.curves if curves is None else curves
         coords = self.axis_coordinates()
@@ -250,10 +240,8 @@ class PassageLibrary:
             if m in LOG_MEASURES:
                 with np.errstate(invalid="ignore", divide="ignore"):
                     a = np.log(a)
-            total = np.zeros_like(a)
-            for axis, c in enumerate(coords):
-                total += _leave_one_out_error(a, c, axis) ** 2
-            out[m] = np.sqrt(total).astype(np.float32)
+            signed = np.stack([_leave_one_out_error(a, c, axis) for axis, c in enumerate(coords)])
+            out[m] = (signed if per_axis else np.sqrt(np.sum(signed**2, axis=0))).astype(np.float32)
         return out
 
     # -- storage ---------------------------------------------------------------------
@@ -297,17 +285,17 @@ LEAVE_ONE_OUT_SCALE = 0.25
 
 
 def _leave_one_out_error(a: np.ndarray, coord: np.ndarray, axis: int) -> np.ndarray:
-    """|a − prediction from the other nodes| · scale along ``axis``, ends copied from their neighbour."""
+    """(prediction from the other nodes − a) · scale along ``axis``, ends copied from their neighbour."""
     n = coord.size
     a = np.moveaxis(a, axis, 0)
     err = np.zeros_like(a)
     if n == 2:
-        err[:] = 0.25 * np.abs(a[1] - a[0])
+        err[:] = 0.25 * (a[1] - a[0])
     elif n >= 3:
         for k in range(1, n - 1):
             others = np.delete(np.arange(n), k)
             w = interpolation_weights(coord[others], coord[k:k + 1])[0]
-            err[k] = LEAVE_ONE_OUT_SCALE * np.abs(np.tensordot(w, a[others], axes=(0, 0)) - a[k])
+            err[k] = LEAVE_ONE_OUT_SCALE * (np.tensordot(w, a[others], axes=(0, 0)) - a[k])
         err[0], err[-1] = err[1], err[-2]
     return np.moveaxis(np.where(np.isfinite(err), err, 0.0), 0, axis)
 
@@ -382,7 +370,8 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     extrapolated from its neighbours (:func:`fill_failed_nodes`) with
     ``fill_failed``, else NaN; ``meta["failed_nodes"]`` lists them with the
     reason. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
-    runner) count as ``scene``.
+    runner) count as ``scene``. A node run at several mesh levels takes the
+    finest (soft cells need a finer mesh than the rest of the grid).
     """
     import pandas as pd
 
@@ -398,7 +387,8 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
                 continue
             key = (float(p["radius_um"]), float(p["emodulus_pa"]), float(p["viscosity_pa_s"]))
             if rec.status == "done":
-                records.setdefault(key, rec)
+                if key not in records or _mesh_level(rec) > _mesh_level(records[key]):
+                    records[key] = rec
             else:
                 failed.setdefault(key, rec)
     failed = {k: v for k, v in failed.items() if k not in records}
@@ -435,6 +425,10 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     if fill_failed and holes:
         lib = fill_failed_nodes(lib, [h[0] for h in holes])
     return lib
+
+
+def _mesh_level(record) -> int:
+    return int(record.parameters.get("mesh_level", 0))
 
 
 def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:

@@ -49,12 +49,14 @@ def _track(r, e, eta, x, *, tid=0, noise=0.0, rng=None):
                          "inert_ratio_sq": m["inert_ratio_sq"] + noise * 0.01 * rng.normal(size=n)})
 
 
-def test_hermite_weights_are_exact_at_nodes_and_for_lines():
+def test_spline_weights_are_exact_at_nodes_and_for_cubics():
     nodes = np.array([0.0, 1.0, 2.5, 4.0])
     u = np.linspace(0.0, 4.0, 17)
     w, dw = interpolation_weights(nodes, u, derivative=True)
     assert np.allclose(w.sum(axis=1), 1.0) and np.allclose(dw.sum(axis=1), 0.0)
     assert np.allclose(w @ (3 * nodes + 1), 3 * u + 1) and np.allclose(dw @ (3 * nodes + 1), 3.0)
+    cubic = nodes**3 - 2 * nodes**2
+    assert np.allclose(w @ cubic, u**3 - 2 * u**2) and np.allclose(dw @ cubic, 3 * u**2 - 4 * u)
     assert np.allclose(interpolation_weights(nodes, nodes), np.eye(4))
     h = 1e-6
     y = np.sin(nodes)
