@@ -371,7 +371,10 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     ``fill_failed``, else NaN; ``meta["failed_nodes"]`` lists them with the
     reason. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
     runner) count as ``scene``. A node run at several mesh levels takes the
-    finest (soft cells need a finer mesh than the rest of the grid).
+    finest (soft cells need a finer mesh than the rest of the grid); nodes
+    whose surface the simulator found under-resolved (a kinked rim,
+    ``surface_resolved``) are listed in ``meta["unresolved_nodes"]`` as
+    (r, E, η, mesh level, largest turn [°]).
     """
     import pandas as pd
 
@@ -401,7 +404,7 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     x = np.asarray(x_um, float)
     shape = tuple(len(a) for a in axes) + (x.size,)
     curves = {m: np.full(shape, np.nan, np.float32) for m in LIBRARY_MEASURES}
-    params, versions, walls, holes = {}, set(), [], []
+    params, versions, walls, holes, unresolved = {}, set(), [], [], []
     for (i, r), (j, e), (k, eta) in ((a, b, c) for a in enumerate(axes[0]) for b in enumerate(axes[1])
                                      for c in enumerate(axes[2])):
         rec = records.get((r, e, eta))
@@ -412,13 +415,18 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
             if key in curves:
                 curves[key][i, j, k] = y
         params[rec.run_id] = rec.parameters
+        if rec.summary.get("surface_resolved") is False:
+            unresolved.append([r, e, eta, int(rec.parameters.get("mesh_level", 0)),
+                               float(rec.summary.get("surface_turn_max_deg", np.nan))])
         versions.add(rec.code_version)
-        walls.append(rec.wall_time_s)
+        if np.isfinite(rec.wall_time_s):
+            walls.append(rec.wall_time_s)
     meta = {"source": "simulation", "scene": scene, "stores": [str(pathlib.Path(s).resolve()) for s in stores],
             "parameters": params, "code_versions": sorted(versions),
-            "wall_time_s_median": float(np.nanmedian(walls)) if walls else float("nan"),
-            "wall_time_s_total": float(np.nansum(walls)) if walls else float("nan"),
+            "wall_time_s_median": float(np.median(walls)) if walls else float("nan"),
+            "wall_time_s_total": float(np.sum(walls)) if walls else float("nan"),
             "off_grid_runs": [list(k) for k in off],
+            "unresolved_nodes": unresolved,
             "failed_nodes": [[float(axes[0][i]), float(axes[1][j]), float(axes[2][k]), rec.reason]
                              for (i, j, k), rec in holes]}
     lib = PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)

@@ -237,6 +237,30 @@ def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
     assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
 
 
+def test_library_from_store_takes_the_finest_mesh_level_and_lists_unresolved_nodes(tmp_path):
+    from rtdc_analysis.analytic_passage import run_analytic_passage
+    from rtdc_analysis.store import RunRecord, write_store
+
+    records = []
+    for r in (4.0, 6.0):
+        for eta in (0.1, 0.3, 0.9):
+            for level, scale in ((0, 0.06), (1, 0.03)) if r == 6.0 and eta == 0.3 else ((0, 0.03),):
+                params = {"radius_um": r, "emodulus_pa": 1500.0, "viscosity_pa_s": eta, "mesh_level": level}
+                out = run_analytic_passage(r, 1500.0, eta, strain_scale=scale, n_states=300)
+                summary = {"surface_resolved": level > 0 or r < 6.0, "surface_turn_max_deg": 3.0 if r < 6.0 else 41.0}
+                records.append(RunRecord(f"r{r}-eta{eta}-l{level}", params, measures=out["measures"],
+                                         summary=summary))
+    # the coarse run of (6, 0.3) comes first in the store: the order must not decide
+    records.sort(key=lambda rec: rec.parameters["mesh_level"])
+    lib = library_from_store(write_store(tmp_path / "store.h5", records))
+    assert lib.shape == (2, 1, 3)
+    fine = run_analytic_passage(6.0, 1500.0, 0.3, strain_scale=0.03, n_states=300)["measures"]
+    sel = (fine["x_um"] > 20) & (fine["x_um"] < 280)
+    node = np.interp(fine["x_um"][sel], lib.x_um, lib.curves["deform"][1, 0, 1])
+    assert np.allclose(node, fine["deform"][sel], rtol=2e-3)
+    assert sorted(n[:4] for n in lib.meta["unresolved_nodes"]) == [[6.0, 1500.0, 0.1, 0], [6.0, 1500.0, 0.9, 0]]
+
+
 def test_cli_fit_method_library(tmp_path, library, capsys):
     from rtdc_analysis.cli import main
 

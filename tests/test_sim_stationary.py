@@ -121,6 +121,20 @@ def test_mesh_shares_interface_and_keeps_the_cell_round():
     assert m["volume_rot"] == pytest.approx(4 / 3 * np.pi * a**3, rel=1e-4)
 
 
+def test_surface_turn_is_the_polygon_angle_of_a_circle_and_finds_a_kink():
+    from rtdc_analysis.sim.observe import RESOLVED_TURN_DEG, surface_turn_max_deg
+
+    n = 48
+    phi = np.linspace(np.pi, 0.0, n + 1)     # a meridian, rear → front, off-grid radius
+    arc = np.column_stack([3.7 * np.cos(phi), 3.7 * np.sin(phi)])
+    assert surface_turn_max_deg(arc) == pytest.approx(180.0 / n)
+    # a 40° kink on a straight rear face, a repeated point does not count as a turn
+    tip = [np.sin(np.radians(40)), 2 + np.cos(np.radians(40))]
+    kinked = np.array([[0.0, 0.0], [0.0, 1.0], [0.0, 2.0], [0.0, 2.0], tip])
+    assert surface_turn_max_deg(kinked) == pytest.approx(40.0)
+    assert surface_turn_max_deg(kinked) > RESOLVED_TURN_DEG > surface_turn_max_deg(arc)
+
+
 def test_bad_input_is_refused():
     from rtdc_analysis.sim import simulate
 

@@ -286,9 +286,11 @@ def test_transient_result_keeps_the_passage_contract(stationary_then_outflow_sta
     m = res.measures
     for col in ("time_s", "x_um", "velocity_m_s", "volume_um3", "volume_change", "deform", "inert_ratio_raw",
                 "deform_even", "deform_odd", "volume_rot", "area_um", "surface_pressure_max_pa",
-                "surface_shear_max_pa", "wall_gap_um"):
+                "surface_shear_max_pa", "wall_gap_um", "surface_turn_max_deg"):
         assert col in m, col
     assert len(res.contours) == len(res.surface) == len(m)
+    # a round 1.5 kPa cell on the level-0 mesh turns by a few degrees per outline point: resolved
+    assert res.parameters["surface_resolved"] and res.parameters["surface_turn_max_deg"] < 5.0
     # the rotational volume of the camera contour (independent of the solid's J) matches the true volume
     assert np.allclose(m["volume_rot"], m["volume_um3"], rtol=2e-3)
     # the contour is in channel coordinates around the stored position (bullet: not symmetric in x)
@@ -297,7 +299,7 @@ def test_transient_result_keeps_the_passage_contract(stationary_then_outflow_sta
     path = tmp_path / "outflow.h5"
     res.save(path)
     back = SimulationResult.load(path)
-    assert back.complete and len(back.contours) == len(m)
+    assert back.complete and len(back.contours) == len(m) and back.parameters["surface_resolved"]
     assert np.allclose(back.measures["deform"], m["deform"])
     passage = Passage.from_simulation(back)
     assert passage.truth["tau_s"] == pytest.approx(0.1 / 1500.0)

@@ -15,8 +15,13 @@ import pandas as pd
 
 from rtdc_analysis.sim.meshtools import boundary_nodes
 
-__all__ = ["meridian_m", "camera_contour_um", "mid_plane_outline_um", "surface_stresses", "surface_summary",
-           "InterfaceSampler"]
+__all__ = ["meridian_m", "camera_contour_um", "mid_plane_outline_um", "surface_turn_max_deg", "surface_stresses",
+           "surface_summary", "InterfaceSampler", "RESOLVED_TURN_DEG"]
+
+#: largest turn of the outline between neighbouring points that still counts as resolved: at
+#: level 0 the rear rim of a soft cell (r = 5 µm, E = 0.6 kPa) turns 27° / 41° at x = 200 / 250 µm
+#: where its D is 3.8 % / 8.6 % off level 2; at level 1, 11° / 15° and 0.3 % / 0.5 %
+RESOLVED_TURN_DEG = 25.0
 
 
 def meridian_m(cell_mesh, node_displacement: np.ndarray, *, points_per_edge: int = 16) -> np.ndarray:
@@ -64,6 +69,21 @@ def camera_contour_um(meridian_um: np.ndarray) -> np.ndarray:
     lower = m[-2:0:-1].copy()
     lower[:, 1] *= -1.0
     return np.vstack([m, lower])
+
+
+def surface_turn_max_deg(outline_um: np.ndarray) -> float:
+    """The largest turn [°] of an open outline (n, 2) between successive segments.
+
+    A resolution check of the surface: a smooth surface on a fine enough mesh
+    turns by a few degrees per point; a kink (an under-resolved rim) shows as
+    one large turn (:data:`RESOLVED_TURN_DEG`).
+    """
+    d = np.diff(np.asarray(outline_um, float), axis=0)
+    d = d[np.hypot(d[:, 0], d[:, 1]) > 0]
+    if len(d) < 2:
+        return 0.0
+    angle = np.diff(np.arctan2(d[:, 1], d[:, 0]))
+    return float(np.degrees(np.max(np.abs((angle + np.pi) % (2 * np.pi) - np.pi))))
 
 
 def mid_plane_outline_um(cell_mesh, node_displacement) -> np.ndarray:

@@ -255,7 +255,7 @@ class Passage:
 
     # -- recording ---------------------------------------------------------------------
     def _record(self, state: _Accepted, mesh: _Mesh, positions, z, velocity_m_s: float, info: dict):
-        from rtdc_analysis.sim.observe import surface_summary
+        from rtdc_analysis.sim.observe import surface_summary, surface_turn_max_deg
 
         cell, geometry = self.cell, self.geometry
         cx = cell.centroid_x_m(state.solid)
@@ -267,6 +267,7 @@ class Passage:
                           "volume_um3": vol * 1e18, "volume_change": vol / self.reference_volume - 1.0,
                           "wall_gap_um": geometry.wall_gap_um(surface_um),
                           "local_radius_um": geometry.local_size_um(cx * 1e6), **geometry.extents_um(surface_um),
+                          "surface_turn_max_deg": surface_turn_max_deg(outline),
                           **surface_summary(surf), **info})
         self.contours.append(contour)
         self.meridians.append(outline)
@@ -288,6 +289,11 @@ class Passage:
                        "newton_iterations": int(sum(r["newton_iterations"] for r in self.rows)),
                        "wall_time_s": time.perf_counter() - self.t_wall0,
                        "reference_volume_um3": self.reference_volume * 1e18})
+        if self.rows:
+            from rtdc_analysis.sim.observe import RESOLVED_TURN_DEG
+
+            turn = max(r["surface_turn_max_deg"] for r in self.rows)
+            params.update({"surface_turn_max_deg": turn, "surface_resolved": bool(turn <= RESOLVED_TURN_DEG)})
         if failure is not None:
             params["failure_reason"], params["failure_message"] = failure
         table = pd.DataFrame(self.rows)
