@@ -292,12 +292,14 @@ def _refuse_existing(out: pathlib.Path, names, overwrite: bool) -> None:
 
 def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
              copies: int | None = None, source: str = "auto", progress: bool = False,
-             log=print, overwrite: bool = False) -> DemoReport:
+             log=print, overwrite: bool = False, command: str = "") -> DemoReport:
     """Render, analyse and report the demo recording into ``out_dir`` (created).
 
     ``source``, ``copies``: the cells (:func:`demo_population`; default the
     bundled simulated passages, 5 cells of each of the 5 kinds). A previous
-    report in ``out_dir`` is replaced only with ``overwrite``.
+    report in ``out_dir`` is replaced only with ``overwrite``. ``summary.txt``
+    ends with what made it: ``command`` (the command line) and the package
+    versions.
     """
     from rtdc_analysis import closedloop
 
@@ -342,8 +344,15 @@ def run_demo(out_dir, *, seed: int = 0, frame_rate_hz: float = 10_000.0,
 
     seconds = time.perf_counter() - t0
     summary = _summary_text(res, cells, lut_note, seconds)
-    save.text("summary.txt", summary + "\n")
+    save.text("summary.txt", summary + "\n\n" + _provenance_text(command) + "\n")
     return DemoReport(out, cells, files, summary, seconds)
+
+
+def _provenance_text(command: str) -> str:
+    from rtdc_analysis import provenance
+
+    versions = ", ".join(f"{k} {v}" for k, v in provenance.package_versions().items())
+    return (f"made by: {command}\n" if command else "") + f"with: {versions}"
 
 
 def demo_figures(res, cells: pd.DataFrame, lut, settings):

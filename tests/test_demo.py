@@ -1,6 +1,7 @@
 """``rtdc-analysis demo`` end to end: files, numbers against the truth, time, no side effects."""
 from __future__ import annotations
 
+import shlex
 import time
 
 import numpy as np
@@ -42,7 +43,11 @@ def test_demo_end_to_end(tmp_path, monkeypatch, capsys):
     assert {p.name for p in out.iterdir()} == EXPECTED
     printed = capsys.readouterr().out
     assert "rtdc-analysis demo" in printed and "HE-2D-FEM-22" in printed
-    assert (out / "summary.txt").read_text().strip() in printed
+    summary_txt = (out / "summary.txt").read_text()
+    summary, provenance = summary_txt.split("\nmade by: ")
+    assert summary.strip() in printed
+    assert provenance.startswith(f"rtdc-analysis demo -o {shlex.quote(str(out))} --cells analytic\nwith: python ")
+    assert "scikit-fem" in provenance and "numpy" in provenance
 
     cells = pd.read_csv(out / "cells.csv")
     assert len(cells) == 24  # every cell found and tracked once

@@ -50,6 +50,7 @@ def add_arguments(parser) -> None:
 def run(args) -> int:
     import pathlib
 
+    from rtdc_analysis import provenance
     from rtdc_analysis.cli import CLIError
     from rtdc_analysis.report import run_demo
 
@@ -66,7 +67,8 @@ def run(args) -> int:
             raise CLIError(f"the bundled simulations ({BUNDLED_PATH.name}) are missing from "
                            "this installation; use --cells analytic")
     rep = run_demo(out, seed=args.seed, frame_rate_hz=args.frame_rate_hz, source=source,
-                   log=None if args.quiet else print, overwrite=args.overwrite)
+                   log=None if args.quiet else print, overwrite=args.overwrite,
+                   command=provenance.command_line(getattr(args, "_argv", None)))
     print(rep.summary)
     print(f"report written to {out}/: " + ", ".join(p.name for p in rep.files))
     return 0
