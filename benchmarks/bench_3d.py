@@ -35,7 +35,7 @@ import time
 for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import numpy as np
+import numpy as np  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 JSON = HERE / "bench_3d.json"
@@ -156,9 +156,9 @@ def report():
         e_floor = float(our_emodulus(np.array([p["area_um"]]), np.array([p["deform"] + floors[p["lut"]]]),
                                      lut=p["lut"], pixel_size_um=0)[0])
         p["lut_error_floor_removed"] = e_floor / p["emodulus_pa"] - 1.0
-        print(f"| {p['geometry']} | {p['mesh_level']} | {p['radius_um']:g} | {p['emodulus_pa']:g} | {p['deform']:.5f} | "
-              f"{p['area_um']:.2f} | {p['lut']} | {p['lut_emodulus_pa']:.0f} | {100 * p['lut_error']:+.2f} % | "
-              f"{100 * p['lut_error_floor_removed']:+.2f} % | "
+        print(f"| {p['geometry']} | {p['mesh_level']} | {p['radius_um']:g} | {p['emodulus_pa']:g} | "
+              f"{p['deform']:.5f} | {p['area_um']:.2f} | {p['lut']} | {p['lut_emodulus_pa']:.0f} | "
+              f"{100 * p['lut_error']:+.2f} % | {100 * p['lut_error_floor_removed']:+.2f} % | "
               f"{p['wall_time_s']:.0f} | {p.get('coupled_unknowns', 0):,} | {p.get('peak_rss_gb', 0):.2f} |")
     for p in fails:
         print(f"FAILED {p['geometry']} L{p['mesh_level']} r={p['radius_um']} E={p['emodulus_pa']}: {p['status']}")
@@ -204,7 +204,8 @@ def report():
                                   ("coupled unknowns", "peak memory [GiB]", "wall time [s]")):
             for lvl in sorted({p["mesh_level"] for p in three}):
                 sel = [p for p in three if p["mesh_level"] == lvl]
-                ax.scatter([abs(p["lut_error_floor_removed"]) * 100 for p in sel], [p[key] for p in sel], label=f"level {lvl}")
+                ax.scatter([abs(p["lut_error_floor_removed"]) * 100 for p in sel], [p[key] for p in sel],
+                           label=f"level {lvl}")
             ax.set_xlabel("|E from HE-3D-FEM-22 (floor removed) / E − 1| [%]")
             ax.set_ylabel(label)
             ax.set_yscale("log")

@@ -87,7 +87,8 @@ def bench_duct(quick):
     print(f"reference: cells = {ref_cells}, {ref.n_dofs} DOFs, {t_ref:.2f} s: u_max = {ref.u_max_m_s:.6f} m/s, "
           f"dp/dx = {ref.dp_dx_pa_m:.5e} Pa/m, mean wall shear rate = {ref.wall_shear_rate_s:.5e} 1/s, "
           f"η_app = {ref.apparent_viscosity_pa_s * 1e3:.3f} mPa s")
-    print("| cells/half-width | DOFs | time [s] | time / reference | Newton its | u_max [m/s] | err u_max | err dp/dx | err wall shear |")
+    print("| cells/half-width | DOFs | time [s] | time / reference | Newton its | u_max [m/s] | err u_max | "
+          "err dp/dx | err wall shear |")
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['cells']} | {r['dofs']} | {r['time_s']:.3f} | {r['time_s'] / t_ref:.3f} | {r['newton']} | "
@@ -217,7 +218,8 @@ def bench_solvers(quick, tmp, cells=None):
         d = np.max(np.abs(sols[r["method"]] - ref)) / np.max(np.abs(ref))
         r["diff"] = float(d)
         print(f"| {r['method']} | {r['time_s']:.2f} | {r['time_s'] / rows[0]['time_s']:.2f} | "
-              f"{r['peak_rss_mb'] - r['rss_before_mb']:.0f} | {r['residual']:.1e} | {d:.1e} | {r['iterations'] or ''} |")
+              f"{r['peak_rss_mb'] - r['rss_before_mb']:.0f} | {r['residual']:.1e} | {d:.1e} | "
+              f"{r['iterations'] or ''} |")
     return rows
 
 
@@ -370,7 +372,8 @@ def main(argv=None):
     import tempfile
 
     print(f"bench_flow.py — {time.strftime('%Y-%m-%d %H:%M')}, {os.cpu_count()} CPUs, "
-          f"OMP/MKL threads = {os.environ.get('OMP_NUM_THREADS', 'unset')}/{os.environ.get('MKL_NUM_THREADS', 'unset')}")
+          f"OMP/MKL threads = {os.environ.get('OMP_NUM_THREADS', 'unset')}/"
+          f"{os.environ.get('MKL_NUM_THREADS', 'unset')}")
     if "duct" not in args.skip:
         duct = bench_duct(args.quick)
         chart_duct(duct, HERE / "bench_flow_duct.png")

@@ -1,11 +1,13 @@
-"""The 3D passage (geometry="square3d") against the axisymmetric one: cost, D(x), τ, ΔV, surface stresses.
+r"""The 3D passage (geometry="square3d") against the axisymmetric one: cost, D(x), τ, ΔV, surface stresses.
 
 Each point runs in a fresh process (whole-process CPU seconds, peak memory,
 the machine load at the start); its result is saved under
 benchmarks/_work/passage3d/ and its record in bench_passage3d.json.
 
-    python benchmarks/bench_passage3d.py --run inflow 5 1500 0.125 --geometry square3d --level 0 --x-start -80 --x-end 150
-    python benchmarks/bench_passage3d.py --run inflow 5 1500 0.125 --geometry axisymmetric --level 1 --x-start -80 --x-end 150
+    python benchmarks/bench_passage3d.py --run inflow 5 1500 0.125 --geometry square3d --level 0 \
+        --x-start -80 --x-end 150
+    python benchmarks/bench_passage3d.py --run inflow 5 1500 0.125 --geometry axisymmetric --level 1 \
+        --x-start -80 --x-end 150
     python benchmarks/bench_passage3d.py --import-result FILE.h5 --cpu-s 1234 --wall-s 2345 --peak-gb 2.1 --load 5.2
     python benchmarks/bench_passage3d.py --report   # tables; bench_passage3d_*.png
 

@@ -1,4 +1,4 @@
-"""The simulator redesign (issue #13) measured against the code before it, side by side in one run.
+r"""The simulator redesign (issue #13) measured against the code before it, side by side in one run.
 
 Every case runs in a fresh Python process (whole-process numbers: start-up,
 imports and meshing included), once with the old code (a git worktree of
@@ -18,8 +18,10 @@ Cases:
                 reference (new code, level 2, time_tol/8, half the travel cap),
                 charted against CPU time: ``bench_redesign_error_vs_time.png``.
 
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_redesign.py --part stationary --repeat 3
-    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/bench_redesign.py --part passage --levels 0 1 2
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \
+        python benchmarks/bench_redesign.py --part stationary --repeat 3
+    OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 \
+        python benchmarks/bench_redesign.py --part passage --levels 0 1 2
     python benchmarks/bench_redesign.py --part report
 
 Results go to ``bench_redesign.json`` (one entry per run) and the chart;
@@ -171,12 +173,14 @@ def report():
         loads = [r["load"] for r in old + new]
         a, b = old[-1], new[-1]
         if len(a["deform"]) == 1:
-            agree = "D {:+.1e}, area {:+.1e}".format(b["deform"][0] / a["deform"][0] - 1, b["area_um"][0] / a["area_um"][0] - 1)
+            agree = "D {:+.1e}, area {:+.1e}".format(b["deform"][0] / a["deform"][0] - 1,
+                                                     b["area_um"][0] / a["area_um"][0] - 1)
         else:
             lo, hi = max(a["x_um"][0], b["x_um"][0]), min(a["x_um"][-1], b["x_um"][-1])
             xs = np.linspace(lo, hi, 600)
             da, db = np.interp(xs, a["x_um"], a["deform"]), np.interp(xs, b["x_um"], b["deform"])
-            agree = f"D(x) max |Δ| {np.max(np.abs(db - da)) / np.max(da):.2%} of max D, peak {max(b['deform']) / max(a['deform']) - 1:+.2%}"
+            agree = (f"D(x) max |Δ| {np.max(np.abs(db - da)) / np.max(da):.2%} of max D, "
+                     f"peak {max(b['deform']) / max(a['deform']) - 1:+.2%}")
         print(f"{k:34s} {oc:10.1f} {nc:10.1f} {oc / nc:6.2f} {ow:9.1f} {nw:9.1f} {len(old):2d} "
               f"{min(loads):4.1f}-{max(loads):4.1f}  {agree}")
         if ref is not None and k.startswith("inflow/"):
@@ -190,7 +194,8 @@ def report():
     if points:
         _chart(points)
         for code, k, cpu, ed, et in points:
-            print(f"  {code:3s} {k:12s}: CPU {cpu:7.1f} s, D(x) error {ed:.2%}, τ error {et:.2%} (against the reference)")
+            print(f"  {code:3s} {k:12s}: CPU {cpu:7.1f} s, D(x) error {ed:.2%}, τ error {et:.2%} "
+                  "(against the reference)")
 
 
 def _chart(points):

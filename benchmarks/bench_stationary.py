@@ -29,7 +29,7 @@ import time
 for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import numpy as np
+import numpy as np  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 JSON = HERE / "bench_stationary.json"
@@ -172,7 +172,7 @@ def _plot_isoelastics(pts):
     A, D = np.meshgrid(grid_a, grid_d)
     interp = mtri.LinearTriInterpolator(tri, he.emodulus_kpa)
     E = interp(A / he.area_um.max(), D / he.deform.max())
-    cs = ax.contour(A, D, E, levels=levels, colors=colours, linewidths=1.0, linestyles="--")
+    _ = ax.contour(A, D, E, levels=levels, colors=colours, linewidths=1.0, linestyles="--")
     for lv, col in zip(levels, colours):
         sel = pts[(pts["emodulus_pa"] / 1e3 == lv) & (pts["status"] == "ok")].sort_values("radius_um")
         ax.plot(sel["area_um"], sel["deform"], "o-", color=col, label=f"ours, E = {lv:g} kPa")

@@ -59,7 +59,6 @@ def nearest_neighbour_link(ev, search_um, max_gap=2, gate_y_um=4.0):
     y = ev["pos_y"].to_numpy()
     order = np.argsort(frame, kind="stable")
     track = np.full(len(ev), -1)
-    last_f, last_x, last_y = [], [], []
     n_tr = 0
     uniq, starts = np.unique(frame[order], return_index=True)
     stops = np.r_[starts[1:], len(order)]

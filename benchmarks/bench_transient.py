@@ -34,7 +34,7 @@ import time
 for _v in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_v, "1")
 
-import numpy as np
+import numpy as np  # noqa: E402
 
 HERE = pathlib.Path(__file__).resolve().parent
 JSON = HERE / "bench_transient.json"

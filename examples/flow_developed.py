@@ -19,7 +19,8 @@ ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--quick", action="store_true", help="the same (it takes a second)")
 ap.parse_args()
 
-duct = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle")
+duct = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039,
+                      shape="rectangle")
 eq = equivalent_channel(20.0)
 pipe = developed_flow(flow_rate_ul_s=0.04, shape="circle", radius_um=eq.radius_um)
 

@@ -89,7 +89,8 @@ def test_meshes_cover_the_outline():
         seg = np.linalg.norm(np.diff(m2.p[:, m2.facets[:, facets]], axis=1)[:, 0], axis=0).sum()
         assert seg == pytest.approx(sum(lk for lk, lab in zip(lengths, labels) if lab == name), rel=1e-9)
     area = polygon_area(pts) * UM**2
-    assert skfem.Functional(lambda w: 1.0 + 0 * w.x[0]).assemble(skfem.Basis(m2, skfem.ElementTriP1())) == pytest.approx(area)
+    assert skfem.Functional(lambda w: 1.0 + 0 * w.x[0]).assemble(
+        skfem.Basis(m2, skfem.ElementTriP1())) == pytest.approx(area)
     m3 = chip_mesh_3d(SMALL, channel_cells=2, far_factor=4)
     assert set(m3.boundaries) == {"outlet", "sample_inlet", "sheath_inlet", "symmetry_y", "symmetry_z", "wall"}
     vol = skfem.Functional(lambda w: 1.0 + 0 * w.x[0]).assemble(skfem.Basis(m3, skfem.ElementTetP1()))
@@ -135,7 +136,8 @@ def test_3d_channel_flow_is_the_developed_duct_flow(flows, developed):
     # the cross-section profile too (a coarse 3D mesh: 2 P2 elements per half-width)
     y = np.linspace(-9, 9, 7)
     pts = np.vstack([np.full_like(y, x), y, np.full_like(y, 3.0)]) * UM
-    assert np.allclose(f.velocity_at_m(pts)[0], developed.velocity_at_um(y, 3.0), rtol=0, atol=0.03 * developed.u_max_m_s)
+    assert np.allclose(f.velocity_at_m(pts)[0], developed.velocity_at_um(y, 3.0), rtol=0,
+                       atol=0.03 * developed.u_max_m_s)
 
 
 def test_axisymmetric_channel_is_the_power_law_pipe(flows):

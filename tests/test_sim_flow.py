@@ -116,7 +116,9 @@ def test_frozen_convective_velocity_is_oseen():
 
 
 def channel_mesh(length, height, nx, ny, r0=0.0):
-    return skfem.MeshTri.init_tensor(np.linspace(0, length, nx + 1), np.linspace(r0, r0 + height, ny + 1)).with_boundaries(
+    return skfem.MeshTri.init_tensor(
+        np.linspace(0, length, nx + 1), np.linspace(r0, r0 + height, ny + 1)
+    ).with_boundaries(
         {
             "inlet": lambda x: np.isclose(x[0], 0),
             "outlet": lambda x: np.isclose(x[0], length),
@@ -192,7 +194,8 @@ def test_power_law_channel_against_analytic_profile(geometry):
         basis, out = solve_channel(channel_mesh(4 * H, H, 4 * ny, ny), fluid, geometry, profile)
         ux = velocity_dofs(basis, None, 0)
         mid = ux[np.isclose(basis.doflocs[0, ux], 2 * H)]
-        errors.append(np.max(np.abs(out.x[mid] - u_exact(basis.doflocs[1, mid]))) / np.max(u_exact(basis.doflocs[1, mid])))
+        errors.append(np.max(np.abs(out.x[mid] - u_exact(basis.doflocs[1, mid])))
+                      / np.max(u_exact(basis.doflocs[1, mid])))
         ip = pressure_dofs(basis)
         slope = np.polyfit(basis.doflocs[0, ip], out.x[ip], 1)[0]
         assert -slope == pytest.approx(G, rel=0.02)
@@ -205,7 +208,8 @@ def test_power_law_channel_against_analytic_profile(geometry):
 def test_vectorized_assembly_equals_the_forms(case):
     """The fast assembler evaluates exactly the decorated scikit-fem forms (all options)."""
     if case == "tet":
-        mesh, geometry = skfem.MeshTet.init_tensor(np.linspace(0, 1, 4), np.linspace(0.1, 1, 3), np.linspace(0, 1, 3)), "cartesian"
+        mesh, geometry = (skfem.MeshTet.init_tensor(np.linspace(0, 1, 4), np.linspace(0.1, 1, 3), np.linspace(0, 1, 3)),
+                          "cartesian")
     elif case == "curved-tri2-axisymmetric":
         mesh, geometry = skfem.MeshTri2.init_circle(1).translated((0.0, 2.0)), "axisymmetric"
     else:
@@ -298,7 +302,8 @@ def herold_wall_shear_rate(flow_rate_m3_s, width_m, n):
 
 def test_seed_channel_numbers():
     """20 × 20 µm, 0.04 µl/s, m = 0.4057 Pa sⁿ, n = 0.6039: seed §3.3.1."""
-    flow = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039, shape="rectangle")
+    flow = developed_flow(width_um=20, height_um=20, flow_rate_ul_s=0.04, consistency_pa_sn=0.4057, flow_index=0.6039,
+                          shape="rectangle")
     # "a maximum velocity magnitude of 0.184 m/s in the centre of the channel"
     assert round(flow.u_max_m_s, 3) == 0.184
     assert round(flow.u_max_m_s, 4) == 0.1841

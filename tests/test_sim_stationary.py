@@ -70,7 +70,8 @@ def test_tangent_matches_finite_differences_with_kelvin_voigt_term():
     comp = np.arange(ub.N) % 2
     rng = np.random.default_rng(1)
     x0 = np.zeros(basis.N)
-    x0[iu] = np.where(comp == 0, 0.1 * xu[0] ** 2 / L + 0.05 * xu[0] * xu[1] / L, 0.08 * xu[1] * xu[0] / L - 0.03 * xu[1])
+    x0[iu] = np.where(comp == 0, 0.1 * xu[0] ** 2 / L + 0.05 * xu[0] * xu[1] / L,
+                      0.08 * xu[1] * xu[0] / L - 0.03 * xu[1])
     x0[ip] = 30 * rng.standard_normal(ip.size)
     mat = NeoHookeanKelvinVoigt(1000.0, 2.15e6, viscosity_pa_s=0.1)
     s_prev = mat.isochoric_stress(mat.kinematics(basis, 0.9 * x0)[0])
@@ -80,7 +81,8 @@ def test_tangent_matches_finite_differences_with_kelvin_voigt_term():
     d[iu] = 1e-7 * np.where(comp == 0, np.sin(3 * xu[0] / L) * xu[1] / R0, np.cos(xu[1] / R0) * xu[1] / R0)
     d[ip] = 100 * rng.standard_normal(ip.size)
     eps = 1e-3
-    fd = (mat.assemble_residual(basis, x0 + eps * d, **kw) - mat.assemble_residual(basis, x0 - eps * d, **kw)) / (2 * eps)
+    fd = (mat.assemble_residual(basis, x0 + eps * d, **kw)
+          - mat.assemble_residual(basis, x0 - eps * d, **kw)) / (2 * eps)
     assert np.linalg.norm(fd - K @ d) <= 1e-6 * np.linalg.norm(K @ d)
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
 
