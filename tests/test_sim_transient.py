@@ -171,6 +171,26 @@ def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell
     assert np.allclose(tr.pressure(pts), 1e7 * pts[0] - 3e6 * pts[1], rtol=1e-9, atol=1e-9)
 
 
+def test_field_transfer_refuses_a_folded_mesh_with_the_reason():
+    """A kinked cell surface folds the old mesh's vertex triangles: a clear stop, not matplotlib's error."""
+    from types import SimpleNamespace
+
+    import skfem
+
+    from rtdc_analysis.sim.errors import SimulationError
+    from rtdc_analysis.sim.passage_geometry import FieldTransfer
+
+    mesh = skfem.MeshTri2.init_sqsymmetric()
+    X = mesh.doflocs.copy()
+    inner = np.flatnonzero((X[0, :mesh.nvertices] % 1 > 0) & (X[1, :mesh.nvertices] % 1 > 0))
+    X[0, inner[0]] += 0.9      # across its neighbours
+    fluid = SimpleNamespace(mesh=mesh, node_velocity=lambda z: z, vertex_pressure=lambda z: z)
+    FieldTransfer(fluid, mesh.doflocs, None)      # the unfolded mesh is fine
+    with pytest.raises(SimulationError, match="overlap") as info:
+        FieldTransfer(fluid, X, None)
+    assert info.value.reason == "distorted surface element"
+
+
 @pytest.mark.parametrize("exact", [True, False])
 def test_lab_frame_jacobian_matches_finite_differences(exact):
     """The passage step's Jacobian (fluid, cell and mesh displacement, with the shape derivative and the

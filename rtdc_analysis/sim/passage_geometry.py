@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from rtdc_analysis.sim.errors import SimulationError
+
 __all__ = ["FunnelGeometry", "DuctGeometry", "passage_geometry", "FieldTransfer", "NodalTransfer",
            "ordered_interface_nodes", "DUCT_MARGINS_UM"]
 
@@ -172,9 +174,9 @@ class DuctGeometry:
     def channel_flow(self):
         """The developed flow of the channel section (cached)."""
         if self._channel is None:
-            from rtdc_analysis.sim.stationary import _duct_flow
+            from rtdc_analysis.sim.stationary import CHANNEL_MODELS
 
-            self._channel = _duct_flow(self.scene)
+            self._channel = CHANNEL_MODELS["square3d"].flow(self.scene)
         return self._channel
 
     @property
@@ -221,9 +223,9 @@ class DuctGeometry:
 
     def observe(self, cell, solid, centroid_x_m):
         """(camera contour (n, 2) [µm], projected along z; outline on the mid-plane z = 0 (n, 2) (x, y) [µm])."""
-        from rtdc_analysis.sim.stationary import _duct_camera
+        from rtdc_analysis.sim.stationary import CHANNEL_MODELS
 
-        return _duct_camera(cell, solid, centroid_x_m)
+        return CHANNEL_MODELS["square3d"].camera(cell, solid, centroid_x_m)
 
     surface_sampler = FunnelGeometry.surface_sampler
 
@@ -348,7 +350,12 @@ class FieldTransfer:
         self._t = mesh.t
         self._nodes6 = np.vstack([mesh.t, mesh.dofs.facet_dofs[0][mesh.t2f]])  # v0 v1 v2 m01 m12 m02
         self._X = doflocs
-        self._finder = mtri.Triangulation(doflocs[0, :nv], doflocs[1, :nv], mesh.t.T).get_trifinder()
+        try:
+            self._finder = mtri.Triangulation(doflocs[0, :nv], doflocs[1, :nv], mesh.t.T).get_trifinder()
+        except RuntimeError as exc:  # straight vertex triangles overlap: the curved P2 mesh folds at Γ_c
+            raise SimulationError(f"the old mesh cannot be searched for the field transfer ({exc}): its "
+                                  "elements overlap at a kinked cell surface; a finer mesh_level resolves it",
+                                  "distorted surface element") from exc
         self._nv = nv
         self._velocity = fluid.node_velocity(z)
         self._pressure = fluid.vertex_pressure(z)
