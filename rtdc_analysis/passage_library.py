@@ -367,9 +367,10 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     such that every node has a run (runs off that grid — e.g. held-out points
     — are left out and listed in ``meta["off_grid_runs"]``). A node whose run
     failed (the simulator's stability limit, e.g. soft low-viscosity cells) is
-    extrapolated from its neighbours (:func:`fill_failed_nodes`) with
-    ``fill_failed``, else NaN; ``meta["failed_nodes"]`` lists them with the
-    reason. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
+    extrapolated from its neighbours beyond what it computed before its stop
+    (:func:`fill_failed_nodes`) with ``fill_failed``, else NaN there;
+    ``meta["failed_nodes"]`` lists them with the reason and the last x [µm]
+    computed. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
     runner) count as ``scene``. A node run at several mesh levels takes the
     finest (soft cells need a finer mesh than the rest of the grid); nodes
     whose surface the simulator found under-resolved (a kinked rim,
@@ -409,7 +410,12 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
                                      for c in enumerate(axes[2])):
         rec = records.get((r, e, eta))
         if rec is None:
-            holes.append(((i, j, k), failed[(r, e, eta)]))
+            rec = failed[(r, e, eta)]
+            holes.append(((i, j, k), rec))
+            if len(rec.measures) >= 2 and "x_um" in rec.measures:   # the states before the stop
+                for key, y in resample_measures(rec.measures, x).items():
+                    if key in curves:
+                        curves[key][i, j, k] = y
             continue
         for key, y in resample_measures(rec.measures, x).items():
             if key in curves:
@@ -427,8 +433,9 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
             "wall_time_s_total": float(np.sum(walls)) if walls else float("nan"),
             "off_grid_runs": [list(k) for k in off],
             "unresolved_nodes": unresolved,
-            "failed_nodes": [[float(axes[0][i]), float(axes[1][j]), float(axes[2][k]), rec.reason]
-                             for (i, j, k), rec in holes]}
+            "failed_nodes": [[float(axes[0][i]), float(axes[1][j]), float(axes[2][k]), rec.reason,
+                              float(rec.measures["x_um"].max()) if "x_um" in rec.measures and len(rec.measures)
+                              else None] for (i, j, k), rec in holes]}
     lib = PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)
     if fill_failed and holes:
         lib = fill_failed_nodes(lib, [h[0] for h in holes])
@@ -442,9 +449,12 @@ def _mesh_level(record) -> int:
 def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:
     """The library with the curves of ``nodes`` (index triples) extrapolated from their neighbours.
 
-    Along η (then E, then r): the straight line in ln η through the two nearest
-    complete nodes of the same (r, E), in the log of the positive measures
-    (:data:`LOG_MEASURES`). The nodes are marked in ``filled``; the fit flags
+    Along η (then E, then r), in the log of the positive measures
+    (:data:`LOG_MEASURES`): between complete nodes of the same (r, E) the
+    spline through them (:func:`interpolation_weights`), beyond them the
+    straight line in ln η through the two nearest. Where a node holds the curve of its run up to its
+    stop, that part is kept and the extrapolation continues it, shifted to
+    meet its last point. The nodes are marked in ``filled``; the fit flags
     estimates that lean on them.
     """
     coords = library.axis_coordinates()
@@ -461,19 +471,30 @@ def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:
                     line.append(k)
             if len(line) < 2:
                 continue
-            near = sorted(line, key=lambda k: abs(k - node[axis]))[:2]
-            u0, (ua, ub) = coords[axis][node[axis]], (coords[axis][near[0]], coords[axis][near[1]])
-            w = (u0 - ub) / (ua - ub)      # y0 = w·ya + (1 − w)·yb
+            u0 = coords[axis][node[axis]]
+            if line[0] < node[axis] < line[-1]:   # inside: the spline through the complete nodes
+                use = line
+                w = interpolation_weights(coords[axis][line], [u0])[0]
+            else:                                 # outside: the line through the two nearest
+                use = sorted(line, key=lambda k: abs(k - node[axis]))[:2]
+                ua, ub = coords[axis][use[0]], coords[axis][use[1]]
+                w = np.array([(u0 - ub) / (ua - ub), (ua - u0) / (ua - ub)])
             for key, arr in curves.items():
-                ia, ib = list(node), list(node)
-                ia[axis], ib[axis] = near
-                ya, yb = arr[tuple(ia)].astype(float), arr[tuple(ib)].astype(float)
-                if key in LOG_MEASURES:
-                    with np.errstate(invalid="ignore", divide="ignore"):
-                        y0 = np.exp(w * np.log(ya) + (1 - w) * np.log(yb))
-                else:
-                    y0 = w * ya + (1 - w) * yb
-                arr[node] = y0
+                log = key in LOG_MEASURES
+                ys = []
+                for k in use:
+                    ik = list(node)
+                    ik[axis] = k
+                    ys.append(arr[tuple(ik)].astype(float))
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    ys = np.log(ys) if log else np.asarray(ys)
+                    own = np.log(arr[node].astype(float)) if log else arr[node].astype(float)
+                y0 = np.tensordot(w, ys, axes=(0, 0))
+                known = np.isfinite(own)
+                if known.any():
+                    last = np.flatnonzero(known)[-1]
+                    y0 = np.where(known, own, y0 + (own[last] - y0[last]))
+                arr[node] = np.exp(y0) if log else y0
             filled[node] = True
             break
     return PassageLibrary(library.radius_um, library.emodulus_pa, library.viscosity_pa_s, library.x_um,

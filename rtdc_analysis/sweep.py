@@ -402,7 +402,9 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "", allowed_runners=
     """Run one :class:`RunSpec` and write its record atomically; never raises.
 
     A ``module:function`` runner runs only if it is in ``allowed_runners``
-    (else the run is recorded as failed with the reason).
+    (else the run is recorded as failed with the reason). A failed passage
+    keeps what it computed before its stop (the error's ``partial`` result)
+    as the failed record's measures.
 
     The run's printing and logging go to ``OUT/logs/<run_id>.log``, which
     starts each attempt with an ``=== attempt N started`` line. Returns a
@@ -442,6 +444,13 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "", allowed_runners=
             kind = getattr(exc, "reason", None)  # SimulationError: "cell touches wall" …
             if isinstance(kind, str):
                 summary["failure_kind"] = kind
+            partial = getattr(exc, "partial", None)   # a passage's states before its stop: kept
+            if partial is not None:
+                try:
+                    measures, contours, tables, part_summary = _record_parts(partial)
+                    summary = {**part_summary, **summary}
+                except TypeError:
+                    pass
             fh.write(tb)
         finally:
             root.removeHandler(handler)

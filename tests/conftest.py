@@ -300,3 +300,20 @@ def start_and_kill_sweep(config, out, *, min_runs: int = 2, timeout_s: float = 2
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     return cmd, env
+
+
+def stopped_passage_runner(x_stop_um: float = 40.0):
+    """A sweep runner (``tests.conftest:stopped_passage_runner``) whose passage stops at ``x_stop_um``
+    with the states before the stop, as the simulator's PassageError carries them."""
+    from types import SimpleNamespace
+
+    import numpy as np
+    import pandas as pd
+
+    from rtdc_analysis.sim.errors import PassageError
+
+    x = np.arange(-20.0, x_stop_um + 0.5, 5.0)
+    partial = SimpleNamespace(measures=pd.DataFrame({"x_um": x, "time_s": (x + 20) * 1e-5, "deform": 0.01 + 0 * x}),
+                              contours=None, parameters={"complete": False, "steps": len(x)})
+    raise PassageError(f"the cell folded at x = {x_stop_um} µm", "inverted fluid element", [], [], partial=partial)
+

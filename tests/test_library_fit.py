@@ -261,6 +261,41 @@ def test_library_from_store_takes_the_finest_mesh_level_and_lists_unresolved_nod
     assert sorted(n[:4] for n in lib.meta["unresolved_nodes"]) == [[6.0, 1500.0, 0.1, 0], [6.0, 1500.0, 0.9, 0]]
 
 
+def test_a_stopped_node_keeps_its_curve_and_is_continued_from_its_neighbours(tmp_path):
+    from rtdc_analysis.analytic_passage import run_analytic_passage
+    from rtdc_analysis.store import RunRecord, write_store
+
+    viscosities = (0.1, 0.2, 0.4, 0.8)
+    truth = {eta: run_analytic_passage(5.0, 1500.0, eta, n_states=400)["measures"] for eta in viscosities}
+
+    def build(kept_until_um):
+        records = []
+        for eta, m in truth.items():
+            params = {"radius_um": 5.0, "emodulus_pa": 1500.0, "viscosity_pa_s": eta}
+            if eta == 0.4:     # stopped at x = 150 µm, with (or without) its states up to there
+                records.append(RunRecord("stopped", params, status="failed", reason="PassageError: folded",
+                                         measures=m[m["x_um"] <= kept_until_um]))
+            else:
+                records.append(RunRecord(f"eta{eta}", params, measures=m))
+        return library_from_store(write_store(tmp_path / f"store{kept_until_um}.h5", records))
+
+    lib, lost = build(150.0), build(-1e9)
+    assert lib.filled[0, 0, 2] and lib.meta["failed_nodes"][0][:3] == [5.0, 1500.0, 0.4]
+    assert lib.meta["failed_nodes"][0][4] == pytest.approx(150.0, abs=2.0)
+    x = lib.x_um
+    true_d = np.interp(x, truth[0.4]["x_um"], truth[0.4]["deform"])
+    node, lost_node = (v.curves["deform"][0, 0, 2].astype(float) for v in (lib, lost))
+    before, after = (x >= 20) & (x <= 148), (x > 152) & (x <= 280)
+    np.testing.assert_allclose(node[before], true_d[before], rtol=2e-3)      # its own curve, kept
+    # beyond the stop: the neighbours' spline, shifted to meet it (no jump), and closer to the
+    # truth than the node filled without its states (η spacing ×4 here)
+    i = np.searchsorted(x, 150.0)
+    assert np.all(np.isfinite(node[x >= -35]))
+    assert abs(node[i + 2] / node[i - 2] - true_d[i + 2] / true_d[i - 2]) < 0.005
+    err, lost_err = (np.max(np.abs(v[after] / true_d[after] - 1)) for v in (node, lost_node))
+    assert err < 0.1 and err < 0.85 * lost_err
+
+
 def test_cli_fit_method_library(tmp_path, library, capsys):
     from rtdc_analysis.cli import main
 

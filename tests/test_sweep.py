@@ -259,6 +259,21 @@ def test_a_crashing_worker_is_recorded_and_the_sweep_goes_on(tmp_path):
     assert "=== driver" in log
 
 
+def test_a_stopped_passage_keeps_its_states_before_the_stop(tmp_path):
+    """Nothing lost: a failed passage's record holds the rows it computed, and stays failed."""
+    runner = "tests.conftest:stopped_passage_runner"
+    specs = [sweep.RunSpec(sweep.run_id_for(runner, {"x_stop_um": 40.0}), runner, {"x_stop_um": 40.0}, "stop")]
+    rep = sweep.run_sweep(sweep.SweepConfig("stop", "stopped", specs), tmp_path / "out", scheduler="sync",
+                          progress=False, allowed_runners=[runner])
+    assert rep.n_failed == 1
+    rec = next(store.ReferenceStore(rep.store_path).records(status="failed"))
+    assert "folded" in rec.reason and rec.summary["failure_kind"] == "inverted fluid element"
+    assert rec.measures["x_um"].max() == 40.0 and len(rec.measures) == 13
+    assert rec.summary["complete"] is False and rec.summary["steps"] == 13
+    # done-only readers do not see it
+    assert list(store.ReferenceStore(rep.store_path).records()) == []
+
+
 def test_reduced_grids_are_parts_of_the_papers_grid():
     """The reduced seed grid, the bundled set and the closed-loop grid are consistent subsets."""
     here = sweep.pathlib.Path(sweep.__file__).parent / "configs"
