@@ -171,24 +171,29 @@ def test_field_transfer_is_exact_for_quadratic_velocity_and_linear_pressure(cell
     assert np.allclose(tr.pressure(pts), 1e7 * pts[0] - 3e6 * pts[1], rtol=1e-9, atol=1e-9)
 
 
-def test_field_transfer_refuses_a_folded_mesh_with_the_reason():
-    """A kinked cell surface folds the old mesh's vertex triangles: a clear stop, not matplotlib's error."""
+def test_field_transfer_works_on_a_folded_mesh():
+    """A kinked cell surface can fold the old mesh's vertex triangles: the transfer (a Newton start) still
+    locates every point, exactly where the triangles do not overlap."""
     from types import SimpleNamespace
 
     import skfem
 
-    from rtdc_analysis.sim.errors import SimulationError
     from rtdc_analysis.sim.passage_geometry import FieldTransfer
 
-    mesh = skfem.MeshTri2.init_sqsymmetric()
+    mesh = skfem.MeshTri2.from_mesh(skfem.MeshTri.init_sqsymmetric().refined(1))
     X = mesh.doflocs.copy()
-    inner = np.flatnonzero((X[0, :mesh.nvertices] % 1 > 0) & (X[1, :mesh.nvertices] % 1 > 0))
-    X[0, inner[0]] += 0.9      # across its neighbours
-    fluid = SimpleNamespace(mesh=mesh, node_velocity=lambda z: z, vertex_pressure=lambda z: z)
-    FieldTransfer(fluid, mesh.doflocs, None)      # the unfolded mesh is fine
-    with pytest.raises(SimulationError, match="overlap") as info:
-        FieldTransfer(fluid, X, None)
-    assert info.value.reason == "distorted surface element"
+    nv = mesh.nvertices
+    inner = np.flatnonzero((X[0, :nv] > 0.3) & (X[0, :nv] < 0.7) & (X[1, :nv] > 0.3) & (X[1, :nv] < 0.7))
+    X[0, inner[0]] += 0.4          # across its neighbours: the triangles around it overlap
+    velocity = np.vstack([X[0] ** 2 - X[1], 2 * X[0] * X[1]])   # P2-exact on every straight triangle
+    fluid = SimpleNamespace(mesh=mesh, node_velocity=lambda z: velocity, vertex_pressure=lambda z: X[0, :nv])
+    tr = FieldTransfer(fluid, X, None)
+    pts = np.vstack([np.linspace(0.02, 0.98, 25), np.full(25, 0.05)])     # a row far from the fold
+    u = tr.velocity(pts)
+    assert np.allclose(u[0], pts[0] ** 2 - pts[1]) and np.allclose(u[1], 2 * pts[0] * pts[1])
+    assert np.allclose(tr.pressure(pts), pts[0])
+    near = X[:, inner[:1]] + 0.01
+    assert np.all(np.isfinite(tr.velocity(near)))
 
 
 @pytest.mark.parametrize("exact", [True, False])

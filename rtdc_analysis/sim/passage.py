@@ -415,9 +415,6 @@ class Passage:
             except SimulationError as exc:
                 self.history.append({"accepted": False, "reason": exc.reason, "message": str(exc), **step_info,
                                      "residual_history": exc.residual_history})
-                if exc.reason == "distorted surface element":   # a smaller step cannot help
-                    self.fail(exc.reason, f"at t = {s_n.t:.4g} s, x = {self.rows[-1]['x_um']:.2f} µm: {exc}",
-                              exc.residual_history)
                 self.dt *= 0.5
                 self.rejected += 1
                 if self.dt < n.dt_min_s:

@@ -15,9 +15,7 @@ import math
 
 import numpy as np
 
-from rtdc_analysis.sim.errors import SimulationError
-
-__all__ = ["FunnelGeometry", "DuctGeometry", "passage_geometry", "FieldTransfer", "NodalTransfer",
+__all__ = ["FunnelGeometry", "DuctGeometry", "passage_geometry", "FieldTransfer", "NodalTransfer", "SimplexLocator",
            "ordered_interface_nodes", "DUCT_MARGINS_UM"]
 
 #: the 3D ROI: from this far upstream of the start to this far downstream of the end [µm] (within the
@@ -236,6 +234,53 @@ class DuctGeometry:
         return self.channel_flow, "square3d"
 
 
+class SimplexLocator:
+    """The simplex (triangle or tetrahedron) of a mesh that holds each point, with its barycentric coordinates.
+
+    Candidates are the elements whose centroids are nearest (k-d tree),
+    widened for points not yet found; a point in no element gets the one it
+    is least outside of (``inside`` False). Overlapping elements (a folded
+    mesh) are no obstacle: one of them is taken.
+    """
+
+    #: candidate elements per point (nearest centroids), widened for the points not found
+    candidates = (16, 64, 256)
+
+    def __init__(self, vertices, t):
+        from scipy.spatial import cKDTree
+
+        V = np.asarray(vertices, float)[:, t]          # (d, d+1, ne)
+        self.n_elements = t.shape[1]
+        self._origin = V[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self._inverse = np.linalg.pinv(np.moveaxis(V[:, 1:] - V[:, :1], 2, 0))  # (ne, d, d)
+        self._tree = cKDTree(V.mean(axis=1).T)
+
+    def locate(self, points):
+        """(element (n,), inside (n,), barycentric (d+1, n)) of points (d, n)."""
+        d, n = points.shape
+        element = np.zeros(n, dtype=np.int64)
+        inside = np.zeros(n, dtype=bool)
+        lam = np.zeros((d + 1, n))
+        todo = np.arange(n)
+        for k in self.candidates:
+            k = min(k, self.n_elements)
+            _, cand = self._tree.query(points[:, todo].T, k=k)
+            cand = cand.reshape(todo.size, k)
+            dp = points[:, todo].T[:, None, :] - self._origin[:, cand].transpose(1, 2, 0)  # (m, k, d)
+            rest = np.einsum("nkij,nkj->nki", self._inverse[cand], dp)
+            full = np.concatenate([1.0 - rest.sum(axis=2, keepdims=True), rest], axis=2)  # (m, k, d+1)
+            worst = full.min(axis=2)
+            best = np.argmax(worst, axis=1)
+            rows = np.arange(todo.size)
+            element[todo], lam[:, todo] = cand[rows, best], full[rows, best].T
+            inside[todo] = worst[rows, best] >= -1e-9
+            todo = todo[~inside[todo]]
+            if todo.size == 0 or k == self.n_elements:
+                break
+        return element, inside, lam
+
+
 class NodalTransfer:
     """A fluid state of one tetrahedral mesh at arbitrary points (exact P2 on straight elements, 3D).
 
@@ -246,9 +291,6 @@ class NodalTransfer:
     linearly. Points outside the old mesh take the value of the nearest node.
     """
 
-    #: candidate elements per point (nearest centroids), widened for the points not found
-    candidates = (16, 64, 256)
-
     def __init__(self, fluid, doflocs, z):
         from scipy.spatial import cKDTree
 
@@ -256,10 +298,7 @@ class NodalTransfer:
         self._t = mesh.t
         self._X = np.asarray(doflocs, float)
         self._nv = mesh.nvertices
-        V = self._X[:, mesh.t]  # (3, 4, ne)
-        self._origin = V[:, 0]
-        self._inverse = np.linalg.inv(np.moveaxis(V[:, 1:] - V[:, :1], 2, 0))  # (ne, 3, 3): edge vectors as columns
-        self._tree = cKDTree(V.mean(axis=1).T)
+        self._locator = SimplexLocator(self._X[:, :self._nv], mesh.t)
         self._node_tree = cKDTree(self._X.T)
         self._vertex_tree = cKDTree(self._X[:, :self._nv].T)
         # the P2 node on each of a tetrahedron's 6 edges, with its two local vertices
@@ -272,27 +311,7 @@ class NodalTransfer:
 
     def _locate(self, points):
         """(element, inside, barycentric (4, n)) of points (3, n) [m]."""
-        n = points.shape[1]
-        element = np.zeros(n, dtype=np.int64)
-        inside = np.zeros(n, dtype=bool)
-        lam = np.zeros((4, n))
-        todo = np.arange(n)
-        for k in self.candidates:
-            k = min(k, self._t.shape[1])
-            _, cand = self._tree.query(points[:, todo].T, k=k)
-            cand = cand.reshape(todo.size, k)
-            d = points[:, todo].T[:, None, :] - self._origin[:, cand].transpose(1, 2, 0)  # (m, k, 3)
-            l123 = np.einsum("nkij,nkj->nki", self._inverse[cand], d)
-            l4 = np.concatenate([1.0 - l123.sum(axis=2, keepdims=True), l123], axis=2)  # (m, k, 4)
-            worst = l4.min(axis=2)
-            best = np.argmax(worst, axis=1)
-            rows = np.arange(todo.size)
-            element[todo], lam[:, todo] = cand[rows, best], l4[rows, best].T
-            inside[todo] = worst[rows, best] >= -1e-9
-            todo = todo[~inside[todo]]
-            if todo.size == 0 or k == self._t.shape[1]:
-                break
-        return element, inside, lam
+        return self._locator.locate(points)
 
     def velocity(self, points):
         """(3, n) velocity [m/s] at points (3, n) [m]."""
@@ -335,7 +354,9 @@ def ordered_interface_nodes(cell_mesh):
 class FieldTransfer:
     """A fluid state of one mesh evaluated at arbitrary points (exact P2 on straight elements).
 
-    Points are located in the straight-sided vertex triangulation; the P2
+    Points are located in the straight-sided vertex triangles
+    (:class:`SimplexLocator`; where a kinked cell surface folds them, in one
+    of the overlapping ones: the transfer is a Newton start); the P2
     velocity is evaluated with the quadratic shape functions of the
     barycentric coordinates of the parent triangle (the few curved elements
     on Γ_c are treated as straight), the P1 pressure linearly. Points outside
@@ -343,34 +364,18 @@ class FieldTransfer:
     """
 
     def __init__(self, fluid, doflocs, z):
-        import matplotlib.tri as mtri
-
         mesh = fluid.mesh
         nv = mesh.nvertices
         self._t = mesh.t
         self._nodes6 = np.vstack([mesh.t, mesh.dofs.facet_dofs[0][mesh.t2f]])  # v0 v1 v2 m01 m12 m02
         self._X = doflocs
-        try:
-            self._finder = mtri.Triangulation(doflocs[0, :nv], doflocs[1, :nv], mesh.t.T).get_trifinder()
-        except RuntimeError as exc:  # straight vertex triangles overlap: the curved P2 mesh folds at Γ_c
-            raise SimulationError(f"the old mesh cannot be searched for the field transfer ({exc}): its "
-                                  "elements overlap at a kinked cell surface; a finer mesh_level resolves it",
-                                  "distorted surface element") from exc
+        self._locator = SimplexLocator(doflocs[:, :nv], mesh.t)
         self._nv = nv
         self._velocity = fluid.node_velocity(z)
         self._pressure = fluid.vertex_pressure(z)
 
     def _locate(self, points):
-        e = self._finder(points[0], points[1])
-        inside = e >= 0
-        ei = np.where(inside, e, 0)
-        t = self._t[:, ei]
-        x0, x1, x2 = self._X[:, t[0]], self._X[:, t[1]], self._X[:, t[2]]
-        d1, d2, dp = x1 - x0, x2 - x0, points - x0
-        det = d1[0] * d2[1] - d1[1] * d2[0]
-        l1 = (dp[0] * d2[1] - dp[1] * d2[0]) / det
-        l2 = (d1[0] * dp[1] - d1[1] * dp[0]) / det
-        return ei, inside, np.vstack([1.0 - l1 - l2, l1, l2])
+        return self._locator.locate(np.asarray(points, float))
 
     def _nearest(self, points, n):
         from scipy.spatial import cKDTree
