@@ -96,6 +96,14 @@ def part_library(sweep: pathlib.Path, bundle: bool) -> None:
     wall = done["wall_time_s"].to_numpy(float)
     print(f"cost per passage (wall, one niced worker, shared machine): median {np.median(wall):.0f} s, "
           f"range {wall.min():.0f}-{wall.max():.0f} s, total {wall.sum() / 60:.0f} min")
+    levels = done["mesh_level"].value_counts().sort_index() if "mesh_level" in done else {}
+    print("runs per mesh level: " + ", ".join(f"level {int(k)}: {v}" for k, v in dict(levels).items()))
+    for node in lib.meta["failed_nodes"]:
+        r, e, eta, reason, x_last = node
+        kept = f"its curve kept to x = {x_last:.0f} µm" if x_last is not None else "no curve kept"
+        print(f"  filled node r = {r:g} µm, E = {e:g} Pa, η = {eta:g} Pa s ({kept}): {reason[:90]}")
+    for r, e, eta, level, turn in lib.meta.get("unresolved_nodes", []):
+        print(f"  under-resolved surface: r = {r:g} µm, E = {e:g} Pa, η = {eta:g} Pa s, level {level}: {turn:.0f}°")
     print(f"held-out (off-grid) runs: {lib.meta['off_grid_runs']}")
     print(f"code versions: {lib.meta['code_versions']}")
     print(f"{out}: {out.stat().st_size / 1e6:.2f} MB")
@@ -103,7 +111,9 @@ def part_library(sweep: pathlib.Path, bundle: bool) -> None:
         "grid": {"radius_um": lib.radius_um.tolist(), "emodulus_pa": lib.emodulus_pa.tolist(),
                  "viscosity_pa_s": lib.viscosity_pa_s.tolist()},
         "wall_s_median": float(np.median(wall)), "wall_s_total": float(wall.sum()),
-        "n_done": int(len(done)), "n_runs": int(len(runs)), "size_mb": out.stat().st_size / 1e6}, indent=1))
+        "n_done": int(len(done)), "n_runs": int(len(runs)), "size_mb": out.stat().st_size / 1e6,
+        "failed_nodes": lib.meta["failed_nodes"], "unresolved_nodes": lib.meta.get("unresolved_nodes", [])},
+        indent=1))
     if bundle:
         if out.stat().st_size > 20e6:
             print("not bundled: larger than 20 MB")

@@ -372,7 +372,8 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     ``meta["failed_nodes"]`` lists them with the reason and the last x [µm]
     computed. Runs without a ``scene`` parameter (e.g. the ``analytic_passage``
     runner) count as ``scene``. A node run at several mesh levels takes the
-    finest (soft cells need a finer mesh than the rest of the grid); nodes
+    finest (soft cells need a finer mesh than the rest of the grid), of
+    failed runs the finest, then the one that came furthest; nodes
     whose surface the simulator found under-resolved (a kinked rim,
     ``surface_resolved``) are listed in ``meta["unresolved_nodes"]`` as
     (r, E, η, mesh level, largest turn [°]).
@@ -393,8 +394,8 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
             if rec.status == "done":
                 if key not in records or _mesh_level(rec) > _mesh_level(records[key]):
                     records[key] = rec
-            else:
-                failed.setdefault(key, rec)
+            elif key not in failed or _failed_rank(rec) > _failed_rank(failed[key]):
+                failed[key] = rec
     failed = {k: v for k, v in failed.items() if k not in records}
     if not records:
         raise InputError(f"no finished {scene} runs in {[str(s) for s in stores]}")
@@ -444,6 +445,12 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
 
 def _mesh_level(record) -> int:
     return int(record.parameters.get("mesh_level", 0))
+
+
+def _failed_rank(record) -> tuple:
+    """Of two failed runs of a node, the finer mesh, then the one that came further."""
+    m = record.measures
+    return _mesh_level(record), float(m["x_um"].max()) if "x_um" in m and len(m) else -np.inf
 
 
 def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:

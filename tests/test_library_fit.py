@@ -273,8 +273,12 @@ def test_a_stopped_node_keeps_its_curve_and_is_continued_from_its_neighbours(tmp
         for eta, m in truth.items():
             params = {"radius_um": 5.0, "emodulus_pa": 1500.0, "viscosity_pa_s": eta}
             if eta == 0.4:     # stopped at x = 150 µm, with (or without) its states up to there
-                records.append(RunRecord("stopped", params, status="failed", reason="PassageError: folded",
-                                         measures=m[m["x_um"] <= kept_until_um]))
+                records.append(RunRecord("stopped", {**params, "mesh_level": 1}, status="failed",
+                                         reason="PassageError: folded", measures=m[m["x_um"] <= kept_until_um]))
+                # a coarser run of the node that came further, but wrong (it is not taken)
+                wrong = run_analytic_passage(5.0, 1500.0, eta, strain_scale=0.06, n_states=400)["measures"]
+                records.insert(0, RunRecord("coarse", {**params, "mesh_level": 0}, status="failed",
+                                            reason="PassageError: folded", measures=wrong[wrong["x_um"] <= 250.0]))
             else:
                 records.append(RunRecord(f"eta{eta}", params, measures=m))
         return library_from_store(write_store(tmp_path / f"store{kept_until_um}.h5", records))
