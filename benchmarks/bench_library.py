@@ -280,9 +280,12 @@ def _evaluate(saved, lib, correction_ours) -> dict:
         "lib_eta_abs_all": med_abs(eta_err_lib, np.ones(len(lib_tr), bool)),
         "lib_eta_rel_se": med(lib_tr["viscosity_stderr_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
         "lib_eta_rel_interp": med(lib_tr["viscosity_interp_error_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
-        # share of identified tracks whose η error lies within 2× the stated uncertainty (noise ⊕ interpolation)
-        "lib_eta_covered": float(np.mean((np.abs(eta_err_lib) <= 2 * np.hypot(
-            lib_tr["viscosity_stderr_pa_s"], lib_tr["viscosity_interp_error_pa_s"]) / lib_tr["viscosity_pa_s"])
+        "lib_eta_rel_camera": med(lib_tr["viscosity_camera_error_pa_s"] / lib_tr["viscosity_pa_s"], lib_ok),
+        # share of identified tracks whose η error lies within 2× the stated uncertainty
+        # (noise ⊕ interpolation ⊕ camera offsets)
+        "lib_eta_covered": float(np.mean((np.abs(eta_err_lib) <= 2 * np.sqrt(
+            lib_tr["viscosity_stderr_pa_s"]**2 + lib_tr["viscosity_interp_error_pa_s"]**2
+            + lib_tr["viscosity_camera_error_pa_s"]**2) / lib_tr["viscosity_pa_s"])
             [lib_ok])) if lib_ok.any() else np.nan,
         "lib_E_abs": med_abs(e_err_lib, lib_ok), "lib_E_bias": med(e_err_lib, lib_ok),
         "lib_r_bias": med(lib_tr["radius_um"].to_numpy(float) / float(p["radius_um"]) - 1, lib_ok),
@@ -409,7 +412,7 @@ def part_report() -> None:
     df = pd.read_csv(path)
     cols = ["kv_eta_a_abs", "kv_corr_paper_abs", "kv_corr_ours_abs", "lib_eta_abs", "lib_eta_abs_flagged",
             "lib_identified", "kv_identified", "lib_E_abs", "kv_E_abs", "lib_eta_rel_se", "lib_eta_rel_interp",
-            "lib_eta_covered", "s_per_track_kv", "s_per_track_lib"]
+            "lib_eta_rel_camera", "lib_eta_covered", "s_per_track_kv", "s_per_track_lib"]
     cols = [c for c in cols if c in df]
     print("\n## Through the camera: median over tracks (identified ones), then over seeds")
     g = df.groupby(["frame_rate_hz", "radius_um", "emodulus_pa", "eta_pa_s"])[cols].median()

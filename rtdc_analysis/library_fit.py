@@ -60,6 +60,11 @@ DEFAULT_WINDOW_X_UM = (20.0, 280.0)
 _PRIOR_SIGMA = {"area_um": 0.7, "deform": 0.0017, "inert_ratio_sq": 0.015,
                 "deform_even": 0.002, "deform_odd": 0.002, "volume_rot": 5.0}
 
+#: spread of a track's offset common to all its sightings, at 0.34 µm/px (sub-pixel phase and
+#: lateral position of the cell; closed loops of the held-out passages, 4 and 10 kHz: the
+#: per-track mean residual spreads by ~2× what independent noise explains)
+_SYSTEMATIC_SIGMA = {"area_um": 0.3, "deform": 8e-4, "inert_ratio_sq": 0.008}
+
 _DCHI2 = 4.0  # Δχ² of a 2σ profile bound
 
 
@@ -84,6 +89,7 @@ class CameraModel:
     deform_gain: float = -0.07
     deform_offset: float = 3e-4
     sigma: dict = field(default_factory=dict)
+    systematic: dict = field(default_factory=dict)
 
     def prior_sigma(self, measure: str) -> float:
         if measure in self.sigma:
@@ -91,6 +97,15 @@ class CameraModel:
         base = _PRIOR_SIGMA.get(measure, 1.0)
         scale = self.pixel_size_um / 0.34 if self.pixel_size_um > 0 else 0.2
         return base * scale if measure in ("area_um", "deform") else base
+
+    def systematic_sigma(self, measure: str) -> float:
+        """The spread of a track's own offset in ``measure`` (one value for all its sightings)."""
+        if measure in self.systematic:
+            return float(self.systematic[measure])
+        if self.pixel_size_um <= 0:
+            return 0.0
+        base = _SYSTEMATIC_SIGMA.get(measure, 0.0)
+        return base * self.pixel_size_um / 0.34 if measure in ("area_um", "deform") else base
 
 
 def camera_view(library: PassageLibrary, camera: CameraModel | None) -> dict:
@@ -400,8 +415,9 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
 
 
 _COLUMNS = ["track_id", "n_samples", "radius_um", "radius_stderr_um", "emodulus_pa", "emodulus_stderr_pa",
-            "viscosity_pa_s", "viscosity_stderr_pa_s", "radius_interp_error_um", "emodulus_interp_error_pa_s",
-            "viscosity_interp_error_pa_s", "tau_s", "chi2", "misfit", "identified",
+            "viscosity_pa_s", "viscosity_stderr_pa_s", "radius_interp_error_um", "emodulus_interp_error_pa",
+            "viscosity_interp_error_pa_s", "radius_camera_error_um", "emodulus_camera_error_pa",
+            "viscosity_camera_error_pa_s", "tau_s", "chi2", "misfit", "identified",
             "emodulus_identified", "reason", "iterations"]
 
 
@@ -425,6 +441,14 @@ def _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, 
     gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)                 # ∂p/∂y_i · σ_i
     per_part = model.track_sum(gain[:, :, None, :] * (dy * inv_sigma[:, :, None])[..., None])  # (T, M, 3, 3)
     return np.sqrt(np.sum(per_part**2, axis=(1, 2)))
+
+
+def _offset_shift(model, jw, inv_sigma, cov, offsets):
+    """Per track the spread of (ln r, ln E, ln η) from an offset of each measure common to all of a
+    track's sightings (spread ``offsets`` (M,)): δp = (JᵀWJ)⁻¹JᵀW·δy, measures in quadrature."""
+    gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)
+    per_measure = model.track_sum(gain * (offsets[None, :] * inv_sigma)[..., None])   # (T, M, 3)
+    return np.sqrt(np.sum(per_measure**2, axis=1))
 
 
 def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_rel_error, min_samples):
@@ -462,8 +486,11 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
         chi2_own = chi
     cov, y_hat, jw = _covariance(model, p, y, inv_sigma, n)
     se = np.sqrt(np.abs(np.einsum("tii->ti", cov)))
-    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, np.nan_to_num(jw), inv_sigma, cov)
-    se_all = np.hypot(se, shift)
+    jw = np.nan_to_num(jw)
+    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, cov)
+    offsets = np.array([camera.systematic_sigma(m) for m in pack.measures])
+    cam = _offset_shift(model, jw, inv_sigma, cov, offsets)
+    se_all = np.sqrt(se**2 + shift**2 + cam**2)
 
     # profile ends in η: does the library's smallest/largest η fit as well at the same r, E?
     p_lo = p.copy()
@@ -490,7 +517,7 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
                 why_e.append(f"{name} at the edge of the library")
         if se_all[t, 1] > 0.1:
             why_e.append(f"E uncertain (±{100 * se_all[t, 1]:.0f} %, the library's interpolation "
-                         f"±{100 * shift[t, 1]:.0f} %)")
+                         f"±{100 * shift[t, 1]:.0f} %, the camera's ±{100 * cam[t, 1]:.0f} %)")
         if p[t, 2] <= lo[2] + edge:
             why.append(f"η at the library's smallest value ({math.exp(lo[2]):.3g} Pa s)")
         elif p[t, 2] >= hi[2] - edge:
@@ -504,7 +531,7 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
                            "not relax inside the window")
             if se_all[t, 2] > max_rel_error:
                 why.append(f"η uncertain (±{100 * se_all[t, 2]:.0f} %, the library's interpolation "
-                           f"±{100 * shift[t, 2]:.0f} %)")
+                           f"±{100 * shift[t, 2]:.0f} %, the camera's ±{100 * cam[t, 2]:.0f} %)")
         if unconverged[t]:
             why.append("the minimiser did not converge")
         if near_filled[t]:
@@ -516,7 +543,9 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
         "track_id": pack.track_ids, "n_samples": nsamp, "radius_um": r_, "radius_stderr_um": r_ * se[:, 0],
         "emodulus_pa": e_, "emodulus_stderr_pa": e_ * se[:, 1], "viscosity_pa_s": h_,
         "viscosity_stderr_pa_s": h_ * se[:, 2], "radius_interp_error_um": r_ * shift[:, 0],
-        "emodulus_interp_error_pa_s": e_ * shift[:, 1], "viscosity_interp_error_pa_s": h_ * shift[:, 2],
+        "emodulus_interp_error_pa": e_ * shift[:, 1], "viscosity_interp_error_pa_s": h_ * shift[:, 2],
+        "radius_camera_error_um": r_ * cam[:, 0], "emodulus_camera_error_pa": e_ * cam[:, 1],
+        "viscosity_camera_error_pa_s": h_ * cam[:, 2],
         "tau_s": tau, "chi2": chi2_own, "misfit": misfit,
         "identified": ident, "emodulus_identified": e_ident, "reason": reasons, "iterations": iters})
     for k, m in enumerate(pack.measures):

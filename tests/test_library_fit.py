@@ -237,6 +237,26 @@ def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
     assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
 
 
+def test_camera_error_is_the_shift_a_common_offset_causes(library):
+    """The stated camera error of a track = how far its estimate moves when every sighting's D
+    carries the same offset of that size (the fit is linear for a small offset)."""
+    r, e, eta = 5.1, 1700.0, 0.31
+    x = np.linspace(20, 280, 12)
+    offset = 2e-4
+    cam = lf.CameraModel(pixel_size_um=0.0, systematic={"deform": offset}, sigma={"area_um": 0.2,
+                         "deform": 5e-4, "inert_ratio_sq": 0.005})
+    track = _track(r, e, eta, x)
+    base = lf.fit_library_tracks(track, library, camera=cam, sigma_from_residuals=False).iloc[0]
+    moved = lf.fit_library_tracks(track.assign(deform=track["deform"] + offset), library, camera=cam,
+                                  sigma_from_residuals=False).iloc[0]
+    for col, err in (("viscosity_pa_s", "viscosity_camera_error_pa_s"), ("emodulus_pa", "emodulus_camera_error_pa")):
+        moved_by = abs(np.log(moved[col] / base[col]))
+        assert base[err] / base[col] == pytest.approx(moved_by, rel=0.15), col
+    # without a camera model's systematic term, none
+    none = lf.fit_library_tracks(track, library, camera=TRUE_CONTOURS).iloc[0]
+    assert none["viscosity_camera_error_pa_s"] == 0.0
+
+
 def test_library_from_store_takes_the_finest_mesh_level_and_lists_unresolved_nodes(tmp_path):
     from rtdc_analysis.analytic_passage import run_analytic_passage
     from rtdc_analysis.store import RunRecord, write_store
