@@ -18,13 +18,15 @@ one sighting, first the camera's prior, then the track's own residual.
 The minimiser is vectorised over tracks: the best library node as the start,
 then Levenberg–Marquardt on all tracks at once (analytic Jacobian of the
 spline interpolation). Uncertainty: the covariance (JᵀWJ)⁻¹ at the minimum
-(misfit curvature), and the bound of the shift the library's own
+(misfit curvature: independent noise), the shift the library's own
 interpolation error can cause (:meth:`PassageLibrary.interpolation_error`
-propagated through the fit). Identifiability: ``identified`` is False, with
+propagated through the fit), and the shift of a camera offset common to all
+of a track's sightings (:meth:`CameraModel.systematic_sigma`), in quadrature.
+Identifiability: ``identified`` is False, with
 the ``reason``, when η sits at the library's edge, when the curve is
 explained as well (Δχ² < 4) by the library's smallest or largest η at the
 same r, E (τ shorter than the window resolves, or a cell that does not relax
-in it), when the relative error of η (noise and interpolation in quadrature)
+in it), when the relative error of η (noise, interpolation and camera)
 exceeds ``max_rel_error``, or with too few sightings.
 """
 from __future__ import annotations
@@ -80,7 +82,9 @@ class CameraModel:
     −0.31 px, −7 % and +3e-4; blur rounds the contour). ``frame_rate_hz``:
     reported in the flags (τ against the frame interval). ``sigma``: prior
     noise per sighting and measure (scaled by ``pixel_size_um``/0.34 for area
-    and D). ``pixel_size_um = 0``: true contours (no camera terms).
+    and D); ``systematic``: the spread of a track's offset shared by all its
+    sightings, per measure (same scaling). ``pixel_size_um = 0``: true
+    contours (no camera terms).
     """
 
     frame_rate_hz: float = 4000.0
@@ -378,8 +382,9 @@ def fit_library(pack: _Pack, library: PassageLibrary, *, camera: CameraModel | N
 
     Columns: ``track_id``, ``n_samples``, ``radius_um``, ``emodulus_pa``,
     ``viscosity_pa_s``, ``tau_s`` (= η/E), their ``*_stderr_*`` (misfit
-    curvature: the noise) and ``*_interp_error_*`` (the largest shift the
-    library's estimated interpolation error can cause), ``chi2``, ``misfit`` (reduced χ² with the camera's prior σ),
+    curvature: the noise), ``*_interp_error_*`` (the shift the library's
+    estimated interpolation error can cause) and ``*_camera_error_*`` (the
+    shift of the camera's per-track offsets), ``chi2``, ``misfit`` (reduced χ² with the camera's prior σ),
     ``rms_<measure>``, ``identified`` (η and E), ``emodulus_identified``,
     ``reason``, ``iterations``. Tracks are fitted in chunks of about
     ``chunk_samples`` sightings.
