@@ -18,7 +18,8 @@ Parts (results cached in ``benchmarks/_work/library/``):
   and the library fit (r, E, η) against the truth; run time per track of each.
 - ``speed``: the batch inversion on one core, tracks/s (tracks of the 4 kHz
   loops, replicated).
-- ``report``: tables and ``bench_library_comparison.png``.
+- ``report``: tables, ``bench_library_comparison.png`` and the committed copies
+  ``bench_library_{curves,loop}.csv``, ``bench_library_speed.json``.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_library.py --part all [--sweep DIR] [--bundle]
 """
@@ -139,9 +140,10 @@ def part_curves() -> None:
     from rtdc_analysis.store import ReferenceStore
 
     lib = _library()
-    # the regression refitted on the library's own runs (true E, every r), as the seed did
-    recs = [r for r in ReferenceStore(WORK / "store.h5").records()
-            if lib.contains(r.parameters["radius_um"], r.parameters["emodulus_pa"], r.parameters["viscosity_pa_s"])]
+    # the regression refitted on the library's own runs (true E, every r), as the seed did: one run per
+    # node, the one the library took (the finest mesh), and the held-out runs
+    chosen = set(lib.meta["parameters"]) | {r.run_id for r in _held_out(lib)}
+    recs = [r for r in ReferenceStore(WORK / "store.h5").records() if r.run_id in chosen]
     rows = pa.viscosity_rows(recs, measures=("inert_ratio_sq",), lut="ours")
     held = {r.run_id for r in _held_out(lib)}
     fit_rows = rows[~rows["run_id"].isin(held)]
@@ -405,10 +407,16 @@ def part_speed() -> None:
 
 
 def part_report() -> None:
+    import shutil
+
     path = WORK / "loop.csv"
     if not path.exists():
         print("no loop results")
         return
+    for name, keep in (("curves.csv", "bench_library_curves.csv"), ("loop.csv", "bench_library_loop.csv"),
+                       ("speed.json", "bench_library_speed.json")):   # the committed copies
+        if (WORK / name).exists():
+            shutil.copyfile(WORK / name, HERE / keep)
     df = pd.read_csv(path)
     cols = ["kv_eta_a_abs", "kv_corr_paper_abs", "kv_corr_ours_abs", "lib_eta_abs", "lib_eta_abs_flagged",
             "lib_identified", "kv_identified", "lib_E_abs", "kv_E_abs", "lib_eta_rel_se", "lib_eta_rel_interp",

@@ -350,11 +350,12 @@ def resample_measures(measures, x_um=DEFAULT_X_UM, *, inlet_x_um: float = 0.0) -
         if key in m:
             cols[key] = m[key].to_numpy(float)[order]
     out = {}
-    inside = (grid >= x[0]) & (grid <= x[-1])
     for key, y in cols.items():
         v = np.full(grid.shape, np.nan)
-        if x.size >= 2 and inside.any():
-            v[inside] = PchipInterpolator(x, y)(grid[inside])
+        ok = np.isfinite(y)       # a stopped run's last states may lack a measure
+        if ok.sum() >= 2:
+            inside = (grid >= x[ok][0]) & (grid <= x[ok][-1])
+            v[inside] = PchipInterpolator(x[ok], y[ok])(grid[inside])
         out[key] = v
     return out
 

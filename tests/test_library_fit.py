@@ -360,7 +360,9 @@ def test_bundled_library_is_versioned_small_and_self_consistent():
     assert len(runs) + int(lib.filled.sum()) == int(np.prod(lib.shape))
     assert len(lib.meta["failed_nodes"]) == int(lib.filled.sum())
     assert lib.valid_nodes(x_range_um=(20, 280)).all()
-    assert {p["mesh_level"] for p in runs.values()} == {0}
+    # soft cells on the finer mesh (level 0 kinks their rim): every E = 0.6 kPa node at level 1
+    assert {p["mesh_level"] for p in runs.values()} <= {0, 1}
+    assert all(p["mesh_level"] == 1 for p in runs.values() if p["emodulus_pa"] < 1000.0)
     # every node's own curves, read as true contours at camera-like positions, give the node back
     x = np.arange(20.0, 281.0, 40.0)
     i = np.searchsorted(lib.x_um, x)
