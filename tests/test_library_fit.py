@@ -237,6 +237,21 @@ def test_library_sweep_resumes_after_a_kill_and_builds_the_library(tmp_path):
     assert row["viscosity_pa_s"] == pytest.approx(0.3, rel=1e-2)
 
 
+def test_resampling_a_stopped_run_skips_the_measures_its_last_state_lacks():
+    from rtdc_analysis.passage_library import resample_measures
+
+    x = np.linspace(-50.0, 200.0, 60)
+    m = pd.DataFrame({"x_um": x, "time_s": (x + 50) * 1e-5, "velocity_m_s": 0.1, "deform": 0.01 + 1e-5 * x,
+                      "volume_rot": 500.0 + 0 * x})
+    m.loc[59, "volume_rot"] = np.nan
+    out = resample_measures(m, np.arange(-40.0, 250.0, 1.0))
+    grid = np.arange(-40.0, 250.0, 1.0)
+    assert np.allclose(out["deform"][grid <= 200], 0.01 + 1e-5 * grid[grid <= 200])
+    assert np.isnan(out["deform"][grid > 200]).all()
+    last = x[58]
+    assert np.allclose(out["volume_rot"][grid <= last], 500.0) and np.isnan(out["volume_rot"][grid > last]).all()
+
+
 def test_camera_error_is_the_shift_a_common_offset_causes(library):
     """The stated camera error of a track = how far its estimate moves when every sighting's D
     carries the same offset of that size (the fit is linear for a small offset)."""
