@@ -438,6 +438,9 @@ def part_report() -> None:
 
 
 def _chart(df) -> None:
+    import matplotlib
+    import matplotlib.ticker
+
     from rtdc_analysis import plots
 
     fig, axes = plots.new_figure(2, len(FRAME_RATES_HZ), width_in=12.0, height_in=6.5, squeeze=False)
@@ -454,8 +457,13 @@ def _chart(df) -> None:
             ax.plot(g.index * (1 + 0.04 * (k - 1.5)), 100 * g.to_numpy(), mk, color=plots.color(k), label=label)
             shown |= bool(np.any(np.isfinite(g.to_numpy()) & (g.to_numpy() > 0)))
         ax.set_xscale("log")
+        etas = sorted(d["eta_pa_s"].unique())
+        ax.set_xticks(etas, [f"{v:g}" for v in etas])
+        ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         if shown:
             ax.set_yscale("log")
+            ax.yaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+            ax.yaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
         else:
             ax.text(0.5, 0.5, "no track identified", transform=ax.transAxes, ha="center", fontsize=8)
         ax.set_xlabel("true cell viscosity η [Pa s]")
