@@ -426,7 +426,7 @@ _COLUMNS = ["track_id", "n_samples", "radius_um", "radius_stderr_um", "emodulus_
             "emodulus_identified", "reason", "iterations"]
 
 
-def _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, cov):
+def _interpolation_shift(library, errors, pack, model, p, y_hat, gain, inv_sigma):
     """Per track the shift of (ln r, ln E, ln η) the library's interpolation error would cause.
 
     δy: the signed error estimates along each axis of
@@ -443,15 +443,13 @@ def _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, 
     dy, _ = err_model(p)
     dy = np.where(np.isfinite(dy), dy, 0.0).reshape(dy.shape[0], len(pack.measures), 3)
     dy = np.where(model.log[None, :, None], dy * y_hat[:, :, None], dy)
-    gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)                 # ∂p/∂y_i · σ_i
     per_part = model.track_sum(gain[:, :, None, :] * (dy * inv_sigma[:, :, None])[..., None])  # (T, M, 3, 3)
     return np.sqrt(np.sum(per_part**2, axis=(1, 2)))
 
 
-def _offset_shift(model, jw, inv_sigma, cov, offsets):
+def _offset_shift(model, gain, inv_sigma, offsets):
     """Per track the spread of (ln r, ln E, ln η) from an offset of each measure common to all of a
     track's sightings (spread ``offsets`` (M,)): δp = (JᵀWJ)⁻¹JᵀW·δy, measures in quadrature."""
-    gain = np.einsum("nkj,nmj->nmk", cov[model.ti], jw)
     per_measure = model.track_sum(gain * (offsets[None, :] * inv_sigma)[..., None])   # (T, M, 3)
     return np.sqrt(np.sum(per_measure**2, axis=1))
 
@@ -491,10 +489,9 @@ def _fit_chunk(pack, library, curves, errors, camera, sigma_from_residuals, max_
         chi2_own = chi
     cov, y_hat, jw = _covariance(model, p, y, inv_sigma, n)
     se = np.sqrt(np.abs(np.einsum("tii->ti", cov)))
-    jw = np.nan_to_num(jw)
-    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, jw, inv_sigma, cov)
-    offsets = np.array([camera.systematic_sigma(m) for m in pack.measures])
-    cam = _offset_shift(model, jw, inv_sigma, cov, offsets)
+    gain = np.einsum("nkj,nmj->nmk", cov[model.ti], np.nan_to_num(jw))   # ∂p/∂y_i · σ_i of every sighting
+    shift = _interpolation_shift(library, errors, pack, model, p, y_hat, gain, inv_sigma)
+    cam = _offset_shift(model, gain, inv_sigma, np.array([camera.systematic_sigma(m) for m in pack.measures]))
     se_all = np.sqrt(se**2 + shift**2 + cam**2)
 
     # profile ends in η: does the library's smallest/largest η fit as well at the same r, E?

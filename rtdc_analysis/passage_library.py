@@ -96,15 +96,8 @@ def interpolation_weights(nodes, u, *, derivative: bool = False):
         w, dw = np.ones((u.size, 1)), np.zeros((u.size, 1))
         return (w, dw) if derivative else w
     uc = np.clip(u, x[0], x[-1])
-    if n == 2:
-        s = (uc - x[0]) / (x[1] - x[0])
-        w = np.stack([1 - s, s], axis=1)
-        dw = np.broadcast_to(np.array([-1.0, 1.0]) / (x[1] - x[0]), w.shape).copy()
-    else:
-        spline = CubicSpline(x, np.eye(n), axis=0, bc_type="not-a-knot")
-        w = spline(uc)
-        dw = spline(uc, 1) if derivative else None
-    return (w, dw) if derivative else w
+    spline = CubicSpline(x, np.eye(n), axis=0, bc_type="not-a-knot")   # 2 nodes: the line
+    return (spline(uc), spline(uc, 1)) if derivative else spline(uc)
 
 
 @dataclass
@@ -411,17 +404,16 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
     for (i, r), (j, e), (k, eta) in ((a, b, c) for a in enumerate(axes[0]) for b in enumerate(axes[1])
                                      for c in enumerate(axes[2])):
         rec = records.get((r, e, eta))
-        if rec is None:
+        stopped = rec is None
+        if stopped:
             rec = failed[(r, e, eta)]
             holes.append(((i, j, k), rec))
-            if len(rec.measures) >= 2 and "x_um" in rec.measures:   # the states before the stop
-                for key, y in resample_measures(rec.measures, x).items():
-                    if key in curves:
-                        curves[key][i, j, k] = y
+        if np.isfinite(_last_x_um(rec)):     # a stopped run: the states before its stop
+            for key, y in resample_measures(rec.measures, x).items():
+                if key in curves:
+                    curves[key][i, j, k] = y
+        if stopped:
             continue
-        for key, y in resample_measures(rec.measures, x).items():
-            if key in curves:
-                curves[key][i, j, k] = y
         params[rec.run_id] = rec.parameters
         if rec.summary.get("surface_resolved") is False:
             unresolved.append([r, e, eta, int(rec.parameters.get("mesh_level", 0)),
@@ -436,8 +428,8 @@ def library_from_store(stores, *, x_um=DEFAULT_X_UM, scene: str = "inflow",
             "off_grid_runs": [list(k) for k in off],
             "unresolved_nodes": unresolved,
             "failed_nodes": [[float(axes[0][i]), float(axes[1][j]), float(axes[2][k]), rec.reason,
-                              float(rec.measures["x_um"].max()) if "x_um" in rec.measures and len(rec.measures)
-                              else None] for (i, j, k), rec in holes]}
+                              _last_x_um(rec) if np.isfinite(_last_x_um(rec)) else None]
+                             for (i, j, k), rec in holes]}
     lib = PassageLibrary(axes[0], axes[1], axes[2], x, curves, meta)
     if fill_failed and holes:
         lib = fill_failed_nodes(lib, [h[0] for h in holes])
@@ -448,10 +440,15 @@ def _mesh_level(record) -> int:
     return int(record.parameters.get("mesh_level", 0))
 
 
+def _last_x_um(record) -> float:
+    """The last position [µm] a run's curves reach (−inf without at least two states)."""
+    m = record.measures
+    return float(m["x_um"].max()) if "x_um" in m and len(m) >= 2 else -np.inf
+
+
 def _failed_rank(record) -> tuple:
     """Of two failed runs of a node, the finer mesh, then the one that came further."""
-    m = record.measures
-    return _mesh_level(record), float(m["x_um"].max()) if "x_um" in m and len(m) else -np.inf
+    return _mesh_level(record), _last_x_um(record)
 
 
 def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:
@@ -487,16 +484,13 @@ def fill_failed_nodes(library: PassageLibrary, nodes) -> PassageLibrary:
                 use = sorted(line, key=lambda k: abs(k - node[axis]))[:2]
                 ua, ub = coords[axis][use[0]], coords[axis][use[1]]
                 w = np.array([(u0 - ub) / (ua - ub), (ua - u0) / (ua - ub)])
+            along = list(node)
+            along[axis] = use              # the curves of the nodes used, (len(use), nx)
             for key, arr in curves.items():
                 log = key in LOG_MEASURES
-                ys = []
-                for k in use:
-                    ik = list(node)
-                    ik[axis] = k
-                    ys.append(arr[tuple(ik)].astype(float))
+                ys, own = arr[tuple(along)].astype(float), arr[node].astype(float)
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    ys = np.log(ys) if log else np.asarray(ys)
-                    own = np.log(arr[node].astype(float)) if log else arr[node].astype(float)
+                    ys, own = (np.log(ys), np.log(own)) if log else (ys, own)
                 y0 = np.tensordot(w, ys, axes=(0, 0))
                 known = np.isfinite(own)
                 if known.any():

@@ -449,8 +449,8 @@ def execute_run(spec: RunSpec, out_dir, code_version: str = "", allowed_runners=
                 try:
                     measures, contours, tables, part_summary = _record_parts(partial)
                     summary = {**part_summary, **summary}
-                except TypeError:
-                    pass
+                except TypeError as why:   # not a result the store can hold: say so
+                    summary["partial_not_kept"] = str(why)
             fh.write(tb)
         finally:
             root.removeHandler(handler)
