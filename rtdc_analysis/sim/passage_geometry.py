@@ -252,8 +252,11 @@ class SimplexLocator:
         V = np.asarray(vertices, float)[:, t]          # (d, d+1, ne)
         self.n_elements = t.shape[1]
         self._origin = V[:, 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            self._inverse = np.linalg.pinv(np.moveaxis(V[:, 1:] - V[:, :1], 2, 0))  # (ne, d, d)
+        edges = np.moveaxis(V[:, 1:] - V[:, :1], 2, 0)   # (ne, d, d): edge vectors as columns
+        try:
+            self._inverse = np.linalg.inv(edges)
+        except np.linalg.LinAlgError:                     # a flat element: least squares for it
+            self._inverse = np.linalg.pinv(edges)
         self._tree = cKDTree(V.mean(axis=1).T)
 
     def locate(self, points):
